@@ -16,6 +16,7 @@ from trainer.models.deepsim import (
     SD_CLAMP_M,
     VARIANTS,
     ObjectGeometry,
+    ReplayBuffer,
     SimTargets,
     approximation_error_m,
     deepsim_features,
@@ -116,6 +117,37 @@ class SimulatorPool:
             f.set_result(self.sim.simulate(j))
             out.append(f)
         return out
+
+
+def _targets(sd: torch.Tensor) -> SimTargets:
+    n = len(sd)
+    return SimTargets(sd, sd[:, None].expand(n, 3).clone(), torch.eye(3).expand(n, 3, 3).clone(),
+                      sd[:, None, None].expand(n, 2, 3).clone())
+
+
+def test_replay_keeps_the_newest_rows_and_survives_a_checkpoint():
+    buf = ReplayBuffer(5)
+    for start in (0, 3, 6):  # rows 0..8 arrive in three batches; 4..8 remain
+        rows = torch.arange(start, start + 3, dtype=torch.float32)
+        buf.add(rows[:, None].expand(3, 4).clone(), _targets(rows))
+    assert len(buf) == 5
+    kept = sorted(buf.features[:, 0].tolist())
+    assert kept == [4.0, 5.0, 6.0, 7.0, 8.0]
+    # each row's targets stay with its features
+    assert torch.equal(buf.features[:, 0], buf.targets.displacement_m)
+    assert torch.equal(buf.targets.traj_residual_m[:, 1, 2], buf.features[:, 0])
+    again = ReplayBuffer(1)
+    again.load_state_dict(buf.state_dict())
+    f1, t1 = buf.sample(50, torch.Generator().manual_seed(3))
+    f2, t2 = again.sample(50, torch.Generator().manual_seed(3))
+    assert torch.equal(f1, f2) and torch.equal(t1.delta_rot, t2.delta_rot)
+    assert set(f1[:, 0].tolist()) <= set(kept)
+    # the next row replaces the oldest (4) in both
+    for b in (buf, again):
+        b.add(torch.full((1, 4), 9.0), _targets(torch.tensor([9.0])))
+    assert sorted(again.features[:, 0].tolist()) == [5.0, 6.0, 7.0, 8.0, 9.0] == sorted(buf.features[:, 0].tolist())
+    with pytest.raises(ValueError, match="capacity"):
+        ReplayBuffer(0)
 
 
 def test_label_cache_answers_repeated_configurations_without_simulating(tmp_path):

@@ -41,6 +41,12 @@ class DeepSimConfig:
     hidden: list[int] = field(default_factory=lambda: [1024, 1024, 1024, 512, 256, 128])
     lr: float = 1e-4
     sdf_resolution: int = 48
+    # Replay (not in the paper, which updates DeepSim once on each fresh batch): keep the last
+    # replay_capacity labelled configurations and take replay_updates extra steps of replay_batch rows
+    # from them per batch, so each simulated label is learnt from more than once. 0 disables it.
+    replay_capacity: int = 4096
+    replay_updates: int = 4
+    replay_batch: int = 64
 
 
 @dataclass

@@ -22,7 +22,8 @@ def plot_history(history: list[dict], out_dir: str | Path) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     paths = []
     series = {k: [(r["step"], r[k]) for r in history if k in r and np.isfinite(r[k])]
-              for k in ("loss", "hand", "o2", "uvd", "deepsim_loss", "deepsim_ae_mm", "sim_sd_pred_cm", "stab_grad_norm")}
+              for k in ("loss", "hand", "o2", "uvd", "deepsim_loss", "deepsim_ae_pred_mm", "sim_sd_pred_cm",
+                        "stab_grad_norm")}
     fig, axes = plt.subplots(1, 3, figsize=(15, 4))
     for k in ("loss", "hand", "o2", "uvd"):
         if series[k]:
@@ -32,6 +33,9 @@ def plot_history(history: list[dict], out_dir: str | Path) -> list[Path]:
     for k in ("deepsim_loss",):
         if series[k]:
             axes[1].plot(*zip(*series[k]), label="DeepSim loss (m)", lw=1)
+    if series["deepsim_ae_pred_mm"]:
+        axes[1].plot(*zip(*[(s, v / 1000) for s, v in series["deepsim_ae_pred_mm"]]),
+                     label="DeepSim error on new predictions, before learning them (m)", lw=1)
     if series["sim_sd_pred_cm"]:
         axes[1].plot(*zip(*[(s, v / 100) for s, v in series["sim_sd_pred_cm"]]), label="simulated SD of predictions (m)",
                      lw=1)

@@ -47,7 +47,7 @@ from .losses import (
     uvd_loss,
 )
 from .models.base import BaseNet, BaseOutput
-from .models.deepsim import SimTargets, deepsim_features, feature_dim, make_deepsim
+from .models.deepsim import SD_CLAMP_M, ReplayBuffer, SimTargets, deepsim_features, feature_dim, make_deepsim
 from .models.ik import pretrain_ik
 
 log = logging.getLogger("trainer.train")
@@ -182,6 +182,7 @@ class Trainer:
         self.deepsim = make_deepsim(cfg.deepsim.variant, feature_dim(self.hand.n_verts), cfg.deepsim.hidden)
         self.opt_base = torch.optim.Adam(self.net.parameters(), lr=t.lr)
         self.opt_sim = torch.optim.Adam(self.deepsim.parameters(), lr=cfg.deepsim.lr)
+        self.replay = ReplayBuffer(cfg.deepsim.replay_capacity) if cfg.deepsim.replay_capacity > 0 else None
         self.profile = get_profile(cfg.pool.profile)
         self.topology = self.hand.topology()
         self.pool = pool
@@ -362,6 +363,10 @@ class Trainer:
         return t.lambda_s * surrogate[mask].mean()
 
     def deepsim_update(self, p: Pending) -> dict:
+        """DeepSim learns from the batch's fresh labels (all three groups), then, with replay, from
+        ``replay_updates`` minibatches of the labels kept from earlier batches. Its error is measured on
+        the fresh labels before it learns from them: a held-out error, what the stability loss will meet."""
+        ds = self.cfg.deepsim
         results = p.results
         ok = torch.tensor([r.status == "ok" for r in results])
         if not ok.any():
@@ -370,17 +375,29 @@ class Trainer:
             feats = self.features(p.verts, p.root, p.obj_rot, p.obj_trans, p.obj_index)[ok]
         targets = SimTargets.from_results([r for r, k in zip(results, ok) if k], p.obj_rot[ok].numpy(),
                                           p.obj_trans[ok].numpy())
+        n = len(p.indices)
+        with torch.no_grad():
+            err = (self.deepsim.predict_sd(feats) - targets.displacement_m.clamp(max=SD_CLAMP_M)).abs()
+        is_pred = ok.nonzero()[:, 0] < n  # rows of the predictions group among the ok ones
+        loss = self.deepsim_step(feats, targets)
+        if self.replay is not None:
+            self.replay.add(feats, targets)
+            gen = torch.Generator().manual_seed(int(np.random.default_rng([self.cfg.train.seed, p.step, 29])
+                                                    .integers(2**62)))
+            for _ in range(ds.replay_updates):
+                self.deepsim_step(*self.replay.sample(ds.replay_batch, gen))
+        sd = torch.tensor([r.displacement_m if r.status == "ok" else float("nan") for r in results])
+        return {"deepsim_loss": loss, "deepsim_ae_mm": 1e3 * err.mean().item(),
+                "deepsim_ae_pred_mm": 1e3 * err[is_pred].mean().item() if is_pred.any() else float("nan"),
+                "sim_sd_pred_cm": 100 * float(torch.nanmean(sd[:n])), "sim_sr_pred": float((sd[:n] < 0.01).float().mean())}
+
+    def deepsim_step(self, feats: torch.Tensor, targets: SimTargets) -> float:
         loss = self.deepsim.loss(feats, targets)
         self.opt_sim.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.deepsim.parameters(), self.cfg.train.grad_clip)
         self.opt_sim.step()
-        with torch.no_grad():
-            err = (self.deepsim.predict_sd(feats) - targets.displacement_m.clamp(max=0.2)).abs().mean()
-        n = len(p.indices)
-        sd = torch.tensor([r.displacement_m if r.status == "ok" else float("nan") for r in results])
-        return {"deepsim_loss": loss.item(), "deepsim_ae_mm": 1e3 * err.item(),
-                "sim_sd_pred_cm": 100 * float(torch.nanmean(sd[:n])), "sim_sr_pred": float((sd[:n] < 0.01).float().mean())}
+        return loss.item()
 
     # ------------------------------------------------------------------ the loop
 
@@ -436,7 +453,8 @@ class Trainer:
 
     @staticmethod
     def format_row(row: dict) -> str:
-        keys = ["loss", "hand", "o2", "uvd", "deepsim_loss", "deepsim_ae_mm", "sim_sd_pred_cm", "mask_fraction",
+        keys = ["loss", "hand", "o2", "uvd", "deepsim_loss", "deepsim_ae_mm", "deepsim_ae_pred_mm", "sim_sd_pred_cm",
+                "mask_fraction",
                 "stab_grad_norm"]
         parts = [f"{k}={row[k]:.4g}" for k in keys if k in row]
         return f"step {row['step']:>6} [{row['stage']}] " + " ".join(parts) + f" waited={row['waited_fraction']:.1%}"
@@ -450,6 +468,7 @@ class Trainer:
                 "deepsim": self.deepsim.state_dict(), "opt_base": self.opt_base.state_dict(),
                 "opt_sim": self.opt_sim.state_dict(), "pending": [p.state() for p in self.pending],
                 "history": self.history, "clock": self.clock,
+                "replay": None if self.replay is None else self.replay.state_dict(),
                 "depth_radius_m": self.net.depth_radius_m}
 
     def save(self, path: Path | None = None) -> Path:
@@ -470,6 +489,8 @@ class Trainer:
         self.pending = collections.deque(Pending.from_state(p) for p in d["pending"])
         self.history = d["history"]
         self.clock = d["clock"]
+        if self.replay is not None and d.get("replay"):
+            self.replay.load_state_dict(d["replay"])
 
 
 class MetricsPublisher:

@@ -101,6 +101,60 @@ class SimTargets:
                                                    self.traj_residual_m)))
 
 
+class ReplayBuffer:
+    """The last ``capacity`` labelled configurations DeepSim has seen, as (features, targets), so that each
+    simulated label trains DeepSim more than once (the paper updates DeepSim once per fresh batch and
+    then forgets it; on a CPU budget of a few hundred batches that leaves DeepSim's error well above the
+    1 cm threshold). A ring buffer: the newest rows replace the oldest, so it follows the base network's
+    predictions as they move. Sampling uses the caller's generator (deterministic resume)."""
+
+    def __init__(self, capacity: int):
+        if capacity <= 0:
+            raise ValueError(f"replay capacity must be positive, got {capacity}")
+        self.capacity = capacity
+        self.size = 0
+        self.next = 0
+        self.features: torch.Tensor | None = None
+        self.targets: SimTargets | None = None
+
+    def __len__(self) -> int:
+        return self.size
+
+    def add(self, features: torch.Tensor, targets: SimTargets) -> None:
+        fields = (targets.displacement_m, targets.delta_trans_m, targets.delta_rot, targets.traj_residual_m)
+        if self.features is None:
+            self.features = torch.zeros(self.capacity, features.shape[1], dtype=features.dtype)
+            self.targets = SimTargets(*(torch.zeros((self.capacity, *t.shape[1:]), dtype=t.dtype) for t in fields))
+        rows = (self.next + torch.arange(features.shape[0])) % self.capacity
+        self.features[rows] = features.detach()
+        for store, t in zip(self._fields(), fields):
+            store[rows] = t.detach()
+        self.next = int((self.next + features.shape[0]) % self.capacity)
+        self.size = min(self.capacity, self.size + features.shape[0])
+
+    def _fields(self):
+        t = self.targets
+        return (t.displacement_m, t.delta_trans_m, t.delta_rot, t.traj_residual_m)
+
+    def sample(self, n: int, generator: torch.Generator) -> tuple[torch.Tensor, SimTargets]:
+        idx = torch.randint(0, self.size, (n,), generator=generator)
+        return self.features[idx], SimTargets(*(f[idx] for f in self._fields()))
+
+    def state_dict(self) -> dict:
+        n = self.size
+        return {"capacity": self.capacity, "size": n, "next": self.next,
+                "features": None if self.features is None else self.features[:n].clone(),
+                "targets": None if self.targets is None else [f[:n].clone() for f in self._fields()]}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.__init__(d["capacity"])
+        if d["features"] is not None:
+            n = d["size"]
+            # re-create the storage and put the rows back where they were
+            self.add(d["features"], SimTargets(*d["targets"]))
+            self.size, self.next = n, d["next"]
+
+
 def _clamp_norm(v: torch.Tensor, max_norm: float) -> torch.Tensor:
     n = torch.linalg.norm(v, dim=-1, keepdim=True).clamp(min=1e-12)
     return v * torch.clamp(max_norm / n, max=1.0)
