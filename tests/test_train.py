@@ -28,7 +28,7 @@ def tiny_config(root, out, *over):
         f"data.root={root}", f"out_dir={out}", "data.test_split=test", "train.batch_size=4", "model.image_size=64",
         "model.deconv_channels=32", "model.ik_steps=60", "deepsim.sdf_resolution=24", f"pool.label_cache={out}/labels.sqlite",
         "train.log_every=1", "train.checkpoint_every=0", "train.base_steps=0", "train.warmup_steps=0",
-        "train.joint_steps=2", *over])
+        "train.joint_steps=2", "train.stability_gate_ae_mm=0", *over])
 
 
 def test_two_iterations_of_algorithm_1_end_to_end(tiny_synth, tmp_path, pool):
@@ -77,7 +77,8 @@ def test_the_mask_picks_the_intended_samples():
 
 def test_resume_gives_the_same_weights_as_an_uninterrupted_run(tiny_synth, tmp_path, pool):
     root, _ = tiny_synth
-    over = ["train.base_steps=2", "train.warmup_steps=1", "train.joint_steps=3", "deepsim.hidden=[128,128,128,64,32,16]"]
+    over = ["train.base_steps=2", "train.warmup_steps=1", "train.joint_steps=3", "deepsim.hidden=[128,128,128,64,32,16]",
+            "train.stability_gate_ae_mm=10"]  # the gate's running error is part of the state too
     straight = train(tiny_config(root, tmp_path / "a", *over), resume=False, pool=pool)
     cfg_b = tiny_config(root, tmp_path / "b", *over)
     first = train(cfg_b, resume=False, until=3, pool=pool)
@@ -87,6 +88,22 @@ def test_resume_gives_the_same_weights_as_an_uninterrupted_run(tiny_synth, tmp_p
     for a, b in ((straight.net, resumed.net), (straight.deepsim, resumed.deepsim)):
         for (k, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
             torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-6, msg=k)
+
+
+def test_the_gate_pauses_the_stability_loss_while_deepsim_is_wrong(tiny_synth, tmp_path, pool):
+    """A gate below any error DeepSim can have pauses the stability loss at every step (the base network
+    then learns from the accuracy losses alone); one above it never does."""
+    root, _ = tiny_synth
+    for gate, paused in ((1e-6, True), (1e6, False)):
+        tr = train(tiny_config(root, tmp_path / f"gate{gate:g}", f"train.stability_gate_ae_mm={gate}"), resume=False,
+                   pool=pool)
+        rows = [r for r in tr.history if "stability_gated" in r]
+        assert len(rows) == 2 and all(r["stability_gated"] == float(paused) for r in rows)
+        assert all(np.isfinite(r["deepsim_ae_pred_ema_mm"]) and r["deepsim_ae_pred_ema_mm"] > 0 for r in rows)
+        if paused:
+            assert all("stab_grad_norm" not in r for r in rows)
+        else:
+            assert all("stab_grad_norm" in r for r in rows if r["mask_fraction"] > 0)
 
 
 def test_the_baseline_has_no_deepsim_and_the_ablation_logs_gradient_norms(tiny_synth, tmp_path, pool):

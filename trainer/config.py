@@ -70,6 +70,13 @@ class TrainSection:
     lambda_o2: float = 0.2
     lambda_d: float = 0.1
     lambda_s: float = 1.0
+    # Not in the paper: use the stability loss only while DeepSim's error on new predictions (measured
+    # before it learns them, averaged with weight stability_gate_ema per batch) is under this many mm.
+    # When the base network moves its predictions where DeepSim is wrong, the loss pauses until
+    # DeepSim has caught up, instead of following a gradient that no longer describes the simulator.
+    # 0 disables the gate (the paper's configurations).
+    stability_gate_ae_mm: float = 10.0
+    stability_gate_ema: float = 0.2
     lambda_uvd: float = 1.0
     lambda_heatmap: float = 1.0
     perturb_trans_std_m: float = 0.05
@@ -133,7 +140,7 @@ def _paper(kind: str, test_split: str, lambda_o1: float, lambda_o2: float) -> Tr
         data=DataConfig(kind=kind, root=f"data/{kind}", test_split=test_split, mano_dir="models/mano"),
         model=ModelConfig(hand="mano", backbone="resnet34", image_size=224, deconv_channels=256),
         train=TrainSection(batch_size=128, lr=5e-5, joint_lr=5e-5, base_steps=0, lambda_o1=lambda_o1,
-                           lambda_o2=lambda_o2, lambda_s=0.1),
+                           lambda_o2=lambda_o2, lambda_s=0.1, stability_gate_ae_mm=0.0),
         pool=PoolSection(local_workers=0, connect=["tcp/localhost:7447"]),
     )
 

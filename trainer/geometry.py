@@ -154,6 +154,23 @@ def vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     return F.normalize(vn, dim=-1)
 
 
+def nearest_vertices(points: torch.Tensor, verts: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Distances and indices (B, P, k) of the k nearest of verts (B, V, 3) to points (B, P, 3), nearest
+    first. On the CPU a k-d tree per mesh (SciPy), about 10x faster than the full (P, V) distance matrix
+    for a 1000-point object and a 1102-vertex hand; elsewhere the distance matrix and top-k."""
+    if points.device.type != "cpu":
+        return torch.cdist(points, verts).topk(k, dim=-1, largest=False)
+    from scipy.spatial import cKDTree
+
+    pts, vs = points.detach().double().numpy(), verts.detach().double().numpy()
+    d = np.empty((*pts.shape[:2], k))
+    idx = np.empty((*pts.shape[:2], k), dtype=np.int64)
+    for i in range(len(pts)):
+        di, ii = cKDTree(vs[i]).query(pts[i], k=k)
+        d[i], idx[i] = di.reshape(-1, k), ii.reshape(-1, k)
+    return torch.as_tensor(d, dtype=points.dtype), torch.as_tensor(idx)
+
+
 def points_to_mesh_signed_distance(points: torch.Tensor, verts: torch.Tensor, faces: torch.Tensor,
                                    vert_faces: torch.Tensor, k: int = 4, max_dist: float | None = None) -> torch.Tensor:
     """Signed distances (B, P) from points (B, P, 3) to closed meshes (B, V, 3) with shared faces.
@@ -166,8 +183,7 @@ def points_to_mesh_signed_distance(points: torch.Tensor, verts: torch.Tensor, fa
     Differentiable in the points and the vertices."""
     b, p_n = points.shape[:2]
     with torch.no_grad():
-        d_vert = torch.cdist(points, verts)
-        nearest_d, nearest = d_vert.topk(k, dim=-1, largest=False)  # (B, P, k)
+        nearest_d, nearest = nearest_vertices(points, verts, k)  # (B, P, k)
         near = nearest_d[..., 0] <= max_dist if max_dist is not None else torch.ones_like(nearest_d[..., 0], dtype=bool)
         bi, pi = torch.nonzero(near, as_tuple=True)
         cand = vert_faces[nearest[bi, pi]].flatten(1)  # (N, k * deg), -1 padded

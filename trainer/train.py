@@ -190,6 +190,7 @@ class Trainer:
         self.step = 0
         self.pending: collections.deque[Pending] = collections.deque()
         self.clock = {"waited_s": 0.0, "wall_s": 0.0}
+        self.ae_pred_ema_mm: float | None = None  # DeepSim's running held-out error on predictions (the gate)
         self.history: list[dict] = []
 
     # ------------------------------------------------------------------ set-up
@@ -330,7 +331,9 @@ class Trainer:
                 mask = stability_mask(pred_sd.detach(), sim_sd, gt_ok, self.profile.stable_threshold_m)
                 terms["stability_pred_sd"] = pred_sd.detach().mean().item()
                 terms["mask_fraction"] = float(mask.float().mean())
-                if mask.any():
+                gated = self.stability_gated()
+                terms["stability_gated"] = float(gated)
+                if mask.any() and not gated:
                     stab = pred_sd[mask].mean()
                     # |d SD_hat / d q0| over the hand mesh and the object translation: the paper's Figure 4b.
                     gv, gt_ = torch.autograd.grad(stab, [out.verts, out.obj_trans], retain_graph=True)
@@ -345,6 +348,12 @@ class Trainer:
         self.opt_base.step()
         terms["loss"] = loss.item()
         return terms
+
+    def stability_gated(self) -> bool:
+        """Whether the stability loss pauses now: DeepSim's running error on new predictions is over
+        ``stability_gate_ae_mm`` (see the config)."""
+        gate = self.cfg.train.stability_gate_ae_mm
+        return gate > 0 and (self.ae_pred_ema_mm is None or self.ae_pred_ema_mm > gate)
 
     def fd_stability(self, out: BaseOutput, results, gt_ok: torch.Tensor, terms: dict) -> torch.Tensor:
         """The ablation: the simulator's own finite-difference gradient of SD with respect to the
@@ -387,8 +396,13 @@ class Trainer:
             for _ in range(ds.replay_updates):
                 self.deepsim_step(*self.replay.sample(ds.replay_batch, gen))
         sd = torch.tensor([r.displacement_m if r.status == "ok" else float("nan") for r in results])
+        ae_pred_mm = 1e3 * err[is_pred].mean().item() if is_pred.any() else float("nan")
+        if np.isfinite(ae_pred_mm):
+            a = self.cfg.train.stability_gate_ema
+            prev = self.ae_pred_ema_mm
+            self.ae_pred_ema_mm = ae_pred_mm if prev is None else (1 - a) * prev + a * ae_pred_mm
         return {"deepsim_loss": loss, "deepsim_ae_mm": 1e3 * err.mean().item(),
-                "deepsim_ae_pred_mm": 1e3 * err[is_pred].mean().item() if is_pred.any() else float("nan"),
+                "deepsim_ae_pred_mm": ae_pred_mm, "deepsim_ae_pred_ema_mm": self.ae_pred_ema_mm or float("nan"),
                 "sim_sd_pred_cm": 100 * float(torch.nanmean(sd[:n])), "sim_sr_pred": float((sd[:n] < 0.01).float().mean())}
 
     def deepsim_step(self, feats: torch.Tensor, targets: SimTargets) -> float:
@@ -454,7 +468,7 @@ class Trainer:
     @staticmethod
     def format_row(row: dict) -> str:
         keys = ["loss", "hand", "o2", "uvd", "deepsim_loss", "deepsim_ae_mm", "deepsim_ae_pred_mm", "sim_sd_pred_cm",
-                "mask_fraction",
+                "mask_fraction", "stability_gated",
                 "stab_grad_norm"]
         parts = [f"{k}={row[k]:.4g}" for k in keys if k in row]
         return f"step {row['step']:>6} [{row['stage']}] " + " ".join(parts) + f" waited={row['waited_fraction']:.1%}"
@@ -469,6 +483,7 @@ class Trainer:
                 "opt_sim": self.opt_sim.state_dict(), "pending": [p.state() for p in self.pending],
                 "history": self.history, "clock": self.clock,
                 "replay": None if self.replay is None else self.replay.state_dict(),
+                "ae_pred_ema_mm": self.ae_pred_ema_mm,
                 "depth_radius_m": self.net.depth_radius_m}
 
     def save(self, path: Path | None = None) -> Path:
@@ -489,6 +504,7 @@ class Trainer:
         self.pending = collections.deque(Pending.from_state(p) for p in d["pending"])
         self.history = d["history"]
         self.clock = d["clock"]
+        self.ae_pred_ema_mm = d.get("ae_pred_ema_mm")
         if self.replay is not None and d.get("replay"):
             self.replay.load_state_dict(d["replay"])
 
