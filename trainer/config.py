@@ -134,13 +134,15 @@ class TrainConfig:
 
 def _paper(kind: str, test_split: str, lambda_o1: float, lambda_o2: float) -> TrainConfig:
     """The paper's setting on a real data set: ResNet-34, 224 crops, batch 128, Adam 5e-5, MANO,
-    lambda_h 0.5, lambda_d 0.1, lambda_s 0.1; the object loss per data set; workers behind a router."""
+    lambda_h 0.5, lambda_d 0.1, lambda_s 0.1; the object loss per data set; workers behind a router;
+    Algorithm 1 as published (no DeepSim replay, no gate on the stability loss)."""
     return TrainConfig(
         name=kind, out_dir=f"out/{kind}",
         data=DataConfig(kind=kind, root=f"data/{kind}", test_split=test_split, mano_dir="models/mano"),
         model=ModelConfig(hand="mano", backbone="resnet34", image_size=224, deconv_channels=256),
         train=TrainSection(batch_size=128, lr=5e-5, joint_lr=5e-5, base_steps=0, lambda_o1=lambda_o1,
                            lambda_o2=lambda_o2, lambda_s=0.1, stability_gate_ae_mm=0.0),
+        deepsim=DeepSimConfig(replay_capacity=0),
         pool=PoolSection(local_workers=0, connect=["tcp/localhost:7447"]),
     )
 
