@@ -104,6 +104,12 @@ def test_the_gate_pauses_the_stability_loss_while_deepsim_is_wrong(tiny_synth, t
             assert all("stab_grad_norm" not in r for r in rows)
         else:
             assert all("stab_grad_norm" in r for r in rows if r["mask_fraction"] > 0)
+    from trainer.train import Trainer
+
+    with pytest.raises(ValueError, match="stability_grad_to"):
+        Trainer(tiny_config(root, tmp_path / "bad", "train.stability_grad_to=hand"))
+    held = train(tiny_config(root, tmp_path / "held", "train.stability_grad_to=object"), resume=False, pool=pool)
+    assert all(np.isfinite(r["loss"]) for r in held.history)
 
 
 def test_the_baseline_has_no_deepsim_and_the_ablation_logs_gradient_norms(tiny_synth, tmp_path, pool):

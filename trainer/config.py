@@ -77,6 +77,9 @@ class TrainSection:
     # 0 disables the gate (the paper's configurations).
     stability_gate_ae_mm: float = 10.0
     stability_gate_ema: float = 0.2
+    # Where the stability loss's gradient goes: hand_and_object (the paper) or object (the hand mesh and
+    # root are held; see benchmarks/deepsim_gradient.py for why a briefly trained DeepSim may need it).
+    stability_grad_to: str = "hand_and_object"
     lambda_uvd: float = 1.0
     lambda_heatmap: float = 1.0
     perturb_trans_std_m: float = 0.05

@@ -168,6 +168,8 @@ class Trainer:
         self.cfg = cfg
         self.log = log_fn or (lambda msg: log.info(msg))
         t = cfg.train
+        if t.stability_grad_to not in ("hand_and_object", "object"):
+            raise ValueError(f"train.stability_grad_to must be hand_and_object or object, not {t.stability_grad_to!r}")
         torch.manual_seed(t.seed)
         self.out = Path(cfg.out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
@@ -325,7 +327,10 @@ class Trainer:
                 loss = loss + self.fd_stability(out, results[:n], gt_ok, terms)
             else:
                 self.deepsim.requires_grad_(False)
-                pred_sd = self.deepsim.predict_sd(self.features(out.verts, out.root, out.obj_rot, out.obj_trans,
+                verts, root = out.verts, out.root
+                if t.stability_grad_to == "object":  # the hand is held where the accuracy losses put it
+                    verts, root = verts.detach(), root.detach()
+                pred_sd = self.deepsim.predict_sd(self.features(verts, root, out.obj_rot, out.obj_trans,
                                                                 b.obj_index))
                 self.deepsim.requires_grad_(True)
                 mask = stability_mask(pred_sd.detach(), sim_sd, gt_ok, self.profile.stable_threshold_m)
@@ -336,8 +341,8 @@ class Trainer:
                 if mask.any() and not gated:
                     stab = pred_sd[mask].mean()
                     # |d SD_hat / d q0| over the hand mesh and the object translation: the paper's Figure 4b.
-                    gv, gt_ = torch.autograd.grad(stab, [out.verts, out.obj_trans], retain_graph=True)
-                    terms["stab_grad_norm"] = float(torch.sqrt(gv.square().sum() + gt_.square().sum()))
+                    grads = torch.autograd.grad(stab, [out.verts, out.obj_trans], retain_graph=True, allow_unused=True)
+                    terms["stab_grad_norm"] = float(torch.sqrt(sum(g.square().sum() for g in grads if g is not None)))
                     loss = loss + t.lambda_s * stab
         self.opt_base.zero_grad()
         loss.backward()
