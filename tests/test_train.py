@@ -109,7 +109,10 @@ def test_the_gate_pauses_the_stability_loss_while_deepsim_is_wrong(tiny_synth, t
     with pytest.raises(ValueError, match="stability_grad_to"):
         Trainer(tiny_config(root, tmp_path / "bad", "train.stability_grad_to=hand"))
     held = train(tiny_config(root, tmp_path / "held", "train.stability_grad_to=object"), resume=False, pool=pool)
-    assert all(np.isfinite(r["loss"]) for r in held.history)
+    rows = [r for r in held.history if "loss" in r]
+    assert len(rows) == 2 and all(np.isfinite(r["loss"]) for r in rows)
+    # the stability loss still runs with the hand held; its logged gradient norm stays finite
+    assert all(np.isfinite(r["stab_grad_norm"]) for r in rows if "stab_grad_norm" in r)
 
 
 def test_the_baseline_has_no_deepsim_and_the_ablation_logs_gradient_norms(tiny_synth, tmp_path, pool):
