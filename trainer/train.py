@@ -408,7 +408,8 @@ class Trainer:
             self.ae_pred_ema_mm = ae_pred_mm if prev is None else (1 - a) * prev + a * ae_pred_mm
         return {"deepsim_loss": loss, "deepsim_ae_mm": 1e3 * err.mean().item(),
                 "deepsim_ae_pred_mm": ae_pred_mm, "deepsim_ae_pred_ema_mm": self.ae_pred_ema_mm or float("nan"),
-                "sim_sd_pred_cm": 100 * float(torch.nanmean(sd[:n])), "sim_sr_pred": float((sd[:n] < self.profile.stable_threshold_m).float().mean())}
+                "sim_sd_pred_cm": 100 * float(torch.nanmean(sd[:n])),
+                "sim_sr_pred": float((sd[:n] < self.profile.stable_threshold_m).float().mean())}
 
     def deepsim_step(self, feats: torch.Tensor, targets: SimTargets) -> float:
         loss = self.deepsim.loss(feats, targets)
