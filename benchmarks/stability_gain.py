@@ -1,8 +1,10 @@
 """Does DeepSim make predictions more stable? The paper's comparison on the synthetic data set.
 
     python benchmarks/stability_gain.py [--data out/bench/synth] [--num 1000] [--image-size 128]
-                                        [--base-steps 1500] [--warmup-steps 150] [--joint-steps 400]
-                                        [--lambda-s 1.0] [--joint-lr 2e-4] [--ik-steps N]
+                                        [--base-steps 1500] [--warmup-steps 150] [--joint-steps 150]
+                                        [--lambda-s L] [--joint-lr 2e-4] [--ik-steps N]
+                                        [--stability-grad-to hand_and_object|object]
+                                        [--seed 0] [--refine-seeds 0 1 ...]
 
 1. Generate the synthetic data set (if missing) and train the base network once (``--base-steps``,
    accuracy losses only): the shared starting point, as the paper starts both from one pretrained
@@ -10,6 +12,9 @@
 2. From that checkpoint, with the same seed and the same number of base-network updates:
    - "w/o DeepSim": ``--joint-steps`` steps of the accuracy losses alone (encoder frozen);
    - "with DeepSim": ``--warmup-steps`` of DeepSim alone, then ``--joint-steps`` of Algorithm 1.
+   With ``--refine-seeds``, both refinements run once per seed (batch order, perturbations, DeepSim's
+   initialisation) from the same base network, and the checks use the means: one seed's SR on 137 test
+   grasps moves by several points from run to run.
 3. Evaluate both on the test split (ground-truth-stable grasps only) and print the paper's table
    (MJE, MCE, SMCE, CP, PD, SD, SR, and DeepSim's approximation error), the CPU time used, and write
    the table (JSON and Markdown) and a plot of both runs to ``--out``.
@@ -21,11 +26,12 @@ no more than 5% worse.
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -41,6 +47,9 @@ from trainer.pool import PoolOptions, SimPool  # noqa: E402
 from trainer.train import train  # noqa: E402
 
 
+BASELINE, DEEPSIM = "w/o DeepSim", "with DeepSim (MLP+S)"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", default="out/bench/synth")
@@ -49,21 +58,28 @@ def main() -> None:
     ap.add_argument("--image-size", type=int, default=128)
     ap.add_argument("--base-steps", type=int, default=1500)
     ap.add_argument("--warmup-steps", type=int, default=150)
-    ap.add_argument("--joint-steps", type=int, default=400)
+    ap.add_argument("--joint-steps", type=int, default=150)
     ap.add_argument("--ik-steps", type=int, default=None, help="IK pretraining steps (default: the config's)")
-    ap.add_argument("--lambda-s", type=float, default=1.0)
+    ap.add_argument("--lambda-s", type=float, default=None, help="stability loss weight (default: the config's)")
     ap.add_argument("--joint-lr", type=float, default=2e-4)
+    ap.add_argument("--stability-grad-to", choices=("hand_and_object", "object"), default=None,
+                    help="where the stability loss's gradient goes (default: the config's)")
     ap.add_argument("--local-workers", type=int, default=2)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0, help="seed of the data set and the base network")
+    ap.add_argument("--refine-seeds", type=int, nargs="+", default=None,
+                    help="seeds of the two refinements, compared one by one and on average (default: --seed)")
     args = ap.parse_args()
+    seeds = args.refine_seeds or [args.seed]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     cpu0 = time.process_time()
     common = [f"data.root={args.data}", f"model.image_size={args.image_size}", f"train.seed={args.seed}",
               f"train.base_steps={args.base_steps}", "train.log_every=100", "train.checkpoint_every=0",
-              f"pool.label_cache={out / 'labels.sqlite'}", f"train.lambda_s={args.lambda_s}",
-              f"train.joint_lr={args.joint_lr}"] + ([f"model.ik_steps={args.ik_steps}"] if args.ik_steps else [])
+              f"pool.label_cache={out / 'labels.sqlite'}", f"train.joint_lr={args.joint_lr}"] \
+        + ([f"train.lambda_s={args.lambda_s}"] if args.lambda_s is not None else []) \
+        + ([f"model.ik_steps={args.ik_steps}"] if args.ik_steps else []) \
+        + ([f"train.stability_grad_to={args.stability_grad_to}"] if args.stability_grad_to else [])
     log = lambda m: print(m, flush=True)  # noqa: E731
     with SimPool(PoolOptions(local_workers=args.local_workers)) as pool:
         m = generate(Path(args.data), args.num, args.seed, args.image_size, pool, load_hand(),
@@ -76,26 +92,33 @@ def main() -> None:
             train(base, resume=False, log_fn=log)
         log(f"base network: {args.base_steps} steps ({time.perf_counter() - t0:.0f} s)")
         runs = {}
-        for name, extra in (("w/o DeepSim", ["train.use_deepsim=false", "train.warmup_steps=0"]),
-                            ("with DeepSim (MLP+S)", ["train.use_deepsim=true",
-                                                      f"train.warmup_steps={args.warmup_steps}"])):
-            d = out / ("baseline" if "w/o" in name else "deepsim")
-            d.mkdir(parents=True, exist_ok=True)
-            shutil.copy(out / "base" / "checkpoint.pt", d / "checkpoint.pt")
-            cfg = load_config("synthetic-cpu", common + [f"out_dir={d}", f"train.joint_steps={args.joint_steps}",
-                                                         *extra])
-            t1 = time.perf_counter()
-            tr = train(cfg, resume=True, log_fn=log, pool=pool if cfg.train.use_deepsim else None)
-            metrics, pred = evaluate_checkpoint(d / "checkpoint.pt", pool)
-            waited = tr.clock["waited_s"] / max(tr.clock["wall_s"], 1e-9)
-            runs[name] = {"metrics": metrics, "sd": pred["sim_displacement_m"], "history": tr.history,
-                          "seconds": time.perf_counter() - t1, "waited_fraction": waited}
-            log(f"{name}: {time.perf_counter() - t1:.0f} s, waited for labels {waited:.1%}")
+        for rs in seeds:
+            for method, extra in ((BASELINE, ["train.use_deepsim=false", "train.warmup_steps=0"]),
+                                  (DEEPSIM, ["train.use_deepsim=true", f"train.warmup_steps={args.warmup_steps}"])):
+                name = method if len(seeds) == 1 else f"{method}, seed {rs}"
+                d = out / (("baseline" if method == BASELINE else "deepsim") + ("" if len(seeds) == 1 else f"-s{rs}"))
+                d.mkdir(parents=True, exist_ok=True)
+                shutil.copy(out / "base" / "checkpoint.pt", d / "checkpoint.pt")
+                cfg = load_config("synthetic-cpu", common + [f"out_dir={d}", f"train.joint_steps={args.joint_steps}",
+                                                             f"train.seed={rs}", *extra])
+                t1 = time.perf_counter()
+                tr = train(cfg, resume=True, log_fn=log, pool=pool if cfg.train.use_deepsim else None)
+                metrics, pred = evaluate_checkpoint(d / "checkpoint.pt", pool)
+                waited = tr.clock["waited_s"] / max(tr.clock["wall_s"], 1e-9)
+                runs[name] = {"method": method, "seed": rs, "metrics": metrics, "sd": pred["sim_displacement_m"],
+                              "history": tr.history, "seconds": time.perf_counter() - t1, "waited_fraction": waited}
+                log(f"{name}: {time.perf_counter() - t1:.0f} s, waited for labels {waited:.1%}")
 
     table = {k: v["metrics"] for k, v in runs.items()}
+    if len(seeds) > 1:  # the comparison that counts: the mean over refinement seeds
+        for method in (BASELINE, DEEPSIM):
+            rows = [v["metrics"] for v in runs.values() if v["method"] == method]
+            table[f"{method}, mean of {len(seeds)}"] = {k: float(np.mean([r[k] for r in rows]))
+                                                       for k in rows[0] if isinstance(rows[0][k], (int, float))}
     print()
     print(format_table(table))
-    b, d = table["w/o DeepSim"], table["with DeepSim (MLP+S)"]
+    key = (lambda m: m) if len(seeds) == 1 else (lambda m: f"{m}, mean of {len(seeds)}")
+    b, d = table[key(BASELINE)], table[key(DEEPSIM)]
     checks = {
         "SR up by >= 3 points": d["SR_pct"] - b["SR_pct"] >= 3.0,
         "SD down": d["SD_cm"] < b["SD_cm"],
@@ -105,16 +128,27 @@ def main() -> None:
     wall = time.perf_counter() - t0
     cpu = time.process_time() - cpu0
     print(f"\nSR {b['SR_pct']:.2f} -> {d['SR_pct']:.2f} ({d['SR_pct'] - b['SR_pct']:+.2f} points), "
-          f"SD {b['SD_cm']:.2f} -> {d['SD_cm']:.2f} cm, DeepSim AE {d.get('AE_mm') or float('nan'):.2f} mm")
+          f"SD {b['SD_cm']:.2f} -> {d['SD_cm']:.2f} cm, DeepSim AE {d.get('AE_mm') or float('nan'):.2f} mm"
+          + ("" if len(seeds) == 1 else f" (means over refinement seeds {seeds})"))
+    if len(seeds) > 1:
+        sr = {(v["method"], v["seed"]): v["metrics"]["SR_pct"] for v in runs.values()}
+        gains = [sr[DEEPSIM, rs] - sr[BASELINE, rs] for rs in seeds]
+        print("SR gain per seed: " + ", ".join(f"{g:+.2f}" for g in gains) + " points")
+    # SD's mean is carried by its tail (an object that loses the hand falls ~20 cm in 0.2 s); the median is not
+    med = {k: 100 * float(np.median(v["sd"])) for k, v in runs.items()}
+    print("median SD: " + ", ".join(f"{k} {v:.2f} cm" for k, v in med.items()))
     for k, ok in checks.items():
         print(f"  {'met' if ok else 'NOT met'}: {k}")
+    ds_waited = [v["waited_fraction"] for v in runs.values() if v["method"] == DEEPSIM]
     print(f"wall time {wall / 60:.1f} min on 2 cores (this process {cpu / 60:.1f} CPU min, workers not counted); "
-          f"waited for labels {runs['with DeepSim (MLP+S)']['waited_fraction']:.1%} of the DeepSim run's training")
+          f"waited for labels {max(ds_waited):.1%} of the DeepSim runs' training (the largest)")
     write_json(out / "stability_gain.json", {"table": table, "checks": checks, "wall_s": wall,
-                                             "config": vars(args)})
+                                             "median_sd_cm": med, "config": vars(args)})
     (out / "stability_gain.md").write_text(markdown(table))
-    plot_runs(runs, out / "stability_gain.png")
-    plot_sd_histograms({k: v["sd"] for k, v in runs.items()}, out / "stability_gain_sd.png")
+    first = {v["method"]: v for v in runs.values() if v["seed"] == seeds[0]}
+    plot_runs(first, out / "stability_gain.png")
+    plot_sd_histograms({m: np.concatenate([v["sd"] for v in runs.values() if v["method"] == m])
+                        for m in (BASELINE, DEEPSIM)}, out / "stability_gain_sd.png")
     print(f"wrote {out / 'stability_gain.json'}, {out / 'stability_gain.md'}, {out / 'stability_gain.png'}")
 
 
@@ -134,18 +168,28 @@ def plot_runs(runs: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    def smooth(y, k=15):  # running mean, for reading a trend through batch-to-batch noise
+        y = np.asarray(y, dtype=float)
+        return np.convolve(y, np.ones(k) / k, mode="valid") if len(y) >= k else y
+
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for name, r in runs.items():
         rows = [x for x in r["history"] if "hand" in x and x["stage"] == "joint"]
-        if rows:
-            axes[0].plot([x["step"] for x in rows], [x["hand"] for x in rows], lw=1, label=name)
+        if rows:  # both runs' joint stages from their first step, so the same base-network updates line up
+            y = smooth([x["hand"] for x in rows])
+            axes[0].plot(np.arange(len(y)), y, lw=1.5, label=name)
         sim = [x for x in r["history"] if "sim_sd_pred_cm" in x]
         if sim:
-            axes[1].plot([x["step"] for x in sim], [x["sim_sd_pred_cm"] for x in sim], lw=1, label=name)
-    axes[0].set_title("hand loss (joint stage)")
-    axes[1].set_title("simulated SD of the predictions (cm), with DeepSim")
+            y = smooth([x["sim_sd_pred_cm"] for x in sim])
+            axes[1].plot(np.asarray([x["step"] for x in sim][: len(y)]) - sim[0]["step"], y, lw=1.5, label=name)
+            joint = [i for i, x in enumerate(sim) if x["stage"] == "joint"]
+            if joint:
+                axes[1].axvline(joint[0], color="k", ls="--", lw=0.8, label="joint stage starts")
+    axes[0].set_title("hand loss, joint stage (running mean of 15)")
+    axes[0].set_xlabel("joint-stage step")
+    axes[1].set_title("simulated SD of the batch's predictions (cm, running mean of 15)")
+    axes[1].set_xlabel("DeepSim step (warm-up, then joint)")
     for ax in axes:
-        ax.set_xlabel("step")
         ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=90)

@@ -108,11 +108,34 @@ def test_the_gate_pauses_the_stability_loss_while_deepsim_is_wrong(tiny_synth, t
 
     with pytest.raises(ValueError, match="stability_grad_to"):
         Trainer(tiny_config(root, tmp_path / "bad", "train.stability_grad_to=hand"))
-    held = train(tiny_config(root, tmp_path / "held", "train.stability_grad_to=object"), resume=False, pool=pool)
-    rows = [r for r in held.history if "loss" in r]
+    both = train(tiny_config(root, tmp_path / "both", "train.stability_grad_to=hand_and_object"), resume=False,
+                 pool=pool)  # the paper's path (the synthetic CPU default is object)
+    rows = [r for r in both.history if "loss" in r]
     assert len(rows) == 2 and all(np.isfinite(r["loss"]) for r in rows)
-    # the stability loss still runs with the hand held; its logged gradient norm stays finite
     assert all(np.isfinite(r["stab_grad_norm"]) for r in rows if "stab_grad_norm" in r)
+
+
+def test_the_object_only_stability_gradient_holds_the_hand(tiny_synth, tmp_path):
+    """stability_grad_to=object: DeepSim's SD reaches the object's pose and not the hand mesh or root;
+    hand_and_object (the paper): it reaches both. DeepSim's own weights get no gradient either way."""
+    from trainer.train import Trainer
+
+    root, _ = tiny_synth
+    for mode in ("object", "hand_and_object"):
+        tr = Trainer(tiny_config(root, tmp_path / mode, f"train.stability_grad_to={mode}"))
+        b = tr.batcher.batch(0)
+        out = tr.net(b.images, b.K)
+        sd = tr.predicted_sd(out, b.obj_index)
+        assert sd.shape == (len(b),) and torch.isfinite(sd).all()
+        g_verts, g_root, g_trans = torch.autograd.grad(sd.sum(), [out.verts, out.root, out.obj_trans],
+                                                       allow_unused=True)
+        assert g_trans is not None and g_trans.abs().sum() > 0
+        if mode == "object":
+            assert g_verts is None and g_root is None
+        else:
+            assert g_verts is not None and g_verts.abs().sum() > 0
+        assert all(p.grad is None for p in tr.deepsim.parameters())
+        assert all(p.requires_grad for p in tr.deepsim.parameters())  # DeepSim still learns afterwards
 
 
 def test_the_baseline_has_no_deepsim_and_the_ablation_logs_gradient_norms(tiny_synth, tmp_path, pool):
@@ -144,6 +167,7 @@ def test_configs_and_overrides():
     assert cfg.model.backbone == "resnet34" and cfg.model.image_size == 224 and cfg.train.batch_size == 128
     assert (cfg.train.lambda_h, cfg.train.lambda_d, cfg.train.lambda_s, cfg.train.lambda_o2) == (0.5, 0.1, 0.1, 0.2)
     assert load_config("ho3d").train.lambda_o1 == 0.2
+    assert {load_config(n).train.stability_grad_to for n in ("dexycb", "ho3d")} == {"hand_and_object"}
     c = apply_overrides(load_config("synthetic-cpu"), ["train.lr=0.01", "deepsim.variant=lstm_t"])
     assert c.train.lr == 0.01 and c.deepsim.variant == "lstm_t"
     with pytest.raises(ValueError, match="unknown config key"):

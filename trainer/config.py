@@ -57,7 +57,8 @@ class TrainSection:
     # The refinement stages. The paper uses 5e-5 and lambda_s 0.1 from a converged, pretrained base
     # network (its dexycb/ho3d configurations do too); from a briefly trained one on a CPU budget of a
     # few hundred steps, accuracy gradients are still ~10x larger than DeepSim's, so the synthetic CPU
-    # configuration uses 2e-4 and lambda_s 1.0 (see benchmarks/stability_gain.py).
+    # configuration uses 2e-4 and lambda_s 10 with the object-only gradient (measured in
+    # benchmarks/stability_gain.py: lambda_s 1, 5, 10 gave SR 7.3, 9.5, 11.7% against 5.1% without DeepSim).
     joint_lr: float = 2e-4
     base_steps: int = 1500  # stage 0: accuracy losses only, whole network (the paper starts pretrained)
     warmup_steps: int = 300  # stage 1: DeepSim alone, on labelled predictions/perturbed/ground truth
@@ -69,7 +70,7 @@ class TrainSection:
     lambda_o1: float = 0.0
     lambda_o2: float = 0.2
     lambda_d: float = 0.1
-    lambda_s: float = 1.0
+    lambda_s: float = 10.0
     # Not in the paper: use the stability loss only while DeepSim's error on new predictions (measured
     # before it learns them, averaged with weight stability_gate_ema per batch) is under this many mm.
     # When the base network moves its predictions where DeepSim is wrong, the loss pauses until
@@ -77,9 +78,10 @@ class TrainSection:
     # 0 disables the gate (the paper's configurations).
     stability_gate_ae_mm: float = 10.0
     stability_gate_ema: float = 0.2
-    # Where the stability loss's gradient goes: hand_and_object (the paper) or object (the hand mesh and
-    # root are held; see benchmarks/deepsim_gradient.py for why a briefly trained DeepSim may need it).
-    stability_grad_to: str = "hand_and_object"
+    # Where the stability loss's gradient goes: hand_and_object (the paper, and its configurations) or
+    # object (the hand mesh and root are held). The synthetic CPU configuration uses object: a briefly
+    # trained DeepSim's hand gradient is no better than chance (benchmarks/deepsim_gradient.py).
+    stability_grad_to: str = "object"
     lambda_uvd: float = 1.0
     lambda_heatmap: float = 1.0
     perturb_trans_std_m: float = 0.05
@@ -138,13 +140,15 @@ class TrainConfig:
 def _paper(kind: str, test_split: str, lambda_o1: float, lambda_o2: float) -> TrainConfig:
     """The paper's setting on a real data set: ResNet-34, 224 crops, batch 128, Adam 5e-5, MANO,
     lambda_h 0.5, lambda_d 0.1, lambda_s 0.1; the object loss per data set; workers behind a router;
-    Algorithm 1 as published (no DeepSim replay, no gate on the stability loss)."""
+    Algorithm 1 as published (no DeepSim replay, no gate on the stability loss, its gradient to the hand
+    and the object)."""
     return TrainConfig(
         name=kind, out_dir=f"out/{kind}",
         data=DataConfig(kind=kind, root=f"data/{kind}", test_split=test_split, mano_dir="models/mano"),
         model=ModelConfig(hand="mano", backbone="resnet34", image_size=224, deconv_channels=256),
         train=TrainSection(batch_size=128, lr=5e-5, joint_lr=5e-5, base_steps=0, lambda_o1=lambda_o1,
-                           lambda_o2=lambda_o2, lambda_s=0.1, stability_gate_ae_mm=0.0),
+                           lambda_o2=lambda_o2, lambda_s=0.1, stability_gate_ae_mm=0.0,
+                           stability_grad_to="hand_and_object"),
         deepsim=DeepSimConfig(replay_capacity=0),
         pool=PoolSection(local_workers=0, connect=["tcp/localhost:7447"]),
     )

@@ -326,13 +326,7 @@ class Trainer:
             if t.stability_grad == "finite_difference":
                 loss = loss + self.fd_stability(out, results[:n], gt_ok, terms)
             else:
-                self.deepsim.requires_grad_(False)
-                verts, root = out.verts, out.root
-                if t.stability_grad_to == "object":  # the hand is held where the accuracy losses put it
-                    verts, root = verts.detach(), root.detach()
-                pred_sd = self.deepsim.predict_sd(self.features(verts, root, out.obj_rot, out.obj_trans,
-                                                                b.obj_index))
-                self.deepsim.requires_grad_(True)
+                pred_sd = self.predicted_sd(out, b.obj_index)
                 mask = stability_mask(pred_sd.detach(), sim_sd, gt_ok, self.profile.stable_threshold_m)
                 terms["stability_pred_sd"] = pred_sd.detach().mean().item()
                 terms["mask_fraction"] = float(mask.float().mean())
@@ -353,6 +347,18 @@ class Trainer:
         self.opt_base.step()
         terms["loss"] = loss.item()
         return terms
+
+    def predicted_sd(self, out: BaseOutput, obj_index: torch.Tensor) -> torch.Tensor:
+        """DeepSim's SD for the base network's output, differentiable to what ``stability_grad_to`` names
+        (DeepSim's own weights are held)."""
+        self.deepsim.requires_grad_(False)
+        verts, root = out.verts, out.root
+        if self.cfg.train.stability_grad_to == "object":  # the hand is held where the accuracy losses put it
+            verts, root = verts.detach(), root.detach()
+        try:
+            return self.deepsim.predict_sd(self.features(verts, root, out.obj_rot, out.obj_trans, obj_index))
+        finally:
+            self.deepsim.requires_grad_(True)
 
     def stability_gated(self) -> bool:
         """Whether the stability loss pauses now: DeepSim's running error on new predictions is over
