@@ -2,9 +2,9 @@
 
     python benchmarks/stability_gain.py [--data out/bench/synth] [--num 1000] [--image-size 128]
                                         [--base-steps 1500] [--warmup-steps 150] [--joint-steps 150]
-                                        [--lambda-s L] [--joint-lr 2e-4] [--ik-steps N]
+                                        [--lambda-s L] [--joint-lr LR] [--ik-steps N]
                                         [--stability-grad-to hand_and_object|object]
-                                        [--seed 0] [--refine-seeds 0 1 ...]
+                                        [--seed 0] [--refine-seeds 0 1]
 
 1. Generate the synthetic data set (if missing) and train the base network once (``--base-steps``,
    accuracy losses only): the shared starting point, as the paper starts both from one pretrained
@@ -12,9 +12,9 @@
 2. From that checkpoint, with the same seed and the same number of base-network updates:
    - "w/o DeepSim": ``--joint-steps`` steps of the accuracy losses alone (encoder frozen);
    - "with DeepSim": ``--warmup-steps`` of DeepSim alone, then ``--joint-steps`` of Algorithm 1.
-   With ``--refine-seeds``, both refinements run once per seed (batch order, perturbations, DeepSim's
-   initialisation) from the same base network, and the checks use the means: one seed's SR on 137 test
-   grasps moves by several points from run to run.
+   Both refinements run once per refinement seed (``--refine-seeds``, default two: batch order,
+   perturbations, DeepSim's initialisation) from the same base network, and the checks use the means:
+   one seed's SR on 137 test grasps moves by several points from run to run.
 3. Evaluate both on the test split (ground-truth-stable grasps only) and print the paper's table
    (MJE, MCE, SMCE, CP, PD, SD, SR, and DeepSim's approximation error), the CPU time used, and write
    the table (JSON and Markdown) and a plot of both runs to ``--out``.
@@ -61,22 +61,24 @@ def main() -> None:
     ap.add_argument("--joint-steps", type=int, default=150)
     ap.add_argument("--ik-steps", type=int, default=None, help="IK pretraining steps (default: the config's)")
     ap.add_argument("--lambda-s", type=float, default=None, help="stability loss weight (default: the config's)")
-    ap.add_argument("--joint-lr", type=float, default=2e-4)
+    ap.add_argument("--joint-lr", type=float, default=None, help="joint-stage learning rate (default: the config's)")
     ap.add_argument("--stability-grad-to", choices=("hand_and_object", "object"), default=None,
                     help="where the stability loss's gradient goes (default: the config's)")
     ap.add_argument("--local-workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0, help="seed of the data set and the base network")
     ap.add_argument("--refine-seeds", type=int, nargs="+", default=None,
-                    help="seeds of the two refinements, compared one by one and on average (default: --seed)")
+                    help="seeds of the two refinements, compared one by one and on average "
+                         "(default: --seed and --seed + 1)")
     args = ap.parse_args()
-    seeds = args.refine_seeds or [args.seed]
+    seeds = args.refine_seeds or [args.seed, args.seed + 1]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     cpu0 = time.process_time()
     common = [f"data.root={args.data}", f"model.image_size={args.image_size}", f"train.seed={args.seed}",
               f"train.base_steps={args.base_steps}", "train.log_every=100", "train.checkpoint_every=0",
-              f"pool.label_cache={out / 'labels.sqlite'}", f"train.joint_lr={args.joint_lr}"] \
+              f"pool.label_cache={out / 'labels.sqlite'}"] \
+        + ([f"train.joint_lr={args.joint_lr}"] if args.joint_lr is not None else []) \
         + ([f"train.lambda_s={args.lambda_s}"] if args.lambda_s is not None else []) \
         + ([f"model.ik_steps={args.ik_steps}"] if args.ik_steps else []) \
         + ([f"train.stability_grad_to={args.stability_grad_to}"] if args.stability_grad_to else [])

@@ -54,12 +54,13 @@ class TrainSection:
     seed: int = 0
     batch_size: int = 16
     lr: float = 1e-3  # base network while training from scratch on synthetic data
-    # The refinement stages. The paper uses 5e-5 and lambda_s 0.1 from a converged, pretrained base
-    # network (its dexycb/ho3d configurations do too); from a briefly trained one on a CPU budget of a
-    # few hundred steps, accuracy gradients are still ~10x larger than DeepSim's, so the synthetic CPU
-    # configuration uses 2e-4 and lambda_s 10 with the object-only gradient (measured in
-    # benchmarks/stability_gain.py: lambda_s 1, 5, 10 gave SR 7.3, 9.5, 11.7% against 5.1% without DeepSim).
-    joint_lr: float = 2e-4
+    # The refinement stages: the paper's 5e-5. From a briefly trained base network on a CPU budget,
+    # accuracy gradients are still ~10x larger than DeepSim's, so the synthetic CPU configuration uses
+    # lambda_s 10 with the object-only gradient. Measured by benchmarks/stability_gain.py (docs/
+    # stability_gain.md): at 2e-4 the predictions drift more under the accuracy losses alone than the
+    # stability loss moves them, and one seed's gain did not reproduce with another; at 5e-5 SD fell
+    # with both refinement seeds.
+    joint_lr: float = 5e-5
     base_steps: int = 1500  # stage 0: accuracy losses only, whole network (the paper starts pretrained)
     warmup_steps: int = 300  # stage 1: DeepSim alone, on labelled predictions/perturbed/ground truth
     joint_steps: int = 600  # stage 2: Algorithm 1
