@@ -189,7 +189,7 @@ def plot_runs(runs: dict, path: Path) -> None:
                 axes[1].axvline(joint[0], color="k", ls="--", lw=0.8, label="joint stage starts")
     axes[0].set_title("hand loss, joint stage (running mean of 15)")
     axes[0].set_xlabel("joint-stage step")
-    axes[1].set_title("simulated SD of the batch's predictions (cm, running mean of 15)")
+    axes[1].set_title("simulated SD of the predictions (cm, running mean of 15)", fontsize=10)
     axes[1].set_xlabel("DeepSim step (warm-up, then joint)")
     for ax in axes:
         ax.legend(fontsize=8)
