@@ -77,7 +77,8 @@ def test_the_mask_picks_the_intended_samples():
 
 def test_resume_gives_the_same_weights_as_an_uninterrupted_run(tiny_synth, tmp_path, pool):
     root, _ = tiny_synth
-    over = ["train.base_steps=2", "train.warmup_steps=1", "train.joint_steps=3", "deepsim.hidden=[128,128,128,64,32,16]",
+    over = ["train.base_steps=2", "train.warmup_steps=1", "train.joint_steps=3",
+            "deepsim.hidden=[128,128,128,64,32,16]",
             "train.stability_gate_ae_mm=10"]  # the gate's running error is part of the state too
     straight = train(tiny_config(root, tmp_path / "a", *over), resume=False, pool=pool)
     cfg_b = tiny_config(root, tmp_path / "b", *over)
@@ -108,6 +109,8 @@ def test_the_gate_pauses_the_stability_loss_while_deepsim_is_wrong(tiny_synth, t
 
     with pytest.raises(ValueError, match="stability_grad_to"):
         Trainer(tiny_config(root, tmp_path / "bad", "train.stability_grad_to=hand"))
+    with pytest.raises(ValueError, match="stability_grad must be deepsim or finite_difference"):
+        Trainer(tiny_config(root, tmp_path / "bad2", "train.stability_grad=finite-difference"))
     both = train(tiny_config(root, tmp_path / "both", "train.stability_grad_to=hand_and_object"), resume=False,
                  pool=pool)  # the paper's path (the synthetic CPU default is object)
     rows = [r for r in both.history if "loss" in r]

@@ -156,8 +156,9 @@ def vertex_normals(verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
 
 def nearest_vertices(points: torch.Tensor, verts: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Distances and indices (B, P, k) of the k nearest of verts (B, V, 3) to points (B, P, 3), nearest
-    first. On the CPU a k-d tree per mesh (SciPy), about 10x faster than the full (P, V) distance matrix
-    for a 1000-point object and a 1102-vertex hand; elsewhere the distance matrix and top-k."""
+    first. On the CPU a k-d tree per mesh (SciPy), about 2x faster than the full (P, V) distance matrix
+    and top-k (30 against 61 ms for 16 batches of 1000 object points and a 1102-vertex hand, 2 cores);
+    elsewhere the distance matrix and top-k."""
     if points.device.type != "cpu":
         return torch.cdist(points, verts).topk(k, dim=-1, largest=False)
     from scipy.spatial import cKDTree

@@ -168,8 +168,10 @@ class Trainer:
         self.cfg = cfg
         self.log = log_fn or (lambda msg: log.info(msg))
         t = cfg.train
-        if t.stability_grad_to not in ("hand_and_object", "object"):
-            raise ValueError(f"train.stability_grad_to must be hand_and_object or object, not {t.stability_grad_to!r}")
+        for key, allowed in (("stability_grad", ("deepsim", "finite_difference")),
+                             ("stability_grad_to", ("hand_and_object", "object"))):
+            if getattr(t, key) not in allowed:
+                raise ValueError(f"train.{key} must be {' or '.join(allowed)}, not {getattr(t, key)!r}")
         torch.manual_seed(t.seed)
         self.out = Path(cfg.out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
@@ -412,8 +414,9 @@ class Trainer:
             a = self.cfg.train.stability_gate_ema
             prev = self.ae_pred_ema_mm
             self.ae_pred_ema_mm = ae_pred_mm if prev is None else (1 - a) * prev + a * ae_pred_mm
+        ema = float("nan") if self.ae_pred_ema_mm is None else self.ae_pred_ema_mm
         return {"deepsim_loss": loss, "deepsim_ae_mm": 1e3 * err.mean().item(),
-                "deepsim_ae_pred_mm": ae_pred_mm, "deepsim_ae_pred_ema_mm": self.ae_pred_ema_mm or float("nan"),
+                "deepsim_ae_pred_mm": ae_pred_mm, "deepsim_ae_pred_ema_mm": ema,
                 "sim_sd_pred_cm": 100 * float(torch.nanmean(sd[:n])),
                 "sim_sr_pred": float((sd[:n] < self.profile.stable_threshold_m).float().mean())}
 
