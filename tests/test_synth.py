@@ -30,6 +30,35 @@ def test_manifest_counts_split_and_labels(tiny_synth):
     assert sum(m["sd_histogram"]["counts"]) == m["status"]["ok"]
 
 
+def test_a_held_out_test_set_puts_every_stable_sample_in_the_test_split(tiny_synth, tmp_path):
+    import shutil
+
+    from trainer.data.synth import in_test_split, write_manifest
+
+    root, m = tiny_synth
+    shutil.copytree(root / "samples", tmp_path / "samples")
+    labels = [np.load(sample_path(root, i)) for i in range(24)]
+    stable = {i for i, d in enumerate(labels) if d["gt_stable"] and str(d["status"]) == "ok"}
+    kw = dict(num=24, seed=0, image_size=64, hand=load_hand(), topology_hash=m["hand_topology"],
+              objects=m["objects"], profile=DEEPSIMHO_V1, generated=0, seconds=0.0)
+    held_out = write_manifest(tmp_path, test_fraction=1.0, **kw)
+    assert held_out["test_fraction"] == 1.0 and held_out["splits"]["train"] == []
+    assert set(held_out["splits"]["test"]) == stable
+    assert set(held_out["test_excluded_unstable"]) == set(range(24)) - stable
+    assert len(SyntheticDataset(tmp_path, "test")) == len(stable)
+    train_only = write_manifest(tmp_path, test_fraction=0.0, **kw)
+    assert train_only["splits"]["train"] == list(range(24)) and train_only["splits"]["test"] == []
+    # a sample's split is its own draw: the default fraction's split is what the fixture's manifest says
+    assert [i for i in range(24) if in_test_split(0, i)] == sorted(m["splits"]["test"] + m["test_excluded_unstable"])
+
+
+def test_synth_refuses_a_test_fraction_outside_0_1(tmp_path):
+    out = tmp_path / "bad"
+    r = subprocess.run([sys.executable, "-m", "trainer", "synth", "--out", str(out), "--num", "5",
+                        "--test-fraction", "2", "--local-workers", "1"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "--test-fraction must be in [0, 1]" in r.stderr and not out.exists()
+
+
 def test_samples_are_consistent_and_2d_joints_are_projections(tiny_synth):
     root, m = tiny_synth
     hand = load_hand().double()

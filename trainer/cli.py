@@ -231,13 +231,16 @@ def cmd_synth(args) -> int:
 
     from protocol import get_profile
 
-    from .data.synth import DEFAULT_OBJECTS, generate
+    from .data.synth import DEFAULT_OBJECTS, TEST_FRACTION, generate
     from .hand import load_hand
     from .pool import PoolError, SimPool
 
     _check_transport(args)
     if args.num < 1:
         raise CliError("--num must be at least 1")
+    test_fraction = TEST_FRACTION if args.test_fraction is None else args.test_fraction
+    if not 0.0 <= test_fraction <= 1.0:
+        raise CliError(f"--test-fraction must be in [0, 1], got {test_fraction}")
     objects = args.objects or DEFAULT_OBJECTS
     try:
         from .objects import load_object
@@ -256,7 +259,7 @@ def cmd_synth(args) -> int:
                                                    disable=args.quiet or None) as bar:
         try:
             m = generate(Path(args.out), args.num, args.seed, args.image_size, pool, hand, profile, objects,
-                         chunk=args.chunk, progress=bar.update)
+                         chunk=args.chunk, progress=bar.update, test_fraction=test_fraction)
         except PoolError as exc:
             raise CliError(str(exc)) from None
     if not args.quiet:
@@ -317,6 +320,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--objects", nargs="+", metavar="NAME", help="YCB names (default: ten quick-to-decompose ones)")
     p.add_argument("--profile", default="deepsimho-v1")
     p.add_argument("--chunk", type=int, default=32, help="samples generated, labelled and written together")
+    p.add_argument("--test-fraction", type=float, default=None,
+                   help="share of samples in the test split (default: the generator's TEST_FRACTION; "
+                        "1: a held-out test set)")
     p.add_argument("--cache-dir", type=Path, default=None, help="decomposition cache for local workers")
     _add_transport_args(p)
     p.add_argument("--quiet", action="store_true")

@@ -50,8 +50,9 @@ def sample_rng(seed: int, index: int, stream: int = 0) -> np.random.Generator:
     return np.random.default_rng([seed, index, stream])
 
 
-def in_test_split(seed: int, index: int) -> bool:
-    return sample_rng(seed, index, 1).random() < TEST_FRACTION
+def in_test_split(seed: int, index: int, test_fraction: float = TEST_FRACTION) -> bool:
+    """Whether sample ``index`` is a test sample: its own draw, so a sample's split never depends on ``num``."""
+    return sample_rng(seed, index, 1).random() < test_fraction
 
 
 @dataclass
@@ -173,10 +174,15 @@ def sample_path(out: Path, index: int) -> Path:
 
 
 def generate(out: Path, num: int, seed: int, image_size: int, labeller, hand: HandModel, profile: SimProfile,
-             objects: list[str] | None = None, chunk: int = 32, progress=None, log=print) -> dict:
-    """Write the data set (resuming), then the manifest; returns the manifest."""
+             objects: list[str] | None = None, chunk: int = 32, progress=None, log=print,
+             test_fraction: float = TEST_FRACTION) -> dict:
+    """Write the data set (resuming), then the manifest; returns the manifest. ``test_fraction``: the share
+    of samples in the test split (1.0: a held-out test set, all of it test); the samples themselves do not
+    depend on it, only the manifest's splits."""
     from ..render import MeshRenderer
 
+    if not 0.0 <= test_fraction <= 1.0:
+        raise ValueError(f"test_fraction must be in [0, 1], got {test_fraction}")
     out = Path(out)
     (out / "samples").mkdir(parents=True, exist_ok=True)
     for stale in (out / "samples").glob(".*.tmp"):  # left by a run killed while writing
@@ -202,12 +208,13 @@ def generate(out: Path, num: int, seed: int, image_size: int, labeller, hand: Ha
                 if progress:
                     progress(1)
     manifest = write_manifest(out, num, seed, image_size, hand, topology.hash, objects, profile,
-                              generated=len(todo), seconds=time.perf_counter() - t0)
+                              generated=len(todo), seconds=time.perf_counter() - t0, test_fraction=test_fraction)
     return manifest
 
 
 def write_manifest(out: Path, num: int, seed: int, image_size: int, hand: HandModel, topology_hash: str,
-                   objects: list[str], profile: SimProfile, generated: int, seconds: float) -> dict:
+                   objects: list[str], profile: SimProfile, generated: int, seconds: float,
+                   test_fraction: float = TEST_FRACTION) -> dict:
     kinds = collections.Counter()
     statuses = collections.Counter()
     sd, train, test, excluded = [], [], [], []
@@ -221,7 +228,7 @@ def write_manifest(out: Path, num: int, seed: int, image_size: int, hand: HandMo
         stable_by_kind[kind] += stable
         if status == "ok":
             sd.append(disp)
-        if in_test_split(seed, i):
+        if in_test_split(seed, i, test_fraction):
             (test if stable and status == "ok" else excluded).append(i)
         else:
             train.append(i)
@@ -229,8 +236,8 @@ def write_manifest(out: Path, num: int, seed: int, image_size: int, hand: HandMo
     ok = statuses.get("ok", 0)
     manifest = {
         "generator_version": GENERATOR_VERSION,
-        "num": num, "seed": seed, "image_size": image_size, "hand_model": hand.name,
-        "hand_topology": topology_hash, "objects": objects,
+        "num": num, "seed": seed, "image_size": image_size, "test_fraction": test_fraction,
+        "hand_model": hand.name, "hand_topology": topology_hash, "objects": objects,
         "profile": profile.name, "profile_hash": profile.hash, "profile_json": json.loads(profile.to_json()),
         "status": dict(statuses), "kinds": dict(kinds), "stable_by_kind": dict(stable_by_kind),
         "stable_fraction": (sum(stable_by_kind.values()) / ok) if ok else None,
