@@ -22,6 +22,7 @@ from trainer.models.deepsim import (
     deepsim_features,
     feature_dim,
     make_deepsim,
+    object_sdf_at,
 )
 
 
@@ -53,6 +54,25 @@ def test_features_have_the_documented_size_and_gradients(scene):
     f.sum().backward()
     for t in (verts, trans):
         assert torch.isfinite(t.grad).all() and t.grad.abs().sum() > 0
+
+
+def test_the_posed_objects_sdf_at_points_of_known_depth():
+    """A 8 x 5 x 12 cm box turned 90 degrees about z and moved: a point 1 cm off its +x face and one 2 cm
+    under its +z face, given in the camera frame, read +1 cm and -2 cm; moving the box toward the outside
+    point shortens that distance one for one."""
+    box = trimesh.creation.box(extents=[0.08, 0.05, 0.12])
+    geo = ObjectGeometry("box", torch.zeros(1, 3), SDFGrid.from_mesh(box.vertices, box.faces, resolution=48))
+    rot = torch.tensor([[[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]])  # object -> camera
+    trans = torch.tensor([[0.1, -0.2, 0.5]], requires_grad=True)
+    local = torch.tensor([[0.05, 0.0, 0.0], [0.0, 0.0, 0.04]])  # object frame
+    points = (local @ rot[0].T + trans.detach())[None]
+    sd = object_sdf_at(points, rot, trans, torch.tensor([0]), [geo])
+    assert sd.shape == (1, 2)
+    assert sd[0, 0].item() == pytest.approx(0.01, abs=geo.sdf.spacing_m / 4)
+    assert sd[0, 1].item() == pytest.approx(-0.02, abs=geo.sdf.spacing_m / 4)
+    (g,) = torch.autograd.grad(sd[0, 0], trans)
+    outward = rot[0] @ torch.tensor([1.0, 0.0, 0.0])  # the +x face's normal in the camera frame
+    assert torch.allclose(g[0], -outward, atol=0.05)
 
 
 @pytest.mark.parametrize("variant", sorted(VARIANTS))

@@ -47,6 +47,18 @@ def feature_dim(n_hand_verts: int, n_obj_points: int = 1000) -> int:
     return 4 * n_hand_verts + 4 * n_obj_points
 
 
+def object_sdf_at(points: torch.Tensor, obj_rot: torch.Tensor, obj_trans: torch.Tensor, obj_index: torch.Tensor,
+                  objects: list[ObjectGeometry]) -> torch.Tensor:
+    """(B, N) signed distance (m, negative inside) of each sample's posed object at camera-frame points
+    (B, N, 3), from the object's SDF grid in its own frame; differentiable to the points and the pose."""
+    local = (points - obj_trans[:, None]) @ obj_rot
+    sd = torch.empty(points.shape[:2], dtype=points.dtype, device=points.device)
+    for k in torch.unique(obj_index).tolist():
+        m = obj_index == k
+        sd[m] = objects[k].sdf.query(local[m]).to(points.dtype)
+    return sd
+
+
 def deepsim_features(hand_verts: torch.Tensor, root: torch.Tensor, obj_rot: torch.Tensor, obj_trans: torch.Tensor,
                      obj_index: torch.Tensor, objects: list[ObjectGeometry], hand_faces: torch.Tensor,
                      vert_faces: torch.Tensor) -> torch.Tensor:
@@ -55,12 +67,7 @@ def deepsim_features(hand_verts: torch.Tensor, root: torch.Tensor, obj_rot: torc
     b = hand_verts.shape[0]
     points = torch.stack([objects[int(i)].points.to(hand_verts) for i in obj_index])  # (B, P, 3)
     obj_posed = points @ obj_rot.transpose(1, 2) + obj_trans[:, None]
-    # hand -> object: SDF of each sample's object at the hand vertices, in the object frame.
-    local = (hand_verts - obj_trans[:, None]) @ obj_rot
-    sd_h2o = torch.empty(hand_verts.shape[:2], dtype=hand_verts.dtype, device=hand_verts.device)
-    for k in torch.unique(obj_index).tolist():
-        m = obj_index == k
-        sd_h2o[m] = objects[k].sdf.query(local[m]).to(hand_verts.dtype)
+    sd_h2o = object_sdf_at(hand_verts, obj_rot, obj_trans, obj_index, objects)
     # Distances beyond the clip are clipped anyway: only the near field needs the exact computation.
     sd_o2h = points_to_mesh_signed_distance(obj_posed, hand_verts, hand_faces, vert_faces,
                                             max_dist=DISTANCE_CLIP_M + 0.01)
