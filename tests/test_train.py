@@ -141,6 +141,37 @@ def test_the_object_only_stability_gradient_holds_the_hand(tiny_synth, tmp_path)
         assert all(p.requires_grad for p in tr.deepsim.parameters())  # DeepSim still learns afterwards
 
 
+def test_the_contact_loss_pulls_a_lost_object_back_where_the_ground_truth_is_stable(tiny_synth, tmp_path):
+    """Ground truth poses touch (stable ground truth is held by the hand): no loss past the margin. The
+    object moved 30 cm away: the loss is its distance from the hand, on stable rows only, and its
+    gradient moves the object back toward the hand, not the hand (stability_grad_to=object)."""
+    from types import SimpleNamespace
+
+    from trainer.train import Trainer
+
+    root, _ = tiny_synth
+    tr = Trainer(tiny_config(root, tmp_path / "c", "train.lambda_contact=100"))
+    b = tr.batcher.batch(0)
+    stable = torch.tensor([bool(s) for s in b.gt_stable])
+    assert stable.any() and not stable.all()
+    root_joint = b.joints[:, 0]
+    gt = SimpleNamespace(verts=b.verts, root=root_joint, obj_rot=b.obj_rot, obj_trans=b.obj_trans)
+    terms = {}
+    assert tr.contact_loss(gt, b, terms).item() <= tr.cfg.train.contact_margin_m
+    away = torch.tensor([0.3, 0.0, 0.0])
+    verts = b.verts.clone().requires_grad_()
+    trans = (b.obj_trans + away).requires_grad_()
+    terms = {}
+    loss = tr.contact_loss(SimpleNamespace(verts=verts, root=root_joint, obj_rot=b.obj_rot, obj_trans=trans), b,
+                           terms)
+    assert terms["contact_lost"] == pytest.approx(stable.float().mean().item())
+    assert 0.15 < loss.item() < 0.3 + tr.cfg.train.contact_margin_m
+    g_trans, g_verts = torch.autograd.grad(loss, [trans, verts], allow_unused=True)
+    assert g_verts is None
+    assert (g_trans[~stable] == 0).all()
+    assert ((g_trans[stable] @ away) > 0).all()  # descent moves the object back toward the hand
+
+
 def test_the_baseline_has_no_deepsim_and_the_ablation_logs_gradient_norms(tiny_synth, tmp_path, pool):
     root, _ = tiny_synth
     base = train(tiny_config(root, tmp_path / "base", "train.use_deepsim=false"), resume=False)

@@ -83,6 +83,14 @@ class TrainSection:
     # object (the hand mesh and root are held). The synthetic CPU configuration uses object: a briefly
     # trained DeepSim's hand gradient is no better than chance (benchmarks/deepsim_gradient.py).
     stability_grad_to: str = "object"
+    # Not in the paper: in the joint stage (both arms), where the ground truth is stable, keep the
+    # predicted object touching the hand: lambda_contact * relu(gap + contact_margin_m), gap being the
+    # nearest hand vertex's signed distance to the object (> 0: the hand does not touch it, and an
+    # object the hand does not touch falls). Its gradient goes where stability_grad_to says. 0 disables
+    # it (the default: measured only on refinements resumed half way, docs/stability_gain.md, where 100
+    # with a 5 mm margin kept more objects in the hand and lowered SD, and raised SR less).
+    lambda_contact: float = 0.0
+    contact_margin_m: float = 0.005
     lambda_uvd: float = 1.0
     lambda_heatmap: float = 1.0
     perturb_trans_std_m: float = 0.05

@@ -47,7 +47,8 @@ from .losses import (
     uvd_loss,
 )
 from .models.base import BaseNet, BaseOutput
-from .models.deepsim import SD_CLAMP_M, ReplayBuffer, SimTargets, deepsim_features, feature_dim, make_deepsim
+from .models.deepsim import (SD_CLAMP_M, ReplayBuffer, SimTargets, deepsim_features, feature_dim, make_deepsim,
+                             object_sdf_at)
 from .models.ik import pretrain_ik
 
 log = logging.getLogger("trainer.train")
@@ -321,6 +322,8 @@ class Trainer:
         else:
             out = self.net(b.images, b.K)
         loss, terms = self.accuracy_loss(out, b)
+        if t.lambda_contact > 0 and self.stage(self.step) == "joint":
+            loss = loss + t.lambda_contact * self.contact_loss(out, b, terms)
         if stability is not None:
             results = stability.results
             n = len(b)
@@ -354,13 +357,28 @@ class Trainer:
         """DeepSim's SD for the base network's output, differentiable to what ``stability_grad_to`` names
         (DeepSim's own weights are held)."""
         self.deepsim.requires_grad_(False)
-        verts, root = out.verts, out.root
-        if self.cfg.train.stability_grad_to == "object":  # the hand is held where the accuracy losses put it
-            verts, root = verts.detach(), root.detach()
+        verts, root = self.stability_hand(out)
         try:
             return self.deepsim.predict_sd(self.features(verts, root, out.obj_rot, out.obj_trans, obj_index))
         finally:
             self.deepsim.requires_grad_(True)
+
+    def stability_hand(self, out: BaseOutput) -> tuple[torch.Tensor, torch.Tensor]:
+        """The hand mesh and root the physical terms see: detached with ``stability_grad_to=object``, so the
+        hand is held where the accuracy losses put it."""
+        if self.cfg.train.stability_grad_to == "object":
+            return out.verts.detach(), out.root.detach()
+        return out.verts, out.root
+
+    def contact_loss(self, out: BaseOutput, b: Batch, terms: dict) -> torch.Tensor:
+        """relu(gap + contact_margin_m) averaged over the ground-truth-stable rows, where gap (m) is the
+        nearest predicted hand vertex's signed distance to the predicted object (see the config)."""
+        t = self.cfg.train
+        stable = torch.tensor([bool(s) for s in b.gt_stable])
+        verts, _ = self.stability_hand(out)
+        gap = object_sdf_at(verts, out.obj_rot, out.obj_trans, b.obj_index, self.table.geometry).min(dim=1).values
+        terms["contact_lost"] = float(((gap > 0) & stable).float().mean())
+        return (torch.relu(gap + t.contact_margin_m) * stable).sum() / stable.sum().clamp(min=1)
 
     def stability_gated(self) -> bool:
         """Whether the stability loss pauses now: DeepSim's running error on new predictions is over
@@ -483,8 +501,7 @@ class Trainer:
     @staticmethod
     def format_row(row: dict) -> str:
         keys = ["loss", "hand", "o2", "uvd", "deepsim_loss", "deepsim_ae_mm", "deepsim_ae_pred_mm", "sim_sd_pred_cm",
-                "mask_fraction", "stability_gated",
-                "stab_grad_norm"]
+                "mask_fraction", "stability_gated", "stab_grad_norm", "contact_lost"]
         parts = [f"{k}={row[k]:.4g}" for k in keys if k in row]
         return f"step {row['step']:>6} [{row['stage']}] " + " ".join(parts) + f" waited={row['waited_fraction']:.1%}"
 
