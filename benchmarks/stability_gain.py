@@ -4,7 +4,8 @@
                                         [--base-steps 1500] [--warmup-steps 150] [--joint-steps 150]
                                         [--lambda-s L] [--joint-lr LR] [--ik-steps N]
                                         [--stability-grad-to hand_and_object|object]
-                                        [--seed 0] [--refine-seeds 0 1]
+                                        [--seed 0] [--refine-seeds 0 1] [--test-num 1000]
+                                        [--reuse-runs] [--set KEY=VALUE ...]
 
 1. Generate the synthetic data set (if missing) and train the base network once (``--base-steps``,
    accuracy losses only): the shared starting point, as the paper starts both from one pretrained
@@ -14,8 +15,9 @@
    - "with DeepSim": ``--warmup-steps`` of DeepSim alone, then ``--joint-steps`` of Algorithm 1.
    Both refinements run once per refinement seed (``--refine-seeds``, default two: batch order,
    perturbations, DeepSim's initialisation) from the same base network, and the checks use the means:
-   one seed's SR on 137 test grasps moves by several points from run to run.
-3. Evaluate both on the test split (ground-truth-stable grasps only) and print the paper's table
+   one seed's SR moves by several points from run to run (3.7 points between the two baselines).
+3. Evaluate both on the test split (ground-truth-stable grasps only; with ``--test-num``, on a held-out
+   set generated with another seed, every ground-truth-stable sample of it) and print the paper's table
    (MJE, MCE, SMCE, CP, PD, SD, SR, and DeepSim's approximation error), the CPU time used, and write
    the table (JSON and Markdown) and a plot of both runs to ``--out``.
 
@@ -48,6 +50,7 @@ from trainer.train import train  # noqa: E402
 
 
 BASELINE, DEEPSIM = "w/o DeepSim", "with DeepSim (MLP+S)"
+HELDOUT_SEED_OFFSET = 1000  # the held-out test set's seed, from the data set's: other scenes, same generator
 
 
 def main() -> None:
@@ -64,6 +67,18 @@ def main() -> None:
     ap.add_argument("--joint-lr", type=float, default=None, help="joint-stage learning rate (default: the config's)")
     ap.add_argument("--stability-grad-to", choices=("hand_and_object", "object"), default=None,
                     help="where the stability loss's gradient goes (default: the config's)")
+    ap.add_argument("--test-num", type=int, default=1000,
+                    help="evaluate on a held-out test set of this many samples (seed --seed + "
+                         f"{HELDOUT_SEED_OFFSET}, every ground-truth-stable sample a test grasp: 562 of the "
+                         "default 1000) instead of the data set's test split (137 grasps at the defaults); "
+                         "0: the test split")
+    ap.add_argument("--test-data", default=None, help="where the held-out test set goes (default: DATA-heldout)")
+    ap.add_argument("--reuse-runs", action="store_true",
+                    help="keep a refinement whose checkpoint in --out finished with the same configuration "
+                         "(re-evaluate it, on a new test set for example, without training it again)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                    help="a further configuration override for every run (repeatable), e.g. "
+                         "train.lambda_contact=100")
     ap.add_argument("--local-workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0, help="seed of the data set and the base network")
     ap.add_argument("--refine-seeds", type=int, nargs="+", default=None,
@@ -81,13 +96,21 @@ def main() -> None:
         + ([f"train.joint_lr={args.joint_lr}"] if args.joint_lr is not None else []) \
         + ([f"train.lambda_s={args.lambda_s}"] if args.lambda_s is not None else []) \
         + ([f"model.ik_steps={args.ik_steps}"] if args.ik_steps else []) \
-        + ([f"train.stability_grad_to={args.stability_grad_to}"] if args.stability_grad_to else [])
+        + ([f"train.stability_grad_to={args.stability_grad_to}"] if args.stability_grad_to else []) \
+        + args.overrides
     log = lambda m: print(m, flush=True)  # noqa: E731
+    hand, profile = load_hand(), get_profile("deepsimho-v1")
     with SimPool(PoolOptions(local_workers=args.local_workers)) as pool:
-        m = generate(Path(args.data), args.num, args.seed, args.image_size, pool, load_hand(),
-                     get_profile("deepsimho-v1"))
+        m = generate(Path(args.data), args.num, args.seed, args.image_size, pool, hand, profile)
         log(f"data: {args.num} samples, stable {m['stable_fraction']:.1%}, train {len(m['splits']['train'])}, "
             f"test {len(m['splits']['test'])} ({time.perf_counter() - t0:.0f} s)")
+        test_data = None
+        if args.test_num:
+            test_data = args.test_data or f"{str(args.data).rstrip('/')}-heldout"
+            tm = generate(Path(test_data), args.test_num, args.seed + HELDOUT_SEED_OFFSET, args.image_size, pool,
+                          hand, profile, test_fraction=1.0)
+            log(f"held-out test set {test_data}: {args.test_num} samples, {len(tm['splits']['test'])} "
+                f"ground-truth-stable test grasps ({time.perf_counter() - t0:.0f} s)")
         base = load_config("synthetic-cpu", common + [f"out_dir={out / 'base'}", "train.warmup_steps=0",
                                                       "train.joint_steps=0", "train.use_deepsim=false"])
         if not (out / "base" / "checkpoint.pt").is_file():
@@ -100,15 +123,21 @@ def main() -> None:
                 name = method if len(seeds) == 1 else f"{method}, seed {rs}"
                 d = out / (("baseline" if method == BASELINE else "deepsim") + ("" if len(seeds) == 1 else f"-s{rs}"))
                 d.mkdir(parents=True, exist_ok=True)
-                shutil.copy(out / "base" / "checkpoint.pt", d / "checkpoint.pt")
                 cfg = load_config("synthetic-cpu", common + [f"out_dir={d}", f"train.joint_steps={args.joint_steps}",
                                                              f"train.seed={rs}", *extra])
                 t1 = time.perf_counter()
-                tr = train(cfg, resume=True, log_fn=log, pool=pool if cfg.train.use_deepsim else None)
-                metrics, pred = evaluate_checkpoint(d / "checkpoint.pt", pool)
-                waited = tr.clock["waited_s"] / max(tr.clock["wall_s"], 1e-9)
+                done = finished_run(d / "checkpoint.pt", cfg) if args.reuse_runs else None
+                if done is None:
+                    shutil.copy(out / "base" / "checkpoint.pt", d / "checkpoint.pt")
+                    tr = train(cfg, resume=True, log_fn=log, pool=pool if cfg.train.use_deepsim else None)
+                    history, clock = tr.history, tr.clock
+                else:
+                    log(f"{name}: reusing the finished run in {d}")
+                    history, clock = done["history"], done["clock"]
+                metrics, pred = evaluate_checkpoint(d / "checkpoint.pt", pool, data=test_data)
+                waited = clock["waited_s"] / max(clock["wall_s"], 1e-9)
                 runs[name] = {"method": method, "seed": rs, "metrics": metrics, "sd": pred["sim_displacement_m"],
-                              "history": tr.history, "seconds": time.perf_counter() - t1, "waited_fraction": waited}
+                              "history": history, "seconds": time.perf_counter() - t1, "waited_fraction": waited}
                 log(f"{name}: {time.perf_counter() - t1:.0f} s, waited for labels {waited:.1%}")
 
     table = {k: v["metrics"] for k, v in runs.items()}
@@ -152,6 +181,20 @@ def main() -> None:
     plot_sd_histograms({m: np.concatenate([v["sd"] for v in runs.values() if v["method"] == m])
                         for m in (BASELINE, DEEPSIM)}, out / "stability_gain_sd.png")
     print(f"wrote {out / 'stability_gain.json'}, {out / 'stability_gain.md'}, {out / 'stability_gain.png'}")
+
+
+def finished_run(path: Path, cfg) -> dict | None:
+    """The checkpoint's contents if it finished training with exactly ``cfg``, else None."""
+    import torch
+
+    from trainer.config import TrainConfig
+
+    if not path.is_file():
+        return None
+    d = torch.load(path, weights_only=False, map_location="cpu")
+    t = cfg.train
+    same = TrainConfig.from_dict(d["config"]).to_dict() == TrainConfig.from_dict(cfg.to_dict()).to_dict()
+    return d if same and d["step"] == t.base_steps + t.warmup_steps + t.joint_steps else None
 
 
 def markdown(table: dict) -> str:
