@@ -20,8 +20,6 @@ def _isolated_cache(tmp_path_factory, monkeypatch):
 @pytest.fixture(scope="session")
 def tiny_synth(tmp_path_factory):
     """A small synthetic data set, labelled by two real local workers (built once per test session)."""
-    import os
-
     os.environ.setdefault("DEEPSIMHO_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "deepsimho-cache"))
     from protocol import DEEPSIMHO_V1
     from trainer.data.synth import generate

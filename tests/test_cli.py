@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from helpers import box, cube_object, hand_from_parts, pads
+from helpers import cube_object, pads
 from simworker.configs import ConfigBatch, load_configs, save_configs
 from simworker.results import load_results
 from protocol import HandTopology

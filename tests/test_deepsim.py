@@ -8,7 +8,7 @@ import torch
 import trimesh
 
 from helpers import cube_object, job, pads
-from protocol import DEEPSIMHO_V1, HandTopology, SimResult
+from protocol import HandTopology, SimResult
 from simworker.engine import Simulator
 from trainer.geometry import SDFGrid, vertex_faces
 from trainer.label_cache import CachedLabeller, LabelCache, job_key

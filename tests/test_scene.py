@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from helpers import box, cube_object, hand_from_parts, job, pads
+from helpers import box, cube_object, job, pads
 from protocol import DEEPSIMHO_V1, DecompositionParams, HandTopology, ObjectMesh
 from protocol.profile import register_profile
 from simworker import decompose
@@ -37,6 +37,7 @@ def test_parts_take_every_face_touching_their_vertices():
     # Part 1 gets quads 1, 2, 3 (quad 1 touches its vertices at x=2) -> vertices at x = 1..4.
     np.testing.assert_array_equal(parts.vert_index[1], [2, 3, 4, 5, 6, 7, 8, 9])
     assert len(parts.faces[0]) == 4 and len(parts.faces[1]) == 6
+    assert verts[parts.vert_index[0], 0].max() == 2 and verts[parts.vert_index[1], 0].min() == 1
     for idx, f in zip(parts.vert_index, parts.faces):
         assert f.min() == 0 and f.max() == len(idx) - 1
 

@@ -1,7 +1,6 @@
 """The worker's message handling without the network: every malformed request gets a precise answer."""
 
 import numpy as np
-import pytest
 
 from helpers import job
 from malformed import batch, cases, valid_job
