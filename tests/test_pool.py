@@ -165,8 +165,10 @@ def test_sigterm_finishes_the_batch_in_flight_then_exits(endpoint, namespace, wo
         workers(endpoint, namespace)
         got = [f.result(timeout=60) for f in futures]
         stats = pool.stats()
-    assert "1 queued requests handed back" in w.log()
-    assert stats["retries"] == 100  # the queued batch only: the one in flight was finished
+    # The one in flight was finished (100 jobs simulated), the queued one handed back (100 retries). A batch
+    # the pool sends the stopping worker after its first reply and before it exits is refused and resent too.
+    assert "stopped after 100 jobs (1 queued requests handed back)" in w.log()
+    assert stats["retries"] >= 100
     assert stats["done"] == 300 and stats["failed"] == 0
     assert_same_results(got, simulate_configs(batch, DEEPSIMHO_V1))
 
