@@ -69,6 +69,11 @@ def cmd_label(args) -> int:
             print(f"pool {pool.client_id} listening on {', '.join(pool.listen_endpoints)}", file=sys.stderr)
         pool.add_asset(batch.topology)
         pool.add_asset(batch.object)
+        if opts.local_workers:  # spread the work over all of them, not over the first one up
+            try:
+                pool.wait_for_workers(opts.local_workers, opts.no_worker_timeout_s)
+            except PoolError as exc:
+                raise CliError(str(exc)) from None
         futures = pool.submit_many(batch.jobs(profile))
         results = []
         with tqdm(total=len(futures), unit="cfg", desc="label", file=sys.stderr, disable=args.quiet or None) as bar:
