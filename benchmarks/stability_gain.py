@@ -103,19 +103,19 @@ def main() -> None:
     with SimPool(PoolOptions(local_workers=args.local_workers)) as pool:
         m = generate(Path(args.data), args.num, args.seed, args.image_size, pool, hand, profile)
         log(f"data: {args.num} samples, stable {m['stable_fraction']:.1%}, train {len(m['splits']['train'])}, "
-            f"test {len(m['splits']['test'])} ({time.perf_counter() - t0:.0f} s)")
+            f"test {len(m['splits']['test'])} ({time.perf_counter() - t0:.0f} s since the start)")
         test_data = None
         if args.test_num:
             test_data = args.test_data or f"{str(args.data).rstrip('/')}-heldout"
             tm = generate(Path(test_data), args.test_num, args.seed + HELDOUT_SEED_OFFSET, args.image_size, pool,
                           hand, profile, test_fraction=1.0)
             log(f"held-out test set {test_data}: {args.test_num} samples, {len(tm['splits']['test'])} "
-                f"ground-truth-stable test grasps ({time.perf_counter() - t0:.0f} s)")
+                f"ground-truth-stable test grasps ({time.perf_counter() - t0:.0f} s since the start)")
         base = load_config("synthetic-cpu", common + [f"out_dir={out / 'base'}", "train.warmup_steps=0",
                                                       "train.joint_steps=0", "train.use_deepsim=false"])
         if not (out / "base" / "checkpoint.pt").is_file():
             train(base, resume=False, log_fn=log)
-        log(f"base network: {args.base_steps} steps ({time.perf_counter() - t0:.0f} s)")
+        log(f"base network: {args.base_steps} steps ({time.perf_counter() - t0:.0f} s since the start)")
         runs = {}
         for rs in seeds:
             for method, extra in ((BASELINE, ["train.use_deepsim=false", "train.warmup_steps=0"]),

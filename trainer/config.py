@@ -87,8 +87,8 @@ class TrainSection:
     # predicted object touching the hand: lambda_contact * relu(gap + contact_margin_m), gap being the
     # nearest hand vertex's signed distance to the object (> 0: the hand does not touch it, and an
     # object the hand does not touch falls). Its gradient goes where stability_grad_to says. 0 disables
-    # it (the default: measured only on refinements resumed half way, docs/stability_gain.md, where 100
-    # with a 5 mm margin kept more objects in the hand and lowered SD, and raised SR less).
+    # it (the default: 100 with a 5 mm margin, on from the first joint step or half way, kept more objects
+    # in the hand and lowered SD, and raised SR less than without it, docs/stability_gain.md).
     lambda_contact: float = 0.0
     contact_margin_m: float = 0.005
     lambda_uvd: float = 1.0
