@@ -9,7 +9,8 @@
 
 1. Generate the synthetic data set (if missing) and train the base network once (``--base-steps``,
    accuracy losses only): the shared starting point, as the paper starts both from one pretrained
-   base network.
+   base network. A shorter base network already in ``--out/base`` is continued to ``--base-steps``
+   (its learning rate is constant, so that equals training it from scratch).
 2. From that checkpoint, with the same seed and the same number of base-network updates:
    - "w/o DeepSim": ``--joint-steps`` steps of the accuracy losses alone (encoder frozen);
    - "with DeepSim": ``--warmup-steps`` of DeepSim alone, then ``--joint-steps`` of Algorithm 1.
@@ -113,8 +114,12 @@ def main() -> None:
                 f"ground-truth-stable test grasps ({time.perf_counter() - t0:.0f} s since the start)")
         base = load_config("synthetic-cpu", common + [f"out_dir={out / 'base'}", "train.warmup_steps=0",
                                                       "train.joint_steps=0", "train.use_deepsim=false"])
-        if not (out / "base" / "checkpoint.pt").is_file():
-            train(base, resume=False, log_fn=log)
+        done_steps = base_steps_done(out / "base" / "checkpoint.pt")
+        if done_steps > args.base_steps:
+            sys.exit(f"{out / 'base'} holds a base network of {done_steps} steps, more than --base-steps "
+                     f"{args.base_steps}: use another --out")
+        if done_steps < args.base_steps:  # the base stage's learning rate is constant: continuing a shorter
+            train(base, resume=done_steps > 0, log_fn=log)  # base equals training this one from scratch
         log(f"base network: {args.base_steps} steps ({time.perf_counter() - t0:.0f} s since the start)")
         runs = {}
         for rs in seeds:
@@ -181,6 +186,13 @@ def main() -> None:
     plot_sd_histograms({m: np.concatenate([v["sd"] for v in runs.values() if v["method"] == m])
                         for m in (BASELINE, DEEPSIM)}, out / "stability_gain_sd.png")
     print(f"wrote {out / 'stability_gain.json'}, {out / 'stability_gain.md'}, {out / 'stability_gain.png'}")
+
+
+def base_steps_done(path: Path) -> int:
+    """Steps of the base network checkpointed at ``path`` (0 if none)."""
+    import torch
+
+    return int(torch.load(path, weights_only=False, map_location="cpu")["step"]) if path.is_file() else 0
 
 
 def finished_run(path: Path, cfg) -> dict | None:
