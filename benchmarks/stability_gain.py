@@ -118,8 +118,10 @@ def main() -> None:
         if done_steps > args.base_steps:
             sys.exit(f"{out / 'base'} holds a base network of {done_steps} steps, more than --base-steps "
                      f"{args.base_steps}: use another --out")
-        if done_steps < args.base_steps:  # the base stage's learning rate is constant: continuing a shorter
-            train(base, resume=done_steps > 0, log_fn=log)  # base equals training this one from scratch
+        # The base stage's learning rate is constant: continuing a shorter base network equals training
+        # this one from scratch.
+        if done_steps < args.base_steps:
+            train(base, resume=done_steps > 0, log_fn=log)
         log(f"base network: {args.base_steps} steps ({time.perf_counter() - t0:.0f} s since the start)")
         runs = {}
         for rs in seeds:
