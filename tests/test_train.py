@@ -206,3 +206,27 @@ def test_configs_and_overrides():
     assert c.train.lr == 0.01 and c.deepsim.variant == "lstm_t"
     with pytest.raises(ValueError, match="unknown config key"):
         apply_overrides(c, ["train.nope=1"])
+
+
+def test_the_lateral_connections_carry_the_stride_4_stage_to_the_heatmaps():
+    from trainer.config import checkpoint_config
+    from trainer.hand import load_hand
+    from trainer.models.base import BaseNet
+
+    torch.manual_seed(0)
+    images = torch.rand(2, 3, 64, 64)
+    K = torch.tensor([[200.0, 0, 32], [0, 200.0, 32], [0, 0, 1]]).expand(2, 3, 3)
+    hand = load_hand("procedural")
+    for skips in (True, False):
+        net = BaseNet(hand, "resnet18", 64, 0.15, 16, skips=skips).eval()
+        with torch.no_grad():
+            stages = net.encode(images)
+            assert [s.shape[-1] for s in stages] == [16, 8, 4, 2]
+            full = net(images, K)
+            # the frozen-encoder path of the joint stage (precomputed stages) gives the same output
+            assert torch.allclose(net(images, K, features=stages).uvd, full.uvd)
+            moved = net(images, K, features=[stages[0] + 1.0, *stages[1:]]).uvd  # only layer1 changed
+        assert (not torch.allclose(moved, full.uvd)) == skips
+    # a checkpoint written before the option existed had the plain head; today's default is the laterals
+    assert checkpoint_config({"config": {"model": {}}}).model.skips is False
+    assert load_config("synthetic-cpu").model.skips and not load_config("dexycb").model.skips

@@ -31,6 +31,9 @@ class ModelConfig:
     backbone: str = "resnet18"
     image_size: int = 128
     deconv_channels: int = 128
+    # Lateral connections from the encoder's stages into the deconvolutions (BaseNet); False is the
+    # paper's plain deconvolution head. On: trained from scratch, keypoints are localised sooner.
+    skips: bool = True
     weights_dir: str | None = None  # ImageNet weights, only if present locally
     ik_steps: int = 3000
 
@@ -146,6 +149,14 @@ class TrainConfig:
         return cls(**kw)
 
 
+def checkpoint_config(checkpoint: dict) -> TrainConfig:
+    """The configuration a checkpoint was trained with. Keys added since it was written take the value
+    that reproduces it rather than today's default (``model.skips``: the plain deconvolution head)."""
+    d = json.loads(json.dumps(checkpoint["config"]))
+    d.setdefault("model", {}).setdefault("skips", False)
+    return TrainConfig.from_dict(d)
+
+
 def _paper(kind: str, test_split: str, lambda_o1: float, lambda_o2: float) -> TrainConfig:
     """The paper's setting on a real data set: ResNet-34, 224 crops, batch 128, Adam 5e-5, MANO,
     lambda_h 0.5, lambda_d 0.1, lambda_s 0.1; the object loss per data set; workers behind a router;
@@ -154,7 +165,8 @@ def _paper(kind: str, test_split: str, lambda_o1: float, lambda_o2: float) -> Tr
     return TrainConfig(
         name=kind, out_dir=f"out/{kind}",
         data=DataConfig(kind=kind, root=f"data/{kind}", test_split=test_split, mano_dir="models/mano"),
-        model=ModelConfig(hand="mano", backbone="resnet34", image_size=224, deconv_channels=256),
+        model=ModelConfig(hand="mano", backbone="resnet34", image_size=224, deconv_channels=256,
+                          skips=False),
         train=TrainSection(batch_size=128, lr=5e-5, joint_lr=5e-5, base_steps=0, lambda_o1=lambda_o1,
                            lambda_o2=lambda_o2, lambda_s=0.1, stability_gate_ae_mm=0.0,
                            stability_grad_to="hand_and_object"),

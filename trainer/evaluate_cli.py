@@ -31,15 +31,16 @@ class _FeatureContext:
 
 
 def load_checkpoint_models(path: Path):
-    from .config import TrainConfig
+    from .config import checkpoint_config
     from .models.base import BaseNet
     from .models.deepsim import feature_dim, make_deepsim
     from .train import load_hand_model
 
     d = torch.load(path, weights_only=False, map_location="cpu")
-    cfg = TrainConfig.from_dict(d["config"])
+    cfg = checkpoint_config(d)
     hand = load_hand_model(cfg)
-    net = BaseNet(hand, cfg.model.backbone, cfg.model.image_size, d["depth_radius_m"], cfg.model.deconv_channels)
+    net = BaseNet(hand, cfg.model.backbone, cfg.model.image_size, d["depth_radius_m"], cfg.model.deconv_channels,
+                  skips=cfg.model.skips)
     net.load_state_dict(d["net"])
     deepsim = None
     if cfg.train.use_deepsim:

@@ -181,7 +181,7 @@ class Trainer:
         names = sorted({s.obj_name for s in self.samples})
         self.table = ObjectTable(names, cfg.data.ycb_root, cfg.deepsim.sdf_resolution)
         self.net = BaseNet(self.hand, cfg.model.backbone, cfg.model.image_size, depth_radius(self.samples),
-                           cfg.model.deconv_channels, cfg.model.weights_dir)
+                           cfg.model.deconv_channels, cfg.model.weights_dir, skips=cfg.model.skips)
         self.batcher = Batcher(self.samples, self.table, t.batch_size, cfg.model.image_size, t.seed, t.jitter)
         self.vert_faces = vertex_faces(self.hand.faces, self.hand.n_verts)
         self.deepsim = make_deepsim(cfg.deepsim.variant, feature_dim(self.hand.n_verts), cfg.deepsim.hidden)

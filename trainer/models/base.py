@@ -7,6 +7,11 @@ hand model, placed at the root. The root depth comes from a head on the pooled f
 it in units of the crop's focal length, z_root * S / sqrt(fx fy) (the metric width the crop spans at
 the hand, RootNet's normalisation), which a network can read off a resized crop; solving it from a
 reference bone's length (Iqbal et al. 2018) is ill-conditioned while the 2D joints are still poor.
+With ``skips`` (the synthetic CPU configuration), each deconvolution's output also receives a 1x1
+projection of the encoder stage at its resolution (layer3, layer2, layer1: a feature pyramid's lateral
+connections), so the heatmaps see stride-4 features rather than only what the deconvolutions recover
+from the stride-32 map; trained from scratch, that localises keypoints much sooner. Without it the
+network is the paper's (Sun et al.'s) plain deconvolution head.
 The object rotation comes from a 6D head on the pooled features; its translation is the lifted
 object-centre keypoint, i.e. the hand root plus a predicted offset (the paper's "object translation
 relative to the hand root from a heatmap").
@@ -81,7 +86,8 @@ class BaseOutput:
 class BaseNet(nn.Module):
     def __init__(self, hand: HandModel, backbone: str = "resnet18", image_size: int = 128,
                  depth_radius_m: float = 0.15, deconv_channels: int = 128,
-                 weights_dir: str | None = None, root_depth_range_m: tuple[float, float] = (0.15, 3.0)):
+                 weights_dir: str | None = None, root_depth_range_m: tuple[float, float] = (0.15, 3.0),
+                 skips: bool = False):
         super().__init__()
         self.hand = hand
         self.root_depth_range_m = root_depth_range_m  # a guard for untrained networks
@@ -95,6 +101,8 @@ class BaseNet(nn.Module):
                        nn.ReLU(inplace=True)]
             c = deconv_channels
         self.deconv = nn.Sequential(*layers)
+        # torchvision ResNets' stages have 1/8, 1/4 and 1/2 of the last stage's channels (layer1..layer3)
+        self.laterals = nn.ModuleList(nn.Conv2d(enc_c // k, deconv_channels, 1) for k in (2, 4, 8)) if skips else None
         self.depth_bins = image_size // 4
         self.heatmaps = nn.Conv2d(c, N_KEYPOINTS * self.depth_bins, 1)
         self.obj_rot_head = nn.Sequential(nn.Linear(enc_c, 256), nn.ReLU(), nn.Linear(256, 6))
@@ -105,14 +113,29 @@ class BaseNet(nn.Module):
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1))
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1))
 
-    def encode(self, images: torch.Tensor) -> torch.Tensor:
-        """(B, 3, S, S) float images in [0, 1] -> encoder feature maps."""
-        return self.encoder((images - self.mean) / self.std)
+    def encode(self, images: torch.Tensor) -> list[torch.Tensor]:
+        """(B, 3, S, S) float images in [0, 1] -> the encoder's stage outputs [layer1, ..., layer4]."""
+        x = (images - self.mean) / self.std
+        stages = []
+        for i, module in enumerate(self.encoder):
+            x = module(x)
+            if i >= 4:  # conv1, bn1, relu, maxpool, then the four stages
+                stages.append(x)
+        return stages
 
-    def forward(self, images: torch.Tensor, K: torch.Tensor, features: torch.Tensor | None = None) -> BaseOutput:
-        feat = self.encode(images) if features is None else features
+    def decode(self, stages: list[torch.Tensor]) -> torch.Tensor:
+        x = stages[-1]
+        for k in range(3):
+            x = self.deconv[3 * k: 3 * k + 3](x)
+            if self.laterals is not None:
+                x = x + self.laterals[k](stages[2 - k])
+        return x
+
+    def forward(self, images: torch.Tensor, K: torch.Tensor, features: list[torch.Tensor] | None = None) -> BaseOutput:
+        stages = self.encode(images) if features is None else features
+        feat = stages[-1]
         b = feat.shape[0]
-        hm = self.heatmaps(self.deconv(feat))  # (B, 22 * D, H, W)
+        hm = self.heatmaps(self.decode(stages))  # (B, 22 * D, H, W)
         d, h, w = self.depth_bins, hm.shape[-2], hm.shape[-1]
         prob = F.softmax(hm.reshape(b, N_KEYPOINTS, -1), dim=-1).reshape(b, N_KEYPOINTS, d, h, w)
         s = self.image_size
