@@ -52,6 +52,9 @@ from trainer.train import train  # noqa: E402
 
 BASELINE, DEEPSIM = "w/o DeepSim", "with DeepSim (MLP+S)"
 HELDOUT_SEED_OFFSET = 1000  # the held-out test set's seed, from the data set's: other scenes, same generator
+# The [train] settings the base stage uses (besides all of [data] and [model]); the rest concern the later stages
+BASE_STAGE_KEYS = ("seed", "batch_size", "lr", "jitter", "grad_clip", "lambda_h", "lambda_o1", "lambda_o2",
+                   "lambda_d", "lambda_uvd", "lambda_heatmap")
 
 
 def main() -> None:
@@ -114,7 +117,7 @@ def main() -> None:
                 f"ground-truth-stable test grasps ({time.perf_counter() - t0:.0f} s since the start)")
         base = load_config("synthetic-cpu", common + [f"out_dir={out / 'base'}", "train.warmup_steps=0",
                                                       "train.joint_steps=0", "train.use_deepsim=false"])
-        done_steps = base_steps_done(out / "base" / "checkpoint.pt")
+        done_steps = base_steps_done(out / "base" / "checkpoint.pt", base)
         if done_steps > args.base_steps:
             sys.exit(f"{out / 'base'} holds a base network of {done_steps} steps, more than --base-steps "
                      f"{args.base_steps}: use another --out")
@@ -190,24 +193,36 @@ def main() -> None:
     print(f"wrote {out / 'stability_gain.json'}, {out / 'stability_gain.md'}, {out / 'stability_gain.png'}")
 
 
-def base_steps_done(path: Path) -> int:
-    """Steps of the base network checkpointed at ``path`` (0 if none)."""
+def base_steps_done(path: Path, cfg) -> int:
+    """Steps of the base network checkpointed at ``path`` (0 if none). Exits if a setting the base stage
+    depends on (BASE_STAGE_KEYS) differs from ``cfg``'s: continuing it would not give the base network
+    asked for. Settings of the later stages may differ (the refinements are what the runs compare)."""
     import torch
 
-    return int(torch.load(path, weights_only=False, map_location="cpu")["step"]) if path.is_file() else 0
+    from trainer.config import checkpoint_config
+
+    if not path.is_file():
+        return 0
+    d = torch.load(path, weights_only=False, map_location="cpu")
+    have, want = checkpoint_config(d).to_dict(), cfg.to_dict()
+    keys = [f"{sec}.{k}" for sec in ("data", "model") for k in want[sec]] + [f"train.{k}" for k in BASE_STAGE_KEYS]
+    diff = [k for k in keys if have[k.split(".")[0]][k.split(".")[1]] != want[k.split(".")[0]][k.split(".")[1]]]
+    if diff:
+        sys.exit(f"{path} was trained with other settings ({', '.join(diff)}): use another --out")
+    return int(d["step"])
 
 
 def finished_run(path: Path, cfg) -> dict | None:
     """The checkpoint's contents if it finished training with exactly ``cfg``, else None."""
     import torch
 
-    from trainer.config import TrainConfig
+    from trainer.config import checkpoint_config
 
     if not path.is_file():
         return None
     d = torch.load(path, weights_only=False, map_location="cpu")
     t = cfg.train
-    same = TrainConfig.from_dict(d["config"]).to_dict() == TrainConfig.from_dict(cfg.to_dict()).to_dict()
+    same = checkpoint_config(d).to_dict() == cfg.to_dict()
     return d if same and d["step"] == t.base_steps + t.warmup_steps + t.joint_steps else None
 
 
