@@ -10,7 +10,8 @@
 1. Generate the synthetic data set (if missing) and train the base network once (``--base-steps``,
    accuracy losses only): the shared starting point, as the paper starts both from one pretrained
    base network. A shorter base network already in ``--out/base`` is continued to ``--base-steps``
-   (its learning rate is constant, so that equals training it from scratch).
+   (its learning rate is constant, so that equals training it from scratch); one trained with other
+   base-stage settings is refused.
 2. From that checkpoint, with the same seed and the same number of base-network updates:
    - "w/o DeepSim": ``--joint-steps`` steps of the accuracy losses alone (encoder frozen);
    - "with DeepSim": ``--warmup-steps`` of DeepSim alone, then ``--joint-steps`` of Algorithm 1.
@@ -205,8 +206,8 @@ def base_steps_done(path: Path, cfg) -> int:
         return 0
     d = torch.load(path, weights_only=False, map_location="cpu")
     have, want = checkpoint_config(d).to_dict(), cfg.to_dict()
-    keys = [f"{sec}.{k}" for sec in ("data", "model") for k in want[sec]] + [f"train.{k}" for k in BASE_STAGE_KEYS]
-    diff = [k for k in keys if have[k.split(".")[0]][k.split(".")[1]] != want[k.split(".")[0]][k.split(".")[1]]]
+    keys = [(sec, k) for sec in ("data", "model") for k in want[sec]] + [("train", k) for k in BASE_STAGE_KEYS]
+    diff = [f"{sec}.{k}" for sec, k in keys if have[sec][k] != want[sec][k]]
     if diff:
         sys.exit(f"{path} was trained with other settings ({', '.join(diff)}): use another --out")
     return int(d["step"])
