@@ -152,9 +152,8 @@ class TrainConfig:
 def checkpoint_config(checkpoint: dict) -> TrainConfig:
     """The configuration a checkpoint was trained with. Keys added since it was written take the value
     that reproduces it rather than today's default (``model.skips``: the plain deconvolution head)."""
-    d = json.loads(json.dumps(checkpoint["config"]))
-    d.setdefault("model", {}).setdefault("skips", False)
-    return TrainConfig.from_dict(d)
+    saved = checkpoint["config"]
+    return TrainConfig.from_dict({**saved, "model": {"skips": False, **saved.get("model", {})}})
 
 
 def _paper(kind: str, test_split: str, lambda_o1: float, lambda_o2: float) -> TrainConfig:
