@@ -12,7 +12,6 @@ from trainer.geometry import (
     points_to_mesh_signed_distance,
     random_rotations,
     rot6d_to_matrix,
-    rotation_from_points,
     vertex_faces,
 )
 
@@ -23,23 +22,6 @@ def test_rot6d_round_trip_and_orthonormality():
     m = rot6d_to_matrix(torch.randn(20, 6, dtype=torch.float64))
     torch.testing.assert_close(m.transpose(1, 2) @ m, torch.eye(3, dtype=torch.float64).expand(20, 3, 3))
     assert torch.allclose(torch.linalg.det(m), torch.ones(20, dtype=torch.float64))
-
-
-def test_the_rotation_fitted_to_rotated_points_is_that_rotation():
-    g = torch.Generator().manual_seed(1)
-    r = random_rotations(10, g, torch.float64)
-    corners = torch.tensor(np.array(np.meshgrid([-0.03, 0.03], [-0.05, 0.05], [-0.01, 0.01])).reshape(3, -1).T)
-    c = corners.expand(10, 8, 3)
-    observed = (c @ r.transpose(1, 2) + torch.randn(10, 1, 3, generator=g, dtype=torch.float64)).requires_grad_()
-    fitted = rotation_from_points(c, observed)
-    torch.testing.assert_close(fitted, r)
-    fitted.sum().backward()
-    assert torch.isfinite(observed.grad).all() and observed.grad.abs().sum() > 0
-    # noisy observations still give a rotation, near the true one
-    noisy = rotation_from_points(c, observed.detach() + 0.002 * torch.randn(10, 8, 3, generator=g, dtype=torch.float64))
-    torch.testing.assert_close(noisy.transpose(1, 2) @ noisy, torch.eye(3, dtype=torch.float64).expand(10, 3, 3))
-    angle = torch.arccos(((noisy.transpose(1, 2) @ r).diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2)
-    assert angle.max() < np.radians(10)
 
 
 def test_closest_point_on_a_triangle_matches_brute_force():

@@ -127,7 +127,7 @@ def test_the_object_only_stability_gradient_holds_the_hand(tiny_synth, tmp_path)
     for mode in ("object", "hand_and_object"):
         tr = Trainer(tiny_config(root, tmp_path / mode, f"train.stability_grad_to={mode}"))
         b = tr.batcher.batch(0)
-        out = tr.net(b.images, b.K, obj_corners=tr.table.corners[b.obj_index])
+        out = tr.net(b.images, b.K)
         sd = tr.predicted_sd(out, b.obj_index)
         assert sd.shape == (len(b),) and torch.isfinite(sd).all()
         g_verts, g_root, g_trans = torch.autograd.grad(sd.sum(), [out.verts, out.root, out.obj_trans],
@@ -230,31 +230,3 @@ def test_the_lateral_connections_carry_the_stride_4_stage_to_the_heatmaps():
     # a checkpoint written before the option existed had the plain head; today's default is the laterals
     assert checkpoint_config({"config": {"model": {}}}).model.skips is False
     assert load_config("synthetic-cpu").model.skips and not load_config("dexycb").model.skips
-
-
-def test_the_object_keypoints_give_the_rotation_fitted_to_the_lifted_corners():
-    from trainer.config import checkpoint_config
-    from trainer.geometry import rotation_from_points
-    from trainer.hand import load_hand
-    from trainer.models.base import N_KEYPOINTS, BaseNet
-    from trainer.objects import load_object
-
-    torch.manual_seed(0)
-    images = torch.rand(2, 3, 64, 64)
-    K = torch.tensor([[200.0, 0, 32], [0, 200.0, 32], [0, 0, 1]]).expand(2, 3, 3)
-    corners = torch.tensor(load_object("004_sugar_box").corners, dtype=torch.float32).expand(2, 8, 3)
-    net = BaseNet(load_hand("procedural"), "resnet18", 64, 0.15, 16, obj_keypoints=True).eval()
-    assert net.obj_rot_head is None
-    with torch.no_grad():
-        out = net(images, K, obj_corners=corners)
-        with pytest.raises(ValueError, match="obj_corners"):
-            net(images, K)
-    assert out.uvd.shape == (2, N_KEYPOINTS + 8, 3) and out.prob_z.shape[1] == N_KEYPOINTS + 8
-    # lift every keypoint by hand: K^-1 (u, v, 1) scaled to the depth z_root + z
-    rays = torch.linalg.solve(K, torch.cat([out.uvd[..., :2], torch.ones(2, N_KEYPOINTS + 8, 1)], -1).transpose(1, 2))
-    pts = rays.transpose(1, 2) * (out.root_depth_m[:, None, None] + out.uvd[..., 2:3])
-    torch.testing.assert_close(out.obj_trans, pts[:, N_KEYPOINTS - 1])
-    torch.testing.assert_close(out.obj_rot, rotation_from_points(corners, pts[:, N_KEYPOINTS:]), atol=1e-4, rtol=1e-4)
-    # a checkpoint written before the option had the pooled rotation head; the paper's configurations keep it
-    assert checkpoint_config({"config": {"model": {}}}).model.obj_keypoints is False
-    assert load_config("synthetic-cpu").model.obj_keypoints and not load_config("ho3d").model.obj_keypoints

@@ -34,10 +34,6 @@ class ModelConfig:
     # Lateral connections from the encoder's stages into the deconvolutions (BaseNet); False is the
     # paper's plain deconvolution head. On: trained from scratch, keypoints are localised sooner.
     skips: bool = True
-    # The object rotation from 8 more heatmap keypoints, the object's box corners, fitted to its
-    # canonical corners (BaseNet); False is the paper's 6D rotation head on the pooled features.
-    # On: trained from scratch, the pooled head predicts nearly one rotation for every image.
-    obj_keypoints: bool = True
     weights_dir: str | None = None  # ImageNet weights, only if present locally
     ik_steps: int = 3000
 
@@ -155,11 +151,9 @@ class TrainConfig:
 
 def checkpoint_config(checkpoint: dict) -> TrainConfig:
     """The configuration a checkpoint was trained with. Keys added since it was written take the value
-    that reproduces it rather than today's default (``model.skips``: the plain deconvolution head;
-    ``model.obj_keypoints``: the pooled 6D rotation head)."""
+    that reproduces it rather than today's default (``model.skips``: the plain deconvolution head)."""
     saved = checkpoint["config"]
-    model = {"skips": False, "obj_keypoints": False, **saved.get("model", {})}
-    return TrainConfig.from_dict({**saved, "model": model})
+    return TrainConfig.from_dict({**saved, "model": {"skips": False, **saved.get("model", {})}})
 
 
 def _paper(kind: str, test_split: str, lambda_o1: float, lambda_o2: float) -> TrainConfig:
@@ -171,7 +165,7 @@ def _paper(kind: str, test_split: str, lambda_o1: float, lambda_o2: float) -> Tr
         name=kind, out_dir=f"out/{kind}",
         data=DataConfig(kind=kind, root=f"data/{kind}", test_split=test_split, mano_dir="models/mano"),
         model=ModelConfig(hand="mano", backbone="resnet34", image_size=224, deconv_channels=256,
-                          skips=False, obj_keypoints=False),
+                          skips=False),
         train=TrainSection(batch_size=128, lr=5e-5, joint_lr=5e-5, base_steps=0, lambda_o1=lambda_o1,
                            lambda_o2=lambda_o2, lambda_s=0.1, stability_gate_ae_mm=0.0,
                            stability_grad_to="hand_and_object"),

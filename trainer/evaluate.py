@@ -37,7 +37,7 @@ def predict(net, samples, table: ObjectTable, image_size: int, batch_size: int =
         for start in range(0, len(samples), batch_size):
             idx = list(range(start, min(start + batch_size, len(samples))))
             b = make_batch(samples, idx, table, image_size, 0.0, None)
-            o = net(b.images, b.K, obj_corners=table.corners[b.obj_index])
+            o = net(b.images, b.K)
             for k, v in (("hand_verts", o.verts), ("joints3d", o.joints), ("root", o.root), ("obj_rot", o.obj_rot),
                          ("obj_trans", o.obj_trans)):
                 out[k].append(v.double().numpy())

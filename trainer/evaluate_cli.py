@@ -40,7 +40,7 @@ def load_checkpoint_models(path: Path):
     cfg = checkpoint_config(d)
     hand = load_hand_model(cfg)
     net = BaseNet(hand, cfg.model.backbone, cfg.model.image_size, d["depth_radius_m"], cfg.model.deconv_channels,
-                  skips=cfg.model.skips, obj_keypoints=cfg.model.obj_keypoints)
+                  skips=cfg.model.skips)
     net.load_state_dict(d["net"])
     deepsim = None
     if cfg.train.use_deepsim:

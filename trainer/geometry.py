@@ -25,18 +25,6 @@ def rot6d_to_matrix(x: torch.Tensor) -> torch.Tensor:
     return torch.stack([b1, b2, b3], dim=-1)
 
 
-def rotation_from_points(canonical: torch.Tensor, observed: torch.Tensor) -> torch.Tensor:
-    """(B, N, 3) points in an object's frame and (B, N, 3) observations of them -> (B, 3, 3) R with
-    observed ~ R canonical + t. The least-squares linear map between the centred point sets,
-    M = P^T C (C^T C)^-1, orthonormalised by Gram-Schmidt on its first two columns (as rot6d_to_matrix):
-    smooth everywhere, unlike an SVD's gradient at repeated singular values, and exact when the
-    observations are a rotation of the points. The canonical points must span 3D (C^T C invertible)."""
-    c = canonical - canonical.mean(1, keepdim=True)
-    p = observed - observed.mean(1, keepdim=True)
-    m = p.transpose(1, 2) @ c @ torch.linalg.inv(c.transpose(1, 2) @ c)
-    return rot6d_to_matrix(torch.cat([m[..., :, 0], m[..., :, 1]], dim=-1))
-
-
 def matrix_to_rot6d(m: torch.Tensor) -> torch.Tensor:
     """(..., 3, 3) -> (..., 6): the first two columns."""
     return torch.cat([m[..., :, 0], m[..., :, 1]], dim=-1)

@@ -3,8 +3,6 @@
 - ``hand``: mean joint distance + mean vertex distance (L_h)
 - ``corners``: mean distance of the 8 bounding-box corners under the predicted vs true pose (L_o1)
 - ``sym_corners``: the same, minimised over the object's symmetry rotations (L_o2)
-- ``rot``: the angle between the predicted and true object rotations, minimised over the object's
-  symmetry rotations, in radians (not in the paper; logged, not trained on)
 - ``ordinal``: ArtiBoost's ordinal depth loss between hand joints and object corners (L_d)
 - ``uvd``: 2.5D keypoint supervision in the heatmap space, and ``heatmap``: cross-entropy of the
   heatmaps' marginals against Gaussians at the true keypoints (both make from-scratch training on a
@@ -38,37 +36,6 @@ def symmetric_corner_error(corners, rot, trans, rot_gt, trans_gt, symmetries) ->
     pred = posed_corners(corners, rot, trans)  # (B, 8, 3)
     gt = torch.einsum("bij,bsjk,bck->bsci", rot_gt, symmetries, corners) + trans_gt[:, None, None]
     return torch.linalg.norm(pred[:, None] - gt, dim=-1).mean(-1).min(dim=1).values
-
-
-def symmetric_rotation_error(rot, rot_gt, symmetries) -> torch.Tensor:
-    """(B,) min over symmetries S of the geodesic angle (radians) between R and R_gt S.
-
-    ``symmetries`` (B, S, 3, 3), padded with identities. The cosine is clamped short of +-1, where the
-    arccos's derivative is infinite; the angle's gradient there is bounded instead."""
-    target = torch.einsum("bij,bsjk->bsik", rot_gt, symmetries)
-    cos = ((torch.einsum("bij,bsij->bs", rot, target) - 1) / 2).clamp(-1 + 1e-6, 1 - 1e-6)
-    return torch.acos(cos).min(dim=1).values
-
-
-def canonical_symmetry(rot_gt: torch.Tensor, symmetries: torch.Tensor) -> torch.Tensor:
-    """(B, 3, 3): of the poses R_gt S an object's symmetries make equivalent, the one nearest the
-    camera's axes (largest trace). It depends only on the set of equivalent poses, which is what an
-    image of the object shows, so keypoint targets under it are a function of the image."""
-    poses = torch.einsum("bij,bsjk->bsik", rot_gt, symmetries)
-    best = poses.diagonal(dim1=-2, dim2=-1).sum(-1).argmax(1)
-    return poses[torch.arange(len(poses)), best]
-
-
-def corner_uvd_targets(corners, rot_gt, trans_gt, symmetries, K, root_depth_m, image_size: float,
-                       depth_radius_m: float) -> torch.Tensor:
-    """(B, 8, 3) 2.5D targets of the object keypoints (BaseNet's ``obj_keypoints``): the canonical
-    corners under ``canonical_symmetry``, projected with the crop intrinsics K (B, 3, 3) to (u, v) crop
-    pixels, with z relative to the root depth; clamped to the crop and to [-R, R], the heatmaps' range."""
-    posed = posed_corners(corners, canonical_symmetry(rot_gt, symmetries), trans_gt)
-    uvw = posed @ K.transpose(1, 2)
-    uv = (uvw[..., :2] / uvw[..., 2:3]).clamp(0.0, image_size)
-    z = (posed[..., 2] - root_depth_m[:, None]).clamp(-depth_radius_m, depth_radius_m)
-    return torch.cat([uv, z[..., None]], dim=-1)
 
 
 def ordinal_depth_loss(hand_z, obj_z, hand_z_gt, obj_z_gt, scale: float = 100.0) -> torch.Tensor:

@@ -39,13 +39,11 @@ from .config import TrainConfig
 from .geometry import random_rotations, vertex_faces
 from .losses import (
     corner_loss,
-    corner_uvd_targets,
     heatmap_loss,
     mean_distance,
     ordinal_depth_loss,
     posed_corners,
     symmetric_corner_error,
-    symmetric_rotation_error,
     uvd_loss,
 )
 from .models.base import BaseNet, BaseOutput
@@ -183,8 +181,7 @@ class Trainer:
         names = sorted({s.obj_name for s in self.samples})
         self.table = ObjectTable(names, cfg.data.ycb_root, cfg.deepsim.sdf_resolution)
         self.net = BaseNet(self.hand, cfg.model.backbone, cfg.model.image_size, depth_radius(self.samples),
-                           cfg.model.deconv_channels, cfg.model.weights_dir, skips=cfg.model.skips,
-                           obj_keypoints=cfg.model.obj_keypoints)
+                           cfg.model.deconv_channels, cfg.model.weights_dir, skips=cfg.model.skips)
         self.batcher = Batcher(self.samples, self.table, t.batch_size, cfg.model.image_size, t.seed, t.jitter)
         self.vert_faces = vertex_faces(self.hand.faces, self.hand.n_verts)
         self.deepsim = make_deepsim(cfg.deepsim.variant, feature_dim(self.hand.n_verts), cfg.deepsim.hidden)
@@ -265,21 +262,12 @@ class Trainer:
         terms["o1"] = corner_loss(corners, out.obj_rot, out.obj_trans, b.obj_rot, b.obj_trans)
         terms["o2"] = symmetric_corner_error(corners, out.obj_rot, out.obj_trans, b.obj_rot, b.obj_trans,
                                              self.table.symmetries[b.obj_index]).mean()
-        # logged, not trained on: the object rotation error in radians, the figure that shows a rotation
-        # estimate that ignores the image (about 1.3 rad for one constant rotation on the synthetic set)
-        terms["rot"] = symmetric_rotation_error(out.obj_rot, b.obj_rot, self.table.symmetries[b.obj_index]).mean()
         pc, gc = (posed_corners(corners, out.obj_rot, out.obj_trans),
                   posed_corners(corners, b.obj_rot, b.obj_trans))
         terms["ordinal"] = ordinal_depth_loss(out.joints[..., 2], pc[..., 2], b.joints[..., 2], gc[..., 2])
-        uvd_gt = b.uvd
-        if self.net.obj_keypoints:
-            uvd_gt = torch.cat([uvd_gt, corner_uvd_targets(corners, b.obj_rot, b.obj_trans,
-                                                           self.table.symmetries[b.obj_index], b.K,
-                                                           b.joints[:, 0, 2], self.cfg.model.image_size,
-                                                           self.net.depth_radius_m)], dim=1)
-        terms["uvd"] = uvd_loss(out.uvd, uvd_gt, self.cfg.model.image_size, self.net.depth_radius_m,
+        terms["uvd"] = uvd_loss(out.uvd, b.uvd, self.cfg.model.image_size, self.net.depth_radius_m,
                                 out.root_depth_m, b.joints[:, 0, 2])
-        terms["heatmap"] = heatmap_loss(out.prob_uv, out.prob_z, uvd_gt, self.cfg.model.image_size,
+        terms["heatmap"] = heatmap_loss(out.prob_uv, out.prob_z, b.uvd, self.cfg.model.image_size,
                                         self.net.depth_radius_m)
         total = (t.lambda_h * terms["hand"] + t.lambda_o1 * terms["o1"] + t.lambda_o2 * terms["o2"]
                  + t.lambda_d * terms["ordinal"] + t.lambda_uvd * terms["uvd"] + t.lambda_heatmap * terms["heatmap"])
@@ -304,7 +292,7 @@ class Trainer:
         """Predict the batch, make the three groups, send them to the simulator."""
         with torch.no_grad():
             self.net.eval()
-            out = self.net(b.images, b.K, obj_corners=self.table.corners[b.obj_index])
+            out = self.net(b.images, b.K)
             self.net.train()
         gen = torch.Generator().manual_seed(int(np.random.default_rng([self.cfg.train.seed, step, 13]).integers(2**62)))
         prot, ptrans = perturb(out.obj_rot, out.obj_trans, self.cfg.train.perturb_trans_std_m,
@@ -330,9 +318,9 @@ class Trainer:
             self.net.encoder.eval()
             with torch.no_grad():
                 feat = self.net.encode(b.images)
-            out = self.net(b.images, b.K, features=feat, obj_corners=self.table.corners[b.obj_index])
+            out = self.net(b.images, b.K, features=feat)
         else:
-            out = self.net(b.images, b.K, obj_corners=self.table.corners[b.obj_index])
+            out = self.net(b.images, b.K)
         loss, terms = self.accuracy_loss(out, b)
         if t.lambda_contact > 0 and self.stage(self.step) == "joint":
             loss = loss + t.lambda_contact * self.contact_loss(out, b, terms)
@@ -512,8 +500,8 @@ class Trainer:
 
     @staticmethod
     def format_row(row: dict) -> str:
-        keys = ["loss", "hand", "o2", "rot", "uvd", "deepsim_loss", "deepsim_ae_mm", "deepsim_ae_pred_mm",
-                "sim_sd_pred_cm", "mask_fraction", "stability_gated", "stab_grad_norm", "contact_lost"]
+        keys = ["loss", "hand", "o2", "uvd", "deepsim_loss", "deepsim_ae_mm", "deepsim_ae_pred_mm", "sim_sd_pred_cm",
+                "mask_fraction", "stability_gated", "stab_grad_norm", "contact_lost"]
         parts = [f"{k}={row[k]:.4g}" for k in keys if k in row]
         return f"step {row['step']:>6} [{row['stage']}] " + " ".join(parts) + f" waited={row['waited_fraction']:.1%}"
 

@@ -14,13 +14,7 @@ from the stride-32 map; trained from scratch, that localises keypoints much soon
 network is the paper's (Sun et al.'s) plain deconvolution head.
 The object rotation comes from a 6D head on the pooled features; its translation is the lifted
 object-centre keypoint, i.e. the hand root plus a predicted offset (the paper's "object translation
-relative to the hand root from a heatmap"). With ``obj_keypoints`` (the synthetic CPU configuration)
-the rotation comes from heatmaps instead: 8 more 2.5D keypoints, the object's bounding-box corners,
-lifted like the others and fitted to the object's canonical corners (``rotation_from_points``), so it
-is learnt from the same dense supervision as the joints. Trained from scratch, the pooled 6D head
-predicts nearly one rotation for every image (docs/stability_gain.md). The corners' targets are those
-of the symmetry-equivalent pose nearest the camera's axes (``canonical_symmetry``), a function of what
-the image shows.
+relative to the hand root from a heatmap").
 """
 
 from __future__ import annotations
@@ -36,7 +30,7 @@ import torch.nn.functional as F
 import torchvision
 from torch import nn
 
-from ..geometry import rot6d_to_matrix, rotation_from_points
+from ..geometry import rot6d_to_matrix
 from ..hand import HandModel
 from .ik import IKNet
 
@@ -45,7 +39,6 @@ log = logging.getLogger("trainer.models")
 N_HAND = 21
 ROOT_DEPTH_PRIOR = 0.3  # z_root * S / f: the crop spans about 30 cm at the hand
 N_KEYPOINTS = N_HAND + 1  # + object centre
-N_OBJ_CORNERS = 8  # the object keypoints of obj_keypoints: its bounding-box corners
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
@@ -76,10 +69,10 @@ def resnet_encoder(name: str, weights_dir: str | None = None) -> tuple[nn.Module
 
 @dataclass
 class BaseOutput:
-    uvd: torch.Tensor  # (B, K, 3): u, v crop pixels, z metres relative to the root; K = 22 (+ 8 corners)
+    uvd: torch.Tensor  # (B, 22, 3): u, v crop pixels, z metres relative to the root
     root_depth_m: torch.Tensor  # (B,) absolute depth of the root joint
-    prob_uv: torch.Tensor  # (B, K, H, W) the heatmaps' image-plane marginals
-    prob_z: torch.Tensor  # (B, K, D) and depth marginals
+    prob_uv: torch.Tensor  # (B, 22, H, W) the heatmaps' image-plane marginals
+    prob_z: torch.Tensor  # (B, 22, D) and depth marginals
     joints: torch.Tensor  # (B, 21, 3) camera frame
     root: torch.Tensor  # (B, 3)
     obj_trans: torch.Tensor  # (B, 3)
@@ -94,7 +87,7 @@ class BaseNet(nn.Module):
     def __init__(self, hand: HandModel, backbone: str = "resnet18", image_size: int = 128,
                  depth_radius_m: float = 0.15, deconv_channels: int = 128,
                  weights_dir: str | None = None, root_depth_range_m: tuple[float, float] = (0.15, 3.0),
-                 skips: bool = False, obj_keypoints: bool = False):
+                 skips: bool = False):
         super().__init__()
         self.hand = hand
         self.root_depth_range_m = root_depth_range_m  # a guard for untrained networks
@@ -111,11 +104,8 @@ class BaseNet(nn.Module):
         # torchvision ResNets' stages have 1/8, 1/4 and 1/2 of the last stage's channels (layer1..layer3)
         self.laterals = nn.ModuleList(nn.Conv2d(enc_c // k, deconv_channels, 1) for k in (2, 4, 8)) if skips else None
         self.depth_bins = image_size // 4
-        self.obj_keypoints = obj_keypoints
-        self.n_keypoints = N_KEYPOINTS + (N_OBJ_CORNERS if obj_keypoints else 0)
-        self.heatmaps = nn.Conv2d(c, self.n_keypoints * self.depth_bins, 1)
-        self.obj_rot_head = None if obj_keypoints else nn.Sequential(nn.Linear(enc_c, 256), nn.ReLU(),
-                                                                     nn.Linear(256, 6))
+        self.heatmaps = nn.Conv2d(c, N_KEYPOINTS * self.depth_bins, 1)
+        self.obj_rot_head = nn.Sequential(nn.Linear(enc_c, 256), nn.ReLU(), nn.Linear(256, 6))
         self.root_depth_head = nn.Sequential(nn.Linear(enc_c, 128), nn.ReLU(), nn.Linear(128, 1))
         nn.init.zeros_(self.root_depth_head[-1].weight)
         nn.init.constant_(self.root_depth_head[-1].bias, float(np.log(ROOT_DEPTH_PRIOR)))
@@ -141,19 +131,13 @@ class BaseNet(nn.Module):
                 x = x + self.laterals[k](stages[2 - k])
         return x
 
-    def forward(self, images: torch.Tensor, K: torch.Tensor, features: list[torch.Tensor] | None = None,
-                obj_corners: torch.Tensor | None = None) -> BaseOutput:
-        """``obj_corners`` (B, 8, 3): each image's object's canonical bounding-box corners (the object
-        frame), needed with ``obj_keypoints``, where the rotation is fitted to them."""
-        if self.obj_keypoints and obj_corners is None:
-            raise ValueError("a BaseNet with obj_keypoints needs each image's object corners (obj_corners)")
+    def forward(self, images: torch.Tensor, K: torch.Tensor, features: list[torch.Tensor] | None = None) -> BaseOutput:
         stages = self.encode(images) if features is None else features
         feat = stages[-1]
         b = feat.shape[0]
-        hm = self.heatmaps(self.decode(stages))  # (B, K * D, H, W)
+        hm = self.heatmaps(self.decode(stages))  # (B, 22 * D, H, W)
         d, h, w = self.depth_bins, hm.shape[-2], hm.shape[-1]
-        n = self.n_keypoints
-        prob = F.softmax(hm.reshape(b, n, -1), dim=-1).reshape(b, n, d, h, w)
+        prob = F.softmax(hm.reshape(b, N_KEYPOINTS, -1), dim=-1).reshape(b, N_KEYPOINTS, d, h, w)
         s = self.image_size
         grid = lambda n: (torch.arange(n, dtype=prob.dtype, device=prob.device) + 0.5) / n  # noqa: E731
         prob_uv, prob_z = prob.sum(2), prob.sum((3, 4))
@@ -171,10 +155,7 @@ class BaseNet(nn.Module):
         pts = xn * (z_root[:, None, None] + z[..., None])
         joints, obj_trans = pts[:, :N_HAND], pts[:, N_HAND]
         root = joints[:, 0]
-        if self.obj_keypoints:
-            obj_rot = rotation_from_points(obj_corners.to(pts.dtype), pts[:, N_KEYPOINTS:])
-        else:
-            obj_rot = rot6d_to_matrix(self.obj_rot_head(pooled))
+        obj_rot = rot6d_to_matrix(self.obj_rot_head(pooled))
         hand_rot, betas = self.ik(joints - root[:, None])
         out = self.hand(hand_rot, betas)
         offset = root - out.joints[:, 0]
