@@ -3,6 +3,8 @@
 - ``hand``: mean joint distance + mean vertex distance (L_h)
 - ``corners``: mean distance of the 8 bounding-box corners under the predicted vs true pose (L_o1)
 - ``sym_corners``: the same, minimised over the object's symmetry rotations (L_o2)
+- ``rot``: the angle between the predicted and true object rotations, minimised over the object's
+  symmetry rotations, in radians (not in the paper; logged, not trained on)
 - ``ordinal``: ArtiBoost's ordinal depth loss between hand joints and object corners (L_d)
 - ``uvd``: 2.5D keypoint supervision in the heatmap space, and ``heatmap``: cross-entropy of the
   heatmaps' marginals against Gaussians at the true keypoints (both make from-scratch training on a
@@ -36,6 +38,15 @@ def symmetric_corner_error(corners, rot, trans, rot_gt, trans_gt, symmetries) ->
     pred = posed_corners(corners, rot, trans)  # (B, 8, 3)
     gt = torch.einsum("bij,bsjk,bck->bsci", rot_gt, symmetries, corners) + trans_gt[:, None, None]
     return torch.linalg.norm(pred[:, None] - gt, dim=-1).mean(-1).min(dim=1).values
+
+
+def symmetric_rotation_error(rot, rot_gt, symmetries) -> torch.Tensor:
+    """(B,) min over symmetries S of the geodesic angle (radians) between R and R_gt S.
+
+    ``symmetries`` (B, S, 3, 3), padded with identities."""
+    target = torch.einsum("bij,bsjk->bsik", rot_gt, symmetries)
+    cos = ((torch.einsum("bij,bsij->bs", rot, target) - 1) / 2).clamp(-1.0, 1.0)
+    return torch.acos(cos).min(dim=1).values
 
 
 def ordinal_depth_loss(hand_z, obj_z, hand_z_gt, obj_z_gt, scale: float = 100.0) -> torch.Tensor:

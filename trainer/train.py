@@ -44,6 +44,7 @@ from .losses import (
     ordinal_depth_loss,
     posed_corners,
     symmetric_corner_error,
+    symmetric_rotation_error,
     uvd_loss,
 )
 from .models.base import BaseNet, BaseOutput
@@ -262,6 +263,10 @@ class Trainer:
         terms["o1"] = corner_loss(corners, out.obj_rot, out.obj_trans, b.obj_rot, b.obj_trans)
         terms["o2"] = symmetric_corner_error(corners, out.obj_rot, out.obj_trans, b.obj_rot, b.obj_trans,
                                              self.table.symmetries[b.obj_index]).mean()
+        # logged, not trained on: the rotation error in radians, which shows a rotation head that ignores
+        # the image (about 1.3 rad on the synthetic set, that of one constant rotation; docs/stability_gain.md)
+        terms["rot"] = symmetric_rotation_error(out.obj_rot.detach(), b.obj_rot,
+                                                self.table.symmetries[b.obj_index]).mean()
         pc, gc = (posed_corners(corners, out.obj_rot, out.obj_trans),
                   posed_corners(corners, b.obj_rot, b.obj_trans))
         terms["ordinal"] = ordinal_depth_loss(out.joints[..., 2], pc[..., 2], b.joints[..., 2], gc[..., 2])
@@ -500,8 +505,8 @@ class Trainer:
 
     @staticmethod
     def format_row(row: dict) -> str:
-        keys = ["loss", "hand", "o2", "uvd", "deepsim_loss", "deepsim_ae_mm", "deepsim_ae_pred_mm", "sim_sd_pred_cm",
-                "mask_fraction", "stability_gated", "stab_grad_norm", "contact_lost"]
+        keys = ["loss", "hand", "o2", "rot", "uvd", "deepsim_loss", "deepsim_ae_mm", "deepsim_ae_pred_mm",
+                "sim_sd_pred_cm", "mask_fraction", "stability_gated", "stab_grad_norm", "contact_lost"]
         parts = [f"{k}={row[k]:.4g}" for k in keys if k in row]
         return f"step {row['step']:>6} [{row['stage']}] " + " ".join(parts) + f" waited={row['waited_fraction']:.1%}"
 
