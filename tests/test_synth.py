@@ -12,7 +12,8 @@ import torch
 
 from protocol import DEEPSIMHO_V1
 from trainer.data.crop import project
-from trainer.data.synth import SynthGenerator, SyntheticDataset, render_scene, sample_path
+from trainer.data.synth import (UPRIGHT_ELEVATION_DEG, UPRIGHT_ROLL_DEG, SynthGenerator, SyntheticDataset, generate,
+                                 render_scene, sample_path, upright_rotation)
 from trainer.hand import load_hand
 from trainer.render import MeshRenderer
 
@@ -56,6 +57,9 @@ def test_synth_refuses_a_test_fraction_outside_0_1(tmp_path):
     r = subprocess.run([sys.executable, "-m", "trainer", "synth", "--out", str(out), "--num", "5",
                         "--test-fraction", "2", "--local-workers", "1"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "--test-fraction must be in [0, 1]" in r.stderr and not out.exists()
+    r = subprocess.run([sys.executable, "-m", "trainer", "synth", "--out", str(out), "--num", "4",
+                        "--views", "sideways", "--local-workers", "1"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "--views must be one of any, upright" in r.stderr and not out.exists()
 
 
 def test_samples_are_consistent_and_2d_joints_are_projections(tiny_synth):
@@ -116,6 +120,47 @@ def test_same_seed_same_scene_and_different_seed_different():
     c = SynthGenerator(hand, ["005_tomato_soup_can"], seed=2, image_size=64).scene(5)
     np.testing.assert_array_equal(a.verts, b.verts)
     assert not np.allclose(a.verts, c.verts)
+
+
+def test_upright_views_keep_the_object_up_and_turn_it_about_the_vertical():
+    # The object's +z, seen by a camera looking down by e and rolled by r: Rz(r) (0, -cos e, -sin e), so its
+    # component along the camera's -y is cos(e) cos(r) and along -z (towards the camera) sin(e), whatever the yaw.
+    rng = np.random.default_rng(0)
+    rots = np.stack([upright_rotation(rng) for _ in range(400)])
+    np.testing.assert_allclose(rots @ rots.transpose(0, 2, 1), np.broadcast_to(np.eye(3), rots.shape), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(rots), 1.0, atol=1e-12)
+    up = rots[:, :, 2]
+    e_lo, e_hi = np.radians(UPRIGHT_ELEVATION_DEG)
+    assert np.all(-up[:, 2] >= np.sin(e_lo) - 1e-12) and np.all(-up[:, 2] <= np.sin(e_hi) + 1e-12)
+    assert np.all(-up[:, 1] >= np.cos(e_hi) * np.cos(np.radians(UPRIGHT_ROLL_DEG)) - 1e-12)
+    # The yaw is uniform: the object's x axis points every way round its up axis (measured from the camera's
+    # x axis projected on the plane normal to up): all four quadrants, each about a quarter of the draws.
+    h1 = np.array([1.0, 0, 0]) - up[:, :1] * up
+    h1 /= np.linalg.norm(h1, axis=1, keepdims=True)
+    h2 = np.cross(up, h1)
+    x = rots[:, :, 0]
+    heading = np.degrees(np.arctan2((x * h2).sum(1), (x * h1).sum(1)))
+    quadrants = np.bincount(((heading % 360) // 90).astype(int), minlength=4)
+    assert quadrants.min() > 60, quadrants
+
+
+def test_upright_scenes_differ_from_any_views_and_the_default_is_any():
+    hand = load_hand()
+    default = SynthGenerator(hand, ["005_tomato_soup_can"], seed=1, image_size=64).scene(5)
+    any_views = SynthGenerator(hand, ["005_tomato_soup_can"], seed=1, image_size=64, views="any").scene(5)
+    upright = SynthGenerator(hand, ["005_tomato_soup_can"], seed=1, image_size=64, views="upright").scene(5)
+    np.testing.assert_array_equal(default.obj_rot, any_views.obj_rot)
+    assert upright.obj_rot[1, 2] < -0.6 and not np.allclose(upright.obj_rot, default.obj_rot)
+
+
+def test_resuming_a_data_set_with_other_views_is_refused(tiny_synth):
+    import pytest
+
+    root, m = tiny_synth
+    with pytest.raises(ValueError, match="views='any', not 'upright'"):
+        generate(root, m["num"], m["seed"], m["image_size"], None, load_hand(), DEEPSIMHO_V1, views="upright")
+    with pytest.raises(ValueError, match="unknown views 'sideways'"):
+        generate(root, m["num"], m["seed"], m["image_size"], None, load_hand(), DEEPSIMHO_V1, views="sideways")
 
 
 def _synth(out, num, *extra):

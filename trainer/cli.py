@@ -236,7 +236,7 @@ def cmd_synth(args) -> int:
 
     from protocol import get_profile
 
-    from .data.synth import DEFAULT_OBJECTS, TEST_FRACTION, generate
+    from .data.synth import DEFAULT_OBJECTS, TEST_FRACTION, VIEWS, generate
     from .hand import load_hand
     from .pool import PoolError, SimPool
 
@@ -246,6 +246,8 @@ def cmd_synth(args) -> int:
     test_fraction = TEST_FRACTION if args.test_fraction is None else args.test_fraction
     if not 0.0 <= test_fraction <= 1.0:
         raise CliError(f"--test-fraction must be in [0, 1], got {test_fraction}")
+    if args.views not in VIEWS:
+        raise CliError(f"--views must be one of {', '.join(VIEWS)}, got {args.views!r}")
     objects = args.objects or DEFAULT_OBJECTS
     try:
         from .objects import load_object
@@ -264,8 +266,8 @@ def cmd_synth(args) -> int:
                                                    disable=args.quiet or None) as bar:
         try:
             m = generate(Path(args.out), args.num, args.seed, args.image_size, pool, hand, profile, objects,
-                         chunk=args.chunk, progress=bar.update, test_fraction=test_fraction)
-        except PoolError as exc:
+                         chunk=args.chunk, progress=bar.update, test_fraction=test_fraction, views=args.views)
+        except (PoolError, ValueError) as exc:
             raise CliError(str(exc)) from None
     if not args.quiet:
         hist = " ".join(f"<{e}:{c}" for e, c in zip(m["sd_histogram"]["edges_m"][1:], m["sd_histogram"]["counts"]))
@@ -328,6 +330,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--test-fraction", type=float, default=None,
                    help="share of samples in the test split (default: the generator's TEST_FRACTION; "
                         "1: a held-out test set)")
+    p.add_argument("--views", default="any",
+                   help="object orientations: any (uniform on SO(3), the default) or upright (a camera circling an "
+                        "upright object, seen from above)")
     p.add_argument("--cache-dir", type=Path, default=None, help="decomposition cache for local workers")
     _add_transport_args(p)
     p.add_argument("--quiet", action="store_true")

@@ -7,9 +7,17 @@ generator seeded with both, so an interrupted run resumed later (it skips the sa
 with exactly the data set an uninterrupted run writes.
 
 Frames: the simulation frame is the camera frame (OpenCV, gravity +y). A grasp is synthesised in the
-object's frame (:mod:`trainer.data.grasp`), then object and hand are placed in the camera frame with a
-random object orientation, their centre on the optical axis at 40-70 cm; the intrinsics put them in
-the middle of the image with a random focal length.
+object's frame (:mod:`trainer.data.grasp`), then object and hand are placed in the camera frame with an
+object orientation drawn by the data set's ``views``, their centre on the optical axis at 40-70 cm; the
+intrinsics put them in the middle of the image with a random focal length. ``views``:
+
+- ``any`` (the default): the object's orientation uniform on SO(3), so the grasp is seen from every side
+  and held at every angle to gravity;
+- ``upright``: a camera circling an upright object, as in the captures of DexYCB and HO3D: the object's +z
+  up (camera -y, against gravity), turned about the vertical by a uniform yaw, seen from above at an
+  elevation in ``UPRIGHT_ELEVATION_DEG`` and rolled about the optical axis by at most ``UPRIGHT_ROLL_DEG``.
+  Its rotations have one wide degree of freedom instead of three, which a base network trained for an
+  hour on a CPU can learn from about a hundred images per object.
 
 Split: about 20% of the samples (by their own random draw) form the test set, which keeps only
 ground-truth-stable grasps, as the paper does for DexYCB; the train set keeps everything.
@@ -43,6 +51,9 @@ TEST_FRACTION = 0.2
 DEFAULT_OBJECTS = ["002_master_chef_can", "004_sugar_box", "005_tomato_soup_can", "006_mustard_bottle",
                    "007_tuna_fish_can", "008_pudding_box", "010_potted_meat_can", "011_banana",
                    "040_large_marker", "061_foam_brick"]
+VIEWS = ("any", "upright")
+UPRIGHT_ELEVATION_DEG = (0.0, 45.0)  # the camera above the grasp, looking down by this much
+UPRIGHT_ROLL_DEG = 15.0  # the most roll about the optical axis
 SD_HISTOGRAM_EDGES_M = [0.0, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 1.0, float("inf")]
 
 
@@ -90,8 +101,27 @@ def object_to_camera(hand: HandModel, pose, betas, trans, rot_o: np.ndarray, tra
     return pose_c, trans_c
 
 
+def upright_rotation(rng: np.random.Generator) -> np.ndarray:
+    """Object frame -> camera frame for the ``upright`` views: R = Rz(roll) Rx(elevation) Ry(yaw) Rx(90 deg),
+    all about the camera's axes. Rx(90 deg) takes the object's +z to the camera's -y (up); Ry turns it about
+    the vertical; Rx(e) tilts up to (0, -cos e, -sin e), the up direction seen by a camera that looks down by
+    e; Rz rolls the image."""
+    from scipy.spatial.transform import Rotation
+
+    yaw = rng.uniform(0.0, 360.0)
+    elevation = rng.uniform(*UPRIGHT_ELEVATION_DEG)
+    roll = rng.uniform(-UPRIGHT_ROLL_DEG, UPRIGHT_ROLL_DEG)
+    r = Rotation.from_euler("x", 90.0, degrees=True)
+    for axis, angle in (("y", yaw), ("x", elevation), ("z", roll)):
+        r = Rotation.from_euler(axis, angle, degrees=True) * r
+    return r.as_matrix()
+
+
 class SynthGenerator:
-    def __init__(self, hand: HandModel, objects: list[str], seed: int, image_size: int):
+    def __init__(self, hand: HandModel, objects: list[str], seed: int, image_size: int, views: str = "any"):
+        if views not in VIEWS:
+            raise ValueError(f"unknown views {views!r}; have {', '.join(VIEWS)}")
+        self.views = views
         self.hand = hand.double()
         self.synth = GraspSynthesizer(hand)
         self.objects = [load_object(n) for n in objects]
@@ -105,6 +135,8 @@ class SynthGenerator:
         obj, sdf = self.objects[k], self.sdfs[k]
         g = self.synth.synthesize(obj, sdf, rng)
         rot_o = random_rotations(1, torch.Generator().manual_seed(int(rng.integers(2**62))), torch.float64)[0].numpy()
+        if self.views == "upright":  # drawn after the uniform one, so that the "any" scenes stay as they were
+            rot_o = upright_rotation(rng)
         # Centre hand and object on the optical axis at a random distance.
         t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float64)[None]  # noqa: E731
         with torch.no_grad():
@@ -175,20 +207,30 @@ def sample_path(out: Path, index: int) -> Path:
 
 def generate(out: Path, num: int, seed: int, image_size: int, labeller, hand: HandModel, profile: SimProfile,
              objects: list[str] | None = None, chunk: int = 32, progress=None, log=print,
-             test_fraction: float = TEST_FRACTION) -> dict:
+             test_fraction: float = TEST_FRACTION, views: str = "any") -> dict:
     """Write the data set (resuming), then the manifest; returns the manifest. ``test_fraction``: the share
     of samples in the test split (1.0: a held-out test set, all of it test); the samples themselves do not
-    depend on it, only the manifest's splits."""
+    depend on it, only the manifest's splits. ``views``: see the module's docstring. Resuming a data set
+    whose manifest has another seed, image size or ``views`` is refused (its samples are other scenes)."""
     from ..render import MeshRenderer
 
     if not 0.0 <= test_fraction <= 1.0:
         raise ValueError(f"test_fraction must be in [0, 1], got {test_fraction}")
+    if views not in VIEWS:
+        raise ValueError(f"unknown views {views!r}; have {', '.join(VIEWS)}")
     out = Path(out)
+    if (out / "manifest.json").is_file():
+        old = json.loads((out / "manifest.json").read_text())
+        old.setdefault("views", "any")  # manifests written before views existed
+        for key, value in (("seed", seed), ("image_size", image_size), ("views", views)):
+            if old.get(key) != value:
+                raise ValueError(f"{out} holds a data set with {key}={old.get(key)!r}, not {value!r}: "
+                                 f"use another folder")
     (out / "samples").mkdir(parents=True, exist_ok=True)
     for stale in (out / "samples").glob(".*.tmp"):  # left by a run killed while writing
         stale.unlink()
     objects = objects or DEFAULT_OBJECTS
-    gen = SynthGenerator(hand, objects, seed, image_size)
+    gen = SynthGenerator(hand, objects, seed, image_size, views)
     topology = hand.topology()
     labeller.add_asset(topology)
     for o in gen.objects:
@@ -208,13 +250,14 @@ def generate(out: Path, num: int, seed: int, image_size: int, labeller, hand: Ha
                 if progress:
                     progress(1)
     manifest = write_manifest(out, num, seed, image_size, hand, topology.hash, objects, profile,
-                              generated=len(todo), seconds=time.perf_counter() - t0, test_fraction=test_fraction)
+                              generated=len(todo), seconds=time.perf_counter() - t0, test_fraction=test_fraction,
+                              views=views)
     return manifest
 
 
 def write_manifest(out: Path, num: int, seed: int, image_size: int, hand: HandModel, topology_hash: str,
                    objects: list[str], profile: SimProfile, generated: int, seconds: float,
-                   test_fraction: float = TEST_FRACTION) -> dict:
+                   test_fraction: float = TEST_FRACTION, views: str = "any") -> dict:
     kinds = collections.Counter()
     statuses = collections.Counter()
     sd, train, test, excluded = [], [], [], []
@@ -236,7 +279,7 @@ def write_manifest(out: Path, num: int, seed: int, image_size: int, hand: HandMo
     ok = statuses.get("ok", 0)
     manifest = {
         "generator_version": GENERATOR_VERSION,
-        "num": num, "seed": seed, "image_size": image_size, "test_fraction": test_fraction,
+        "num": num, "seed": seed, "image_size": image_size, "views": views, "test_fraction": test_fraction,
         "hand_model": hand.name, "hand_topology": topology_hash, "objects": objects,
         "profile": profile.name, "profile_hash": profile.hash, "profile_json": json.loads(profile.to_json()),
         "status": dict(statuses), "kinds": dict(kinds), "stable_by_kind": dict(stable_by_kind),
