@@ -1,6 +1,6 @@
 """Does DeepSim make predictions more stable? The paper's comparison on the synthetic data set.
 
-    python benchmarks/stability_gain.py [--data out/bench/synth] [--num 1000] [--image-size 128]
+    python benchmarks/stability_gain.py [--data out/bench/synth] [--num 1000] [--image-size 128] [--views any]
                                         [--base-steps 1500] [--warmup-steps 150] [--joint-steps 150]
                                         [--lambda-s L] [--joint-lr LR] [--ik-steps N]
                                         [--stability-grad-to hand_and_object|object]
@@ -64,6 +64,8 @@ def main() -> None:
     ap.add_argument("--out", default="out/bench")
     ap.add_argument("--num", type=int, default=1000)
     ap.add_argument("--image-size", type=int, default=128)
+    ap.add_argument("--views", default="any", help="the synthetic data's object orientations: any or upright "
+                                                  "(trainer.data.synth's module docstring)")
     ap.add_argument("--base-steps", type=int, default=1500)
     ap.add_argument("--warmup-steps", type=int, default=150)
     ap.add_argument("--joint-steps", type=int, default=150)
@@ -106,14 +108,14 @@ def main() -> None:
     log = lambda m: print(m, flush=True)  # noqa: E731
     hand, profile = load_hand(), get_profile("deepsimho-v1")
     with SimPool(PoolOptions(local_workers=args.local_workers)) as pool:
-        m = generate(Path(args.data), args.num, args.seed, args.image_size, pool, hand, profile)
+        m = generate(Path(args.data), args.num, args.seed, args.image_size, pool, hand, profile, views=args.views)
         log(f"data: {args.num} samples, stable {m['stable_fraction']:.1%}, train {len(m['splits']['train'])}, "
             f"test {len(m['splits']['test'])} ({time.perf_counter() - t0:.0f} s since the start)")
         test_data = None
         if args.test_num:
             test_data = args.test_data or f"{str(args.data).rstrip('/')}-heldout"
             tm = generate(Path(test_data), args.test_num, args.seed + HELDOUT_SEED_OFFSET, args.image_size, pool,
-                          hand, profile, test_fraction=1.0)
+                          hand, profile, test_fraction=1.0, views=args.views)
             log(f"held-out test set {test_data}: {args.test_num} samples, {len(tm['splits']['test'])} "
                 f"ground-truth-stable test grasps ({time.perf_counter() - t0:.0f} s since the start)")
         base = load_config("synthetic-cpu", common + [f"out_dir={out / 'base'}", "train.warmup_steps=0",
