@@ -13,11 +13,10 @@ intrinsics put them in the middle of the image with a random focal length. ``vie
 
 - ``any`` (the default): the object's orientation uniform on SO(3), so the grasp is seen from every side
   and held at every angle to gravity;
-- ``upright``: a camera circling an upright object, as in the captures of DexYCB and HO3D: the object's +z
-  up (camera -y, against gravity), turned about the vertical by a uniform yaw, seen from above at an
-  elevation in ``UPRIGHT_ELEVATION_DEG`` and rolled about the optical axis by at most ``UPRIGHT_ROLL_DEG``.
-  Its rotations have one wide degree of freedom instead of three, which a base network trained for an
-  hour on a CPU can learn from about a hundred images per object.
+- ``upright``: a camera circling an upright object, nearer to table-top captures such as DexYCB's: the
+  object's +z up (camera -y, against gravity), turned about the vertical by a uniform yaw, seen from above
+  at an elevation in ``UPRIGHT_ELEVATION_DEG`` and rolled about the optical axis by at most
+  ``UPRIGHT_ROLL_DEG``. Its rotations have one wide degree of freedom instead of three.
 
 Split: about 20% of the samples (by their own random draw) form the test set, which keeps only
 ground-truth-stable grasps, as the paper does for DexYCB; the train set keeps everything.
