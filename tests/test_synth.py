@@ -8,6 +8,7 @@ import sys
 import time
 
 import numpy as np
+import pytest
 import torch
 
 from protocol import DEEPSIMHO_V1
@@ -154,8 +155,6 @@ def test_upright_scenes_differ_from_any_views_and_the_default_is_any():
 
 
 def test_resuming_a_data_set_with_other_views_is_refused(tiny_synth):
-    import pytest
-
     root, m = tiny_synth
     with pytest.raises(ValueError, match="views='any', not 'upright'"):
         generate(root, m["num"], m["seed"], m["image_size"], None, load_hand(), DEEPSIMHO_V1, views="upright")

@@ -100,6 +100,11 @@ def object_to_camera(hand: HandModel, pose, betas, trans, rot_o: np.ndarray, tra
     return pose_c, trans_c
 
 
+def check_views(views: str) -> None:
+    if views not in VIEWS:
+        raise ValueError(f"unknown views {views!r}; have {', '.join(VIEWS)}")
+
+
 def upright_rotation(rng: np.random.Generator) -> np.ndarray:
     """Object frame -> camera frame for the ``upright`` views: R = Rz(roll) Rx(elevation) Ry(yaw) Rx(90 deg),
     all about the camera's axes. Rx(90 deg) takes the object's +z to the camera's -y (up); Ry turns it about
@@ -118,8 +123,7 @@ def upright_rotation(rng: np.random.Generator) -> np.ndarray:
 
 class SynthGenerator:
     def __init__(self, hand: HandModel, objects: list[str], seed: int, image_size: int, views: str = "any"):
-        if views not in VIEWS:
-            raise ValueError(f"unknown views {views!r}; have {', '.join(VIEWS)}")
+        check_views(views)
         self.views = views
         self.hand = hand.double()
         self.synth = GraspSynthesizer(hand)
@@ -134,7 +138,9 @@ class SynthGenerator:
         obj, sdf = self.objects[k], self.sdfs[k]
         g = self.synth.synthesize(obj, sdf, rng)
         rot_o = random_rotations(1, torch.Generator().manual_seed(int(rng.integers(2**62))), torch.float64)[0].numpy()
-        if self.views == "upright":  # drawn after the uniform one, so that the "any" scenes stay as they were
+        # The uniform draw is made (and discarded) for upright views too: sample i of an upright data set is the
+        # scene it was when the docs' upright figures were measured.
+        if self.views == "upright":
             rot_o = upright_rotation(rng)
         # Centre hand and object on the optical axis at a random distance.
         t = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float64)[None]  # noqa: E731
@@ -215,8 +221,7 @@ def generate(out: Path, num: int, seed: int, image_size: int, labeller, hand: Ha
 
     if not 0.0 <= test_fraction <= 1.0:
         raise ValueError(f"test_fraction must be in [0, 1], got {test_fraction}")
-    if views not in VIEWS:
-        raise ValueError(f"unknown views {views!r}; have {', '.join(VIEWS)}")
+    check_views(views)
     out = Path(out)
     if (out / "manifest.json").is_file():
         old = json.loads((out / "manifest.json").read_text())
