@@ -49,8 +49,7 @@ def run_pool(batch, procs: int) -> tuple[float, float, float, float]:
     """(steady-state wall, start-up wall, transport s per label, simulation s per label)."""
     t0 = time.perf_counter()
     with SimPool(PoolOptions(local_workers=procs)) as pool:
-        pool.add_asset(batch.topology)
-        pool.add_asset(batch.object)
+        pool.add_assets(batch.topology, batch.object)
         pool.wait_for_workers(procs, 120)
         startup = time.perf_counter() - t0
         t1 = time.perf_counter()

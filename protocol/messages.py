@@ -230,6 +230,16 @@ class SimJob:
         if self.gravity_mps2 is not None:
             self.gravity_mps2 = np.ascontiguousarray(self.gravity_mps2, dtype=np.float64)
 
+    @classmethod
+    def of(cls, job_id: str, *, hand_verts, hand: "HandTopology | str", obj: "ObjectMesh | str", obj_rot, obj_trans,
+           profile, gravity_mps2=None, gradient: bool = False) -> "SimJob":
+        """A job from its assets and its profile, by name: the content hashes and the profile's name and
+        hash are filled in (``hand`` and ``obj`` may also be given as their hashes). ``profile`` is a
+        :class:`~protocol.profile.SimProfile`."""
+        return cls(job_id=job_id, hand_verts=hand_verts, hand_topology=hand if isinstance(hand, str) else hand.hash,
+                   object=obj if isinstance(obj, str) else obj.hash, obj_rot=obj_rot, obj_trans=obj_trans,
+                   profile=profile.name, profile_hash=profile.hash, gravity_mps2=gravity_mps2, gradient=gradient)
+
     def to_wire(self) -> dict:
         d = {
             "job_id": self.job_id,

@@ -1,4 +1,4 @@
-"""``CONFIGS.npz``: a batch of configurations of one hand topology and one object (ARCHITECTURE.md).
+"""``CONFIGS.npz``: a batch of configurations of one hand topology and one object (docs/protocol.md).
 
 Arrays (metres; simulation frame = camera frame):
   hand_verts (N, V, 3) float; hand_faces (F, 3) int; hand_parts (V,) int, or hand_weights (V, J) float
@@ -44,17 +44,9 @@ class ConfigBatch:
         return len(self.hand_verts)
 
     def job(self, i: int, profile: SimProfile, job_id: str | None = None) -> SimJob:
-        return SimJob(
-            job_id=str(i) if job_id is None else job_id,
-            hand_verts=self.hand_verts[i],
-            hand_topology=self.topology.hash,
-            object=self.object.hash,
-            obj_rot=self.obj_rot[i],
-            obj_trans=self.obj_trans[i],
-            profile=profile.name,
-            profile_hash=profile.hash,
-            gravity_mps2=self.gravity_mps2,
-        )
+        return SimJob.of(str(i) if job_id is None else job_id, hand_verts=self.hand_verts[i], hand=self.topology,
+                         obj=self.object, obj_rot=self.obj_rot[i], obj_trans=self.obj_trans[i], profile=profile,
+                         gravity_mps2=self.gravity_mps2)
 
     def jobs(self, profile: SimProfile) -> list[SimJob]:
         return [self.job(i, profile) for i in range(len(self))]

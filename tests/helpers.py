@@ -52,8 +52,8 @@ def batch_of(rows_verts, faces, labels, obj: ObjectMesh, rots=None, trans=None, 
 
 def job(verts, topo: HandTopology, obj: ObjectMesh, rot=None, trans=None, profile: SimProfile = DEEPSIMHO_V1,
         job_id="j") -> SimJob:
-    return SimJob(job_id, verts, topo.hash, obj.hash, np.eye(3) if rot is None else rot,
-                  np.zeros(3) if trans is None else trans, profile.name, profile.hash)
+    return SimJob.of(job_id, hand_verts=verts, hand=topo, obj=obj, obj_rot=np.eye(3) if rot is None else rot,
+                     obj_trans=np.zeros(3) if trans is None else trans, profile=profile)
 
 
 def free_fall_m(n_steps: int, dt: float, g: float = G) -> float:

@@ -62,8 +62,7 @@ def test_killed_worker_loses_no_job_and_duplicates_none(endpoint, namespace, wor
     jobs = batch.jobs(DEEPSIMHO_V1)
     want = simulate_configs(batch, DEEPSIMHO_V1)
     with make_pool(endpoint, namespace) as pool:
-        pool.add_asset(batch.topology)
-        pool.add_asset(batch.object)
+        pool.add_assets(batch.topology, batch.object)
         a = workers(endpoint, namespace)
         workers(endpoint, namespace)
         pool.wait_for_workers(2, 60)
@@ -84,8 +83,7 @@ def test_stopped_worker_is_routed_around_within_the_timeout(endpoint, namespace,
     batch = cube_workload(120, seed=1)
     timeout_s = 2.0
     with make_pool(endpoint, namespace, query_timeout_s=timeout_s, suspend_s=60.0) as pool:
-        pool.add_asset(batch.topology)
-        pool.add_asset(batch.object)
+        pool.add_assets(batch.topology, batch.object)
         hung = workers(endpoint, namespace)
         workers(endpoint, namespace)
         pool.wait_for_workers(2, 60)
@@ -110,8 +108,7 @@ def test_a_thousand_malformed_messages_over_zenoh_then_a_valid_batch(endpoint, n
     assert len(all_cases) >= 1000
     keys = Keys(namespace)
     with make_pool(endpoint, namespace) as pool:
-        pool.add_asset(topo)
-        pool.add_asset(obj)
+        pool.add_assets(topo, obj)
         w = workers(endpoint, namespace)
         pool.wait_for_workers(1, 60)
         (wid,) = pool.workers
@@ -153,8 +150,7 @@ def test_sigterm_finishes_the_batch_in_flight_then_exits(endpoint, namespace, wo
     (the pool resends it to another worker) and exits cleanly."""
     batch = cube_workload(300, seed=3)
     with make_pool(endpoint, namespace, batch_size=100, max_in_flight_per_worker=2) as pool:
-        pool.add_asset(batch.topology)
-        pool.add_asset(batch.object)
+        pool.add_assets(batch.topology, batch.object)
         w = workers(endpoint, namespace)
         pool.wait_for_workers(1, 60)
         futures = pool.submit_many(batch.jobs(DEEPSIMHO_V1))
@@ -198,8 +194,7 @@ def test_unserved_asset_is_an_error_for_that_job(endpoint, namespace, workers):
 def test_supervisor_restarts_a_dead_worker_process(endpoint, namespace, workers):
     batch = cube_workload(30)
     with make_pool(endpoint, namespace) as pool:
-        pool.add_asset(batch.topology)
-        pool.add_asset(batch.object)
+        pool.add_assets(batch.topology, batch.object)
         sup = workers(endpoint, namespace, procs=2)
         pool.wait_for_workers(2, 60)
         victim = pool.workers[0]
@@ -241,8 +236,7 @@ def test_trainer_label_without_router_fails_in_one_line(tmp_path):
 def test_trainer_status_shows_the_live_pool(endpoint, namespace, workers):
     batch = cube_workload(12)
     with make_pool(endpoint, namespace) as pool:
-        pool.add_asset(batch.topology)
-        pool.add_asset(batch.object)
+        pool.add_assets(batch.topology, batch.object)
         workers(endpoint, namespace)
         workers(endpoint, namespace)
         pool.wait_for_workers(2, 60)
@@ -266,8 +260,7 @@ def test_trainer_status_shows_the_live_pool(endpoint, namespace, workers):
 def label_with_a_new_worker(endpoint, namespace, workers, batch, client_cache, worker_cache):
     """One configuration labelled by a worker started now with its own cache; (result, worker stats)."""
     with make_pool(endpoint, namespace, cache_dir=client_cache) as pool:
-        pool.add_asset(batch.topology)
-        pool.add_asset(batch.object)
+        pool.add_assets(batch.topology, batch.object)
         workers(endpoint, namespace, "--cache-dir", str(worker_cache))
         pool.wait_for_workers(1, 60)
         (r,) = pool.map(batch.jobs(DEEPSIMHO_V1))

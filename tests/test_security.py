@@ -92,8 +92,7 @@ def _round_trip(endpoint, trainer_cfg, worker_cfg, tmp_path):
     w = WorkerProcess(endpoint, "default", tmp_path, "--zenoh-config", str(worker_cfg))
     try:
         with SimPool(PoolOptions(connect=[endpoint], zenoh_config=str(trainer_cfg), batch_size=4)) as pool:
-            pool.add_asset(batch.topology)
-            pool.add_asset(batch.object)
+            pool.add_assets(batch.topology, batch.object)
             pool.wait_for_workers(1, 60)
             got = pool.map(batch.jobs(DEEPSIMHO_V1))
     finally:

@@ -82,6 +82,10 @@ class CachedLabeller:
         self.pool = pool
         self.cache = cache
 
+    def add_assets(self, *assets) -> list[str]:
+        """Serve the assets through the pool (see ``SimPool.add_assets``)."""
+        return self.pool.add_assets(*assets)
+
     def submit_many(self, jobs: list[SimJob]) -> list[Future]:
         out: list[Future | None] = [None] * len(jobs)
         todo = []

@@ -171,6 +171,10 @@ class SimPool:
                 self._assets[h] = packb(asset.to_wire())
         return h
 
+    def add_assets(self, *assets: ObjectMesh | HandTopology) -> list[str]:
+        """Serve every asset (hand topologies and object meshes) that jobs will reference; their hashes."""
+        return [self.add_asset(a) for a in assets]
+
     def submit(self, job: SimJob) -> Future:
         return self.submit_many([job])[0]
 

@@ -168,8 +168,8 @@ class SynthGenerator:
                      rng.uniform(0.0, 1.0, (2, 3)), light / np.linalg.norm(light))
 
     def job(self, sc: Scene, topology_hash: str, profile: SimProfile) -> SimJob:
-        return SimJob(str(sc.index), sc.verts, topology_hash, sc.obj.hash, sc.obj_rot, sc.obj_trans, profile.name,
-                      profile.hash)
+        return SimJob.of(str(sc.index), hand_verts=sc.verts, hand=topology_hash, obj=sc.obj.hash, obj_rot=sc.obj_rot,
+                         obj_trans=sc.obj_trans, profile=profile)
 
 
 def render_scene(renderer, sc: Scene, hand_faces: np.ndarray):
@@ -236,9 +236,7 @@ def generate(out: Path, num: int, seed: int, image_size: int, labeller, hand: Ha
     objects = objects or DEFAULT_OBJECTS
     gen = SynthGenerator(hand, objects, seed, image_size, views)
     topology = hand.topology()
-    labeller.add_asset(topology)
-    for o in gen.objects:
-        labeller.add_asset(o.as_asset())
+    labeller.add_assets(topology, *(o.as_asset() for o in gen.objects))
     faces = hand.faces.cpu().numpy()
     todo = [i for i in range(num) if not sample_path(out, i).exists()]
     if progress:
