@@ -9,6 +9,7 @@ the object's pose from its free joint's ``qpos``, never from ``xpos``.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import mujoco
@@ -75,8 +76,11 @@ def run_profile(
     obj_trans: np.ndarray,
     gravity_mps2: np.ndarray | None = None,
     data: mujoco.MjData | None = None,
+    observer: Callable[[int, mujoco.MjData], None] | None = None,
 ) -> Rollout:
-    """Simulate from rest at the given object pose. ``data`` may be reused (it is fully reset)."""
+    """Simulate from rest at the given object pose. ``data`` may be reused (it is fully reset).
+    ``observer(step, data)``, if given, is called after the initial ``mj_forward`` (step 0) and after
+    every ``mj_step`` (step 1..n); it must only read ``data`` (the renderer draws the real run this way)."""
     if data is None:
         data = mujoco.MjData(model)
     else:
@@ -91,11 +95,15 @@ def run_profile(
 
     traj = np.full((profile.n_trajectory_samples, 3), np.nan)
     divergence = _divergence(data, qs)
+    if observer is not None:
+        observer(0, data)
     for k in range(profile.n_trajectory_samples):
         if divergence:
             break
-        for _ in range(profile.trajectory_every_steps):
+        for i in range(profile.trajectory_every_steps):
             mujoco.mj_step(model, data)
+            if observer is not None:
+                observer(k * profile.trajectory_every_steps + i + 1, data)
         divergence = _divergence(data, qs)
         traj[k] = data.qpos[qs][:3]
     q = data.qpos[qs]

@@ -7,10 +7,9 @@ build (so what is drawn is what was simulated), recording the object's pose ever
 
 from __future__ import annotations
 
-import mujoco
 import numpy as np
 
-from protocol import HandTopology, ObjectMesh, SimJob, get_profile
+from protocol import DEFAULT_PROFILE_NAME, HandTopology, ObjectMesh, SimJob, get_profile
 
 from .render import MeshRenderer, MeshSpec, intrinsics, look_at
 
@@ -19,13 +18,12 @@ OBJECT = (0.30, 0.55, 0.85, 1.0)
 GHOST = (0.30, 0.55, 0.85, 0.35)
 
 
-def simulate_frames(hand_verts, faces, parts, obj_verts, obj_faces, rot, trans, profile_name="deepsimho-v1",
+def simulate_frames(hand_verts, faces, parts, obj_verts, obj_faces, rot, trans, profile_name=DEFAULT_PROFILE_NAME,
                     every_steps: int = 4):
     """Object poses (R, t) from the initial state to the end of the run, every ``every_steps`` steps,
-    and the final displacement."""
+    and the final displacement: the profile's own run (``simworker.run.run_profile``), observed."""
     from simworker.engine import Simulator
-    from simworker.run import object_qpos_slice, quat_to_rot, rot_to_quat
-    from simworker.scene import ADHESION_ACTUATOR
+    from simworker.run import object_qpos_slice, quat_to_rot, run_profile
 
     profile = get_profile(profile_name)
     sim = Simulator()
@@ -33,20 +31,19 @@ def simulate_frames(hand_verts, faces, parts, obj_verts, obj_faces, rot, trans, 
     mesh = ObjectMesh(obj_verts, obj_faces)
     sim.add_hand_topology(topo)
     sim.add_object(mesh)
-    job = SimJob("render", hand_verts, topo.hash, mesh.hash, rot, trans, profile.name, profile.hash)
+    job = SimJob.of("render", hand_verts=hand_verts, hand=topo, obj=mesh, obj_rot=rot, obj_trans=trans,
+                    profile=profile)
     model = sim.export_scene(job).compile()
-    data = mujoco.MjData(model)
     qs = object_qpos_slice(model)
-    data.qpos[qs] = np.concatenate([trans, rot_to_quat(rot)])
-    data.ctrl[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, ADHESION_ACTUATOR)] = profile.adhesion_ctrl
-    mujoco.mj_forward(model, data)
-    frames = [(np.asarray(rot, float), np.asarray(trans, float))]
-    for step in range(1, profile.n_steps + 1):
-        mujoco.mj_step(model, data)
+    frames = []
+
+    def record(step: int, data) -> None:
         if step % every_steps == 0 or step == profile.n_steps:
             q = data.qpos[qs]
             frames.append((quat_to_rot(q[3:]), q[:3].copy()))
-    return frames, float(np.linalg.norm(frames[-1][1] - trans))
+
+    rollout = run_profile(model, profile, np.asarray(rot, float), np.asarray(trans, float), observer=record)
+    return frames, float(np.linalg.norm(rollout.final_trans_m - np.asarray(trans, float)))
 
 
 def _views(points: np.ndarray, size: int):
@@ -64,12 +61,13 @@ def _views(points: np.ndarray, size: int):
 
 
 def render_configuration(hand_verts, faces, parts, obj, rot, trans, png, gif=None, size: int = 320,
-                         profile_name: str = "deepsimho-v1") -> float:
+                         profile_name: str = DEFAULT_PROFILE_NAME) -> float:
     """Write the before/after picture (and the GIF); returns the simulated displacement in metres.
     ``obj``: an ObjectModel or anything with ``verts`` and ``faces`` (canonical frame)."""
     from PIL import Image, ImageDraw
 
     frames, sd = simulate_frames(hand_verts, faces, parts, obj.verts, obj.faces, rot, trans, profile_name)
+    stable = sd < get_profile(profile_name).stable_threshold_m
     pts = np.concatenate([hand_verts] + [obj.verts @ r.T + t for r, t in (frames[0], frames[-1])])
     views, K = _views(pts, size)
 
@@ -91,7 +89,7 @@ def render_configuration(hand_verts, faces, parts, obj, rot, trans, png, gif=Non
         d = ImageDraw.Draw(grid)
         d.text((6, 6), "before: camera view", fill=(0, 0, 0))
         d.text((size + 6, 6), "before: turned 90 deg about gravity", fill=(0, 0, 0))
-        d.text((6, size + 6), f"after 0.2 s: SD {100 * sd:.1f} cm ({'stable' if sd < 0.01 else 'unstable'})",
+        d.text((6, size + 6), f"after 0.2 s: SD {100 * sd:.1f} cm ({'stable' if stable else 'unstable'})",
                fill=(0, 0, 0))
         grid.save(png, optimize=True)
         if gif:
@@ -100,7 +98,7 @@ def render_configuration(hand_verts, faces, parts, obj, rot, trans, png, gif=Non
     return sd
 
 
-def render_from_configs(configs: str, index: int, out: str, gif: str | None = None, profile: str = "deepsimho-v1"):
+def render_from_configs(configs: str, index: int, out: str, gif: str | None = None, profile: str = DEFAULT_PROFILE_NAME):
     from simworker.configs import load_configs
 
     b = load_configs(configs)
