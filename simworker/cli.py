@@ -4,12 +4,16 @@ from __future__ import annotations
 
 import argparse
 import collections
+import functools
 import os
 import sys
 import time
 from pathlib import Path
 
 from protocol import DEFAULT_PROFILE_NAME, get_profile, profile_names
+
+from . import __version__
+from .clihelp import HelpFormatter
 
 EXIT_USAGE = 2
 
@@ -206,31 +210,35 @@ def cmd_profiles(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="simworker", description="DeepSimHO stability labelling with MuJoCo.")
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser.add_argument("--version", action="version", version=f"%(prog)s (deepsimho) {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    sub.add_parser = functools.partial(sub.add_parser, formatter_class=HelpFormatter)
     cache_help = "decomposition cache directory (default: $DEEPSIMHO_CACHE_DIR or ~/.cache/deepsimho)"
 
     p = sub.add_parser("simulate", help="simulate every configuration of CONFIGS.npz")
-    p.add_argument("configs", metavar="CONFIGS.npz")
-    p.add_argument("--out", required=True, metavar="RESULTS.npz")
-    p.add_argument("--profile", default=DEFAULT_PROFILE_NAME, help=f"one of {', '.join(profile_names())}")
-    p.add_argument("--procs", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument("configs", metavar="CONFIGS.npz", help="configurations of one hand topology and one object")
+    p.add_argument("--out", required=True, metavar="RESULTS.npz", help="where the results go")
+    p.add_argument("--profile", default=DEFAULT_PROFILE_NAME, metavar="NAME",
+                   help=f"simulation profile, one of {', '.join(profile_names())} (default: %(default)s)")
+    p.add_argument("--procs", type=int, default=1, help="worker processes")
     p.add_argument("--cache-dir", type=Path, default=None, help=cache_help)
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("export-scene", help="write one configuration as MJCF plus meshes")
-    p.add_argument("configs", metavar="CONFIGS.npz")
-    p.add_argument("--index", type=int, required=True)
-    p.add_argument("--out", required=True, metavar="DIR")
-    p.add_argument("--profile", default=DEFAULT_PROFILE_NAME)
+    p.add_argument("configs", metavar="CONFIGS.npz", help="configurations of one hand topology and one object")
+    p.add_argument("--index", type=int, required=True, help="which configuration")
+    p.add_argument("--out", required=True, metavar="DIR", help="folder for scene.xml and its meshes")
+    p.add_argument("--profile", default=DEFAULT_PROFILE_NAME, metavar="NAME",
+                   help=f"simulation profile, one of {', '.join(profile_names())} (default: %(default)s)")
     p.add_argument("--cache-dir", type=Path, default=None, help=cache_help)
     p.set_defaults(func=cmd_export_scene)
 
     p = sub.add_parser("serve", help="serve simulation jobs over Zenoh")
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="Zenoh endpoint of a router (or the trainer), e.g. tcp/10.0.0.5:7447; repeatable")
-    p.add_argument("--procs", type=int, default=1, help="worker processes (default 1; 0: one per core)")
-    p.add_argument("--namespace", default="default", help="key namespace: deepsimho/<NS>/... (default: default)")
+    p.add_argument("--procs", type=int, default=1, help="worker processes (0: one per core)")
+    p.add_argument("--namespace", default="default", help="key namespace: deepsimho/<NS>/...")
     p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config (user/password, TLS, ...)")
     p.add_argument("--cache-dir", type=Path, default=None, help=cache_help)
     p.add_argument("--asset-timeout", type=float, default=10.0, metavar="S", help="asset fetch timeout (s)")
@@ -241,21 +249,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("ping", help="check that workers answer (exit status 1 if none): a health check")
-    p.add_argument("--connect", action="append", metavar="ENDPOINT")
-    p.add_argument("--namespace", default="default")
-    p.add_argument("--zenoh-config", metavar="FILE")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh router endpoint; repeatable")
+    p.add_argument("--namespace", default="default", help="key namespace: deepsimho/<NS>/...")
+    p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config (user/password, TLS, ...)")
     p.add_argument("--this-host", action="store_true", help="only workers running on this host count")
-    p.add_argument("--timeout", type=float, default=5.0, metavar="S")
+    p.add_argument("--timeout", type=float, default=5.0, metavar="S", help="how long to wait for answers (s)")
     p.set_defaults(func=cmd_ping)
 
     p = sub.add_parser("decompose", help="decompose object meshes with CoACD into the cache, ahead of time")
     p.add_argument("meshes", nargs="+", metavar="MESH", help="mesh files (OBJ, STL, PLY, ...) or CONFIGS.npz files")
-    p.add_argument("--profile", default=DEFAULT_PROFILE_NAME, help="its decomposition parameters are used")
+    p.add_argument("--profile", default=DEFAULT_PROFILE_NAME, metavar="NAME",
+                   help="simulation profile whose decomposition parameters are used (default: %(default)s)")
     p.add_argument("--cache-dir", type=Path, default=None, help=cache_help)
     p.set_defaults(func=cmd_decompose)
 
     p = sub.add_parser("report", help="print the paper's physics metrics (CP, PD, SD, SR) of RESULTS.npz")
-    p.add_argument("results", metavar="RESULTS.npz")
+    p.add_argument("results", metavar="RESULTS.npz", help="results written by simworker simulate or trainer label")
     p.add_argument("--json", metavar="FILE", help="also write the metrics as JSON")
     p.set_defaults(func=cmd_report)
 
