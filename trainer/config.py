@@ -1,21 +1,40 @@
-"""Training configuration: one dataclass with defaults that run, named configurations, overrides.
+"""Training configuration: typed dataclasses with defaults that run, named configurations, overrides.
 
 ``trainer train --config synthetic-cpu train.joint_steps=200 deepsim.variant=mlp_t`` loads a named
-configuration (or a JSON/YAML file) and applies ``section.key=value`` overrides (values parsed as
-JSON when possible: numbers, true/false, lists).
+configuration (or a JSON/YAML file) and applies ``section.key=value`` overrides. Every value, from a file
+or an override, is checked against its field's type at the door (:func:`check_value`), and a value that
+does not fit is a :class:`ConfigError` naming the key, the value and the type expected:
+
+- ``bool``: ``true`` or ``false`` in any case, nothing else (not ``0``, ``yes`` or ``False2``);
+- ``int`` and ``float``: the text must parse as a number of that kind (a float must be finite);
+- ``list[...]``: a JSON/YAML list (``[1024,512]``) or comma-separated items (``tcp/a:7447,tcp/b:7447``);
+  each item is checked against the list's item type; a single item makes a list of one;
+- ``X | None``: ``null`` or ``none`` (any case) for None;
+- a ``Literal[...]``: one of its values.
+
+A small checker of our own rather than OmegaConf's structured configs: OmegaConf also takes ``yes``,
+``on`` and ``1`` for a boolean, and its errors are several lines long; here each rule is a few lines
+and every error is one.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import types
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
+
+class ConfigError(ValueError):
+    """A configuration value, key or file that cannot be used; the message is one line."""
 
 
 @dataclass
 class DataConfig:
-    kind: str = "synthetic"  # synthetic | dexycb | ho3d
+    kind: Literal["synthetic", "dexycb", "ho3d"] = "synthetic"
     root: str = "out/synth"
     train_split: str = "train"
     test_split: str = "test"
@@ -27,12 +46,12 @@ class DataConfig:
 
 @dataclass
 class ModelConfig:
-    hand: str = "procedural"  # procedural | mano
+    hand: Literal["procedural", "mano"] = "procedural"
     backbone: str = "resnet18"
     image_size: int = 128
     deconv_channels: int = 128
     # Lateral connections from the encoder's stages into the deconvolutions (BaseNet); False is the
-    # paper's plain deconvolution head. On: trained from scratch, keypoints are localised sooner.
+    # paper's plain deconvolution head. Trained from scratch, keypoints are localised sooner with them.
     skips: bool = True
     weights_dir: str | None = None  # ImageNet weights, only if present locally
     ik_steps: int = 3000
@@ -40,7 +59,7 @@ class ModelConfig:
 
 @dataclass
 class DeepSimConfig:
-    variant: str = "mlp_s"  # mlp_s | mlp_t | mlp_rt | lstm_t
+    variant: Literal["mlp_s", "mlp_t", "mlp_rt", "lstm_t"] = "mlp_s"  # models.deepsim.VARIANTS (a test keeps them equal)
     hidden: list[int] = field(default_factory=lambda: [1024, 1024, 1024, 512, 256, 128])
     lr: float = 1e-4
     sdf_resolution: int = 48
@@ -56,19 +75,15 @@ class DeepSimConfig:
 class TrainSection:
     seed: int = 0
     batch_size: int = 16
-    lr: float = 1e-3  # base network while training from scratch on synthetic data
-    # The refinement stages: the paper's 5e-5. From a briefly trained base network on a CPU budget,
-    # accuracy gradients are still ~10x larger than DeepSim's, so the synthetic CPU configuration uses
-    # lambda_s 10 with the object-only gradient. Measured by benchmarks/stability_gain.py (docs/
-    # stability_gain.md): at 2e-4 the predictions drift more under the accuracy losses alone than the
-    # stability loss moves them, and one seed's gain did not reproduce with another; at 5e-5 SD fell
-    # with both refinement seeds.
+    lr: float = 1e-3  # the base stage, training the base network from scratch on synthetic data
+    # The warm-up and joint stages: the paper's 5e-5 (docs/training.md says why the CPU configuration keeps it).
     joint_lr: float = 5e-5
     base_steps: int = 1500  # stage 0: accuracy losses only, whole network (the paper starts pretrained)
     warmup_steps: int = 300  # stage 1: DeepSim alone, on labelled predictions/perturbed/ground truth
     joint_steps: int = 600  # stage 2: Algorithm 1
     use_deepsim: bool = True  # False: the "w/o DeepSim" baseline (same stages, no stability loss)
-    stability_grad: str = "deepsim"  # deepsim | finite_difference (ablation: MuJoCo's mjd_transitionFD)
+    # deepsim, or the ablation finite_difference (MuJoCo's mjd_transitionFD through the simulator)
+    stability_grad: Literal["deepsim", "finite_difference"] = "deepsim"
     freeze_encoder_in_joint: bool = True
     lambda_h: float = 0.5
     lambda_o1: float = 0.0
@@ -76,22 +91,18 @@ class TrainSection:
     lambda_d: float = 0.1
     lambda_s: float = 10.0
     # Not in the paper: use the stability loss only while DeepSim's error on new predictions (measured
-    # before it learns them, averaged with weight stability_gate_ema per batch) is under this many mm.
-    # When the base network moves its predictions where DeepSim is wrong, the loss pauses until
-    # DeepSim has caught up, instead of following a gradient that no longer describes the simulator.
-    # 0 disables the gate (the paper's configurations).
+    # before it learns them, averaged with weight stability_gate_ema per batch) is under this many mm,
+    # so the base network never follows a gradient that no longer describes the simulator. 0 disables
+    # the gate (the paper's configurations).
     stability_gate_ae_mm: float = 10.0
     stability_gate_ema: float = 0.2
     # Where the stability loss's gradient goes: hand_and_object (the paper, and its configurations) or
-    # object (the hand mesh and root are held). The synthetic CPU configuration uses object: a briefly
-    # trained DeepSim's hand gradient is no better than chance (benchmarks/deepsim_gradient.py).
-    stability_grad_to: str = "object"
+    # object (the hand mesh and root are held; docs/training.md says why the CPU configuration does).
+    stability_grad_to: Literal["hand_and_object", "object"] = "object"
     # Not in the paper: in the joint stage (both arms), where the ground truth is stable, keep the
     # predicted object touching the hand: lambda_contact * relu(gap + contact_margin_m), gap being the
-    # nearest hand vertex's signed distance to the object (> 0: the hand does not touch it, and an
-    # object the hand does not touch falls). Its gradient goes where stability_grad_to says. 0 disables
-    # it (the default: 100 with a 5 mm margin, on from the first joint step or half way, kept more objects
-    # in the hand and lowered SD, and raised SR less than without it, docs/stability_gain.md).
+    # nearest hand vertex's signed distance to the object. Its gradient goes where stability_grad_to
+    # says. 0 disables it (the default; docs/training.md has what it did).
     lambda_contact: float = 0.0
     contact_margin_m: float = 0.005
     lambda_uvd: float = 1.0
@@ -103,7 +114,6 @@ class TrainSection:
     grad_clip: float = 1.0
     log_every: int = 25
     checkpoint_every: int = 200
-    eval_every: int = 0  # 0: only at the end
 
 
 @dataclass
@@ -113,7 +123,11 @@ class PoolSection:
     namespace: str = "default"
     zenoh_config: str | None = None
     profile: str = "deepsimho-v1"
-    label_cache: str = "out/labels.sqlite"
+    label_cache: str | None = "out/labels.sqlite"
+
+
+SECTIONS = {"data": DataConfig, "model": ModelConfig, "deepsim": DeepSimConfig, "train": TrainSection,
+            "pool": PoolSection}
 
 
 @dataclass
@@ -129,31 +143,147 @@ class TrainConfig:
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
+    def to_yaml(self) -> str:
+        import yaml
+
+        return yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=False, width=120)
+
     @classmethod
-    def from_dict(cls, d: dict) -> "TrainConfig":
-        sections = {f.name: f.type for f in dataclasses.fields(cls)}
+    def from_dict(cls, d, source: str = "configuration") -> "TrainConfig":
+        """A configuration from nested plain values (a parsed file, a checkpoint's), every value checked
+        against its field's type; missing keys take their defaults. ``source`` (a file's name) starts every
+        error message but the default's."""
+        try:
+            return cls._from_dict(d, source)
+        except ConfigError as exc:
+            if source == "configuration" or str(exc).startswith(f"{source}: "):
+                raise
+            raise ConfigError(f"{source}: {exc}") from None
+
+    @classmethod
+    def _from_dict(cls, d, source: str) -> "TrainConfig":
+        if not isinstance(d, dict):
+            raise ConfigError(f"{source}: expected a mapping of sections, got {type(d).__name__}")
         kw = {}
+        hints = typing.get_type_hints(cls)
         for k, v in d.items():
-            if k not in sections:
-                raise ValueError(f"unknown config section or key {k!r}")
-            sub = {"data": DataConfig, "model": ModelConfig, "deepsim": DeepSimConfig, "train": TrainSection,
-                   "pool": PoolSection}.get(k)
-            if sub is None:
-                kw[k] = v
+            if k in SECTIONS:
+                if not isinstance(v, dict):
+                    raise ConfigError(f"{source}: [{k}] must be a mapping of keys, got {type(v).__name__}")
+                sub, sub_hints = SECTIONS[k], typing.get_type_hints(SECTIONS[k])
+                for key in v:
+                    if key not in sub_hints:
+                        raise ConfigError(f"{source}: unknown config key {k}.{key} (known: {', '.join(sub_hints)})")
+                kw[k] = sub(**{key: check_value(f"{k}.{key}", value, sub_hints[key]) for key, value in v.items()})
+            elif k in hints:
+                kw[k] = check_value(k, v, hints[k])
             else:
-                names = {f.name for f in dataclasses.fields(sub)}
-                unknown = set(v) - names
-                if unknown:
-                    raise ValueError(f"unknown keys in [{k}]: {', '.join(sorted(unknown))}")
-                kw[k] = sub(**v)
+                raise ConfigError(f"{source}: unknown config section or key {k!r} (known: {', '.join(hints)})")
         return cls(**kw)
+
+
+# ------------------------------------------------------------------------------------------ the type checker
+
+
+def _type_name(tp) -> str:
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is Literal:
+        return "one of " + ", ".join(map(str, args))
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join("null" if a is type(None) else _type_name(a) for a in args)
+    if origin is list:
+        return f"a list of {_type_name(args[0])}"
+    return {bool: "a boolean (true or false)", int: "an integer", float: "a number", str: "a string"}.get(tp, str(tp))
+
+
+def _fail(key: str, value, tp):
+    raise ConfigError(f"config key {key}: {value!r} is not {_type_name(tp)}")
+
+
+def check_value(key: str, value, tp):
+    """``value`` (already typed, as from YAML/JSON, or text, as from an override) as type ``tp``, or a
+    :class:`ConfigError` naming ``key``, the value and the type."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        if value is None or (isinstance(value, str) and value.lower() in ("null", "none")):
+            if type(None) in args:
+                return None
+            _fail(key, value, tp)
+        (inner,) = [a for a in args if a is not type(None)]
+        return check_value(key, value, inner)
+    if origin is Literal:
+        if value not in args:
+            _fail(key, value, tp)
+        return value
+    if origin is list:
+        items = value
+        if isinstance(value, str):
+            text = value.strip()
+            if text.startswith("["):
+                try:
+                    items = json.loads(text)
+                except ValueError:
+                    import yaml
+
+                    try:
+                        items = yaml.safe_load(text)
+                    except yaml.YAMLError:
+                        _fail(key, value, tp)
+            else:
+                items = [s.strip() for s in text.split(",")] if text else []
+        if not isinstance(items, (list, tuple)):
+            _fail(key, value, tp)
+        return [check_value(f"{key}[{i}]", v, args[0]) for i, v in enumerate(items)]
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "false"):
+            return value.lower() == "true"
+        _fail(key, value, tp)
+    if tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if isinstance(value, str):
+            try:
+                return int(value.strip())
+            except ValueError:
+                pass
+        _fail(key, value, tp)
+    if tp is float:
+        out = None
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            out = float(value)
+        elif isinstance(value, str):
+            try:
+                out = float(value.strip())
+            except ValueError:
+                pass
+        if out is None or not math.isfinite(out):
+            _fail(key, value, tp)
+        return out
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        _fail(key, value, tp)
+    raise TypeError(f"config key {key}: no checker for the field type {tp}")
+
+
+# ------------------------------------------------------------------------------------------ named configurations
+
+
+# Keys that older checkpoints may hold and that no longer exist (they had no effect on training).
+REMOVED_KEYS = {"train": ("eval_every",)}
 
 
 def checkpoint_config(checkpoint: dict) -> TrainConfig:
     """The configuration a checkpoint was trained with. Keys added since it was written take the value
-    that reproduces it rather than today's default (``model.skips``: the plain deconvolution head)."""
-    saved = checkpoint["config"]
-    return TrainConfig.from_dict({**saved, "model": {"skips": False, **saved.get("model", {})}})
+    that reproduces it rather than today's default (``model.skips``: the plain deconvolution head);
+    keys removed since (:data:`REMOVED_KEYS`) are dropped."""
+    saved = {k: dict(v) if isinstance(v, dict) else v for k, v in checkpoint["config"].items()}
+    for section, keys in REMOVED_KEYS.items():
+        for key in keys:
+            saved.get(section, {}).pop(key, None)
+    return TrainConfig.from_dict({**saved, "model": {"skips": False, **saved.get("model", {})}}, "checkpoint")
 
 
 def _paper(kind: str, test_split: str, lambda_o1: float, lambda_o2: float) -> TrainConfig:
@@ -182,44 +312,59 @@ def _named() -> dict[str, TrainConfig]:
 NAMED = _named()
 
 
-def _parse_value(text: str):
-    try:
-        return json.loads(text)
-    except ValueError:
-        return text
-
-
 def apply_overrides(cfg: TrainConfig, overrides: list[str]) -> TrainConfig:
+    """``cfg`` with ``section.key=value`` (or ``key=value`` for the top-level keys) overrides applied,
+    each value parsed by its field's type."""
     d = cfg.to_dict()
+    hints = typing.get_type_hints(TrainConfig)
     for item in overrides:
         if "=" not in item:
-            raise ValueError(f"override {item!r} is not section.key=value")
+            raise ConfigError(f"override {item!r} is not section.key=value")
         key, value = item.split("=", 1)
-        parts = key.split(".")
-        target = d
-        for p in parts[:-1]:
-            if p not in target or not isinstance(target[p], dict):
-                raise ValueError(f"unknown config section {p!r} in {key!r}")
-            target = target[p]
-        if parts[-1] not in target:
-            raise ValueError(f"unknown config key {key!r}")
-        target[parts[-1]] = _parse_value(value)
+        parts = key.strip().split(".")
+        if len(parts) == 1 and parts[0] in hints and parts[0] not in SECTIONS:
+            d[parts[0]] = check_value(parts[0], value, hints[parts[0]])
+            continue
+        if len(parts) != 2 or parts[0] not in SECTIONS:
+            raise ConfigError(f"unknown config key {key!r}: expected section.key with section one of "
+                              f"{', '.join(SECTIONS)}, or one of {', '.join(k for k in hints if k not in SECTIONS)}")
+        sub_hints = typing.get_type_hints(SECTIONS[parts[0]])
+        if parts[1] not in sub_hints:
+            raise ConfigError(f"unknown config key {key!r} (known in [{parts[0]}]: {', '.join(sub_hints)})")
+        d[parts[0]][parts[1]] = check_value(key, value, sub_hints[parts[1]])
     return TrainConfig.from_dict(d)
 
 
 def load_config(name_or_path: str, overrides: list[str] = ()) -> TrainConfig:
+    """A named configuration (:data:`NAMED`) or a JSON/YAML file, with ``overrides`` applied."""
     if name_or_path in NAMED:
-        cfg = NAMED[name_or_path]
+        cfg = TrainConfig.from_dict(NAMED[name_or_path].to_dict())  # a copy: NAMED stays as it is
     else:
         path = Path(name_or_path)
         if not path.is_file():
-            raise ValueError(f"no configuration {name_or_path!r}: not one of {', '.join(NAMED)} nor a file")
+            raise ConfigError(f"no configuration {name_or_path!r}: not one of {', '.join(NAMED)} nor a file")
         text = path.read_text()
-        if path.suffix in (".yml", ".yaml"):
-            import yaml
+        try:
+            if path.suffix in (".yml", ".yaml"):
+                import yaml
 
-            data = yaml.safe_load(text)
-        else:
-            data = json.loads(text)
-        cfg = TrainConfig.from_dict(data)
+                data = yaml.safe_load(text)
+            else:
+                data = json.loads(text)
+        except Exception as exc:  # noqa: BLE001 - yaml.YAMLError or ValueError: one line either way
+            raise ConfigError(f"{path}: not valid {'YAML' if path.suffix in ('.yml', '.yaml') else 'JSON'}: "
+                              f"{str(exc).splitlines()[0]}") from None
+        cfg = TrainConfig.from_dict(data, str(path))
     return apply_overrides(cfg, list(overrides))
+
+
+def config_diff(old: TrainConfig, new: TrainConfig) -> list[str]:
+    """``section.key: old -> new`` for every value that differs."""
+    a, b = old.to_dict(), new.to_dict()
+    out = []
+    for k in b:
+        if isinstance(b[k], dict):
+            out += [f"{k}.{kk}: {a[k].get(kk)!r} -> {b[k][kk]!r}" for kk in b[k] if a[k].get(kk) != b[k][kk]]
+        elif a.get(k) != b[k]:
+            out.append(f"{k}: {a.get(k)!r} -> {b[k]!r}")
+    return out
