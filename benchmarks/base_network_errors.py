@@ -24,11 +24,10 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import trainer  # noqa: E402,F401  (sets MUJOCO_GL before MuJoCo loads)
-from trainer.batches import ObjectTable, make_batch  # noqa: E402
-from trainer.evaluate_cli import load_checkpoint_models  # noqa: E402
+from trainer.batches import make_batch  # noqa: E402
+from trainer.factory import load_samples, load_trained, object_table  # noqa: E402
 from trainer.losses import symmetric_rotation_error  # noqa: E402
-from trainer.models.base import N_HAND, default_threads  # noqa: E402
-from trainer.train import load_split  # noqa: E402
+from trainer.models.base import N_HAND  # noqa: E402
 
 
 def main() -> None:
@@ -38,12 +37,12 @@ def main() -> None:
     ap.add_argument("--split", default="train")
     ap.add_argument("--num", type=int, default=300)
     args = ap.parse_args()
-    default_threads()
-    cfg, _, net, _ = load_checkpoint_models(Path(args.checkpoint))
+    trained = load_trained(Path(args.checkpoint))
+    cfg, net = trained.cfg, trained.net
     if args.data:
         cfg.data.root = args.data
-    samples = load_split(cfg, args.split, None)[: args.num]
-    table = ObjectTable(sorted({s.obj_name for s in samples}), cfg.data.ycb_root, cfg.deepsim.sdf_resolution)
+    samples = load_samples(cfg, args.split, args.num)
+    table = object_table(cfg, samples)
     net.eval()
     px, dz, droot, rot, rot_gt, idx = [], [], [], [], [], []
     with torch.no_grad():

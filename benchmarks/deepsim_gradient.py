@@ -24,10 +24,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import trainer  # noqa: E402,F401  (sets MUJOCO_GL before MuJoCo loads)
 from protocol import get_profile  # noqa: E402
 from trainer import evaluate as ev  # noqa: E402
-from trainer.batches import ObjectTable  # noqa: E402
-from trainer.evaluate_cli import _FeatureContext, load_checkpoint_models  # noqa: E402
+from trainer.factory import load_samples, load_trained, object_table  # noqa: E402
 from trainer.pool import PoolOptions, SimPool  # noqa: E402
-from trainer.train import load_split  # noqa: E402
 
 
 def main() -> None:
@@ -37,18 +35,19 @@ def main() -> None:
     ap.add_argument("--local-workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
-    cfg, hand, net, deepsim = load_checkpoint_models(Path(args.checkpoint))
+    trained = load_trained(Path(args.checkpoint))
+    cfg, hand, deepsim = trained.cfg, trained.hand, trained.deepsim
     if deepsim is None:
         raise SystemExit(f"{args.checkpoint}: a run without DeepSim")
-    samples = load_split(cfg, cfg.data.test_split, cfg.data.max_test_samples)
-    table = ObjectTable(sorted({s.obj_name for s in samples}), cfg.data.ycb_root, cfg.deepsim.sdf_resolution)
-    pred = ev.predict(net, samples, table, cfg.model.image_size)
-    ctx = _FeatureContext(table, hand)
+    samples = load_samples(cfg, cfg.data.test_split, cfg.data.max_test_samples)
+    table = object_table(cfg, samples)
+    pred = ev.predict(trained.net, samples, table, cfg.model.image_size)
+    features = trained.features(table)
     t = lambda k: torch.tensor(pred[k], dtype=torch.float32)  # noqa: E731
     trans = t("obj_trans").requires_grad_(True)
     verts = t("hand_verts").requires_grad_(True)
     idx = torch.tensor([table.index[str(n)] for n in pred["obj_name"]])
-    sd_hat = deepsim.predict_sd(ctx.features(verts, t("root"), t("obj_rot"), trans, idx))
+    sd_hat = deepsim.predict_sd(features(verts, t("root"), t("obj_rot"), trans, idx))
     grad, grad_v = torch.autograd.grad(sd_hat.sum(), [trans, verts])
     grad_v = grad_v.double().numpy()
     unit_v = grad_v / np.linalg.norm(grad_v, axis=2).max(axis=1)[:, None, None].clip(min=1e-12)
@@ -65,9 +64,7 @@ def main() -> None:
     topology = hand.topology()
     sd = {}
     with SimPool(PoolOptions(local_workers=args.local_workers)) as pool:
-        pool.add_asset(topology)
-        for m in table.models:
-            pool.add_asset(m.as_asset())
+        pool.add_assets(topology, *table.assets())
         for name, d in moves.items():
             moved = dict(pred, **d)
             res = ev.simulate(pool, moved, topology, table, profile)

@@ -194,16 +194,17 @@ def main() -> None:
     sd_e = np.array([exact[i].displacement_m for i in ok])
     sd_f = np.array([fast[i].displacement_m for i in ok])
     d = np.abs(sd_f - sd_e)
-    agree = np.mean((sd_e < 0.01) == (sd_f < 0.01))
+    thr = DEEPSIMHO_V1.stable_threshold_m
+    agree = np.mean((sd_e < thr) == (sd_f < thr))
     resid = np.array([fast[i].timing_s["rigid_fit_residual_m"] for i in ok])
     print(f"\nfast vs exact on {len(ok)} rows: stable label agrees on {100 * agree:.1f}%; |dSD| median "
           f"{1e3 * np.median(d):.3f} mm, p95 {1e3 * np.percentile(d, 95):.3f} mm, max {1e3 * d.max():.2f} mm; "
           f"rigid fit residual median {1e3 * np.median(resid):.3f} mm, max {1e3 * resid.max():.3f} mm")
     sd_b = np.array([base[i][0] for i in ok])
-    agree_b = np.mean((sd_b < 0.01) == (sd_e < 0.01))
+    agree_b = np.mean((sd_b < thr) == (sd_e < thr))
     print(f"baseline vs exact (sanity): stable label agrees on {100 * agree_b:.1f}%; "
           f"|dSD| median {1e3 * np.median(np.abs(sd_b - sd_e)):.3f} mm (OBJ text rounds the geometry)")
-    stable = np.mean(sd_e < 0.01)
+    stable = np.mean(sd_e < thr)
     print(f"stable rows (exact): {100 * stable:.1f}%")
 
 

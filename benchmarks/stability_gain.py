@@ -43,8 +43,7 @@ import trainer  # noqa: E402,F401  (sets MUJOCO_GL before MuJoCo loads)
 from protocol import get_profile  # noqa: E402
 from trainer.config import load_config  # noqa: E402
 from trainer.data.synth import generate  # noqa: E402
-from trainer.evaluate import format_table, write_json  # noqa: E402
-from trainer.evaluate_cli import evaluate_checkpoint  # noqa: E402
+from trainer.evaluate import evaluate_checkpoint, format_table, write_json  # noqa: E402
 from trainer.hand import load_hand  # noqa: E402
 from trainer.plots import plot_sd_histograms  # noqa: E402
 from trainer.pool import PoolOptions, SimPool  # noqa: E402
@@ -143,7 +142,7 @@ def main() -> None:
                 if done is None:
                     shutil.copy(out / "base" / "checkpoint.pt", d / "checkpoint.pt")
                     tr = train(cfg, resume=True, log_fn=log, pool=pool if cfg.train.use_deepsim else None)
-                    history, clock = tr.history, tr.clock
+                    history, clock = tr.state.history, tr.state.clock
                 else:
                     log(f"{name}: reusing the finished run in {d}")
                     history, clock = done["history"], done["clock"]

@@ -8,8 +8,11 @@ import pytest
 import torch
 
 from protocol import SimResult
-from trainer.config import apply_overrides, load_config
-from trainer.train import group_labels, stability_mask, train
+from trainer import algorithm
+from trainer.algorithm import group_labels, stability_mask
+from trainer.config import ConfigError, apply_overrides, load_config
+from trainer.factory import build_run
+from trainer.train import train
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -34,22 +37,20 @@ def tiny_config(root, out, *over):
 def test_two_iterations_of_algorithm_1_end_to_end(tiny_synth, tmp_path, pool):
     root, _ = tiny_synth
     cfg = tiny_config(root, tmp_path / "run")
-    from trainer.train import Trainer
-
-    before = {k: v.clone() for k, v in Trainer(cfg).deepsim.state_dict().items()}  # same seed, same init
+    before = {k: v.clone() for k, v in build_run(cfg).deepsim.state_dict().items()}  # same seed, same init
     tr = train(cfg, resume=False, pool=pool)
-    assert tr.step == 2
-    rows = [r for r in tr.history if "deepsim_loss" in r]
+    assert tr.state.step == 2
+    rows = [r for r in tr.state.history if "deepsim_loss" in r]
     assert len(rows) == 2  # both batches went through DeepSim's and the base network's updates
     for r in rows:
         for k in ("loss", "hand", "o2", "ordinal", "uvd", "deepsim_loss", "stability_pred_sd"):
             assert np.isfinite(r[k]), (k, r)
         assert 0.0 <= r["mask_fraction"] <= 1.0 and 0.0 <= r["waited_fraction"] <= 1.0
-    after = tr.deepsim.state_dict()
+    after = tr.run.deepsim.state_dict()
     assert any(not torch.equal(before[k], after[k]) for k in before)
-    assert len(tr.labeller.cache) > 0  # ground truth and predictions were labelled and cached
+    assert len(tr.run.labels.cache) > 0  # ground truth and predictions were labelled and cached
     # the pretrained IK network is kept in the machine's cache for the next run with the same hand
-    assert list((Path(os.environ["DEEPSIMHO_CACHE_DIR"]) / "ik").glob(f"ik-{tr.hand.name}-*-60.pt"))
+    assert list((Path(os.environ["DEEPSIMHO_CACHE_DIR"]) / "ik").glob(f"ik-{tr.run.hand.name}-*-60.pt"))
 
 
 def _result(sd, stable=None, status="ok"):
@@ -83,10 +84,10 @@ def test_resume_gives_the_same_weights_as_an_uninterrupted_run(tiny_synth, tmp_p
     straight = train(tiny_config(root, tmp_path / "a", *over), resume=False, pool=pool)
     cfg_b = tiny_config(root, tmp_path / "b", *over)
     first = train(cfg_b, resume=False, until=3, pool=pool)
-    assert first.step == 3 and (tmp_path / "b" / "checkpoint.pt").exists()
+    assert first.state.step == 3 and (tmp_path / "b" / "checkpoint.pt").exists()
     resumed = train(cfg_b, resume=True, pool=pool)
-    assert resumed.step == straight.step == 6
-    for a, b in ((straight.net, resumed.net), (straight.deepsim, resumed.deepsim)):
+    assert resumed.state.step == straight.state.step == 6
+    for a, b in ((straight.run.net, resumed.run.net), (straight.run.deepsim, resumed.run.deepsim)):
         for (k, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items()):
             torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-6, msg=k)
 
@@ -98,22 +99,21 @@ def test_the_gate_pauses_the_stability_loss_while_deepsim_is_wrong(tiny_synth, t
     for gate, paused in ((1e-6, True), (1e6, False)):
         tr = train(tiny_config(root, tmp_path / f"gate{gate:g}", f"train.stability_gate_ae_mm={gate}"), resume=False,
                    pool=pool)
-        rows = [r for r in tr.history if "stability_gated" in r]
+        rows = [r for r in tr.state.history if "stability_gated" in r]
         assert len(rows) == 2 and all(r["stability_gated"] == float(paused) for r in rows)
         assert all(np.isfinite(r["deepsim_ae_pred_ema_mm"]) and r["deepsim_ae_pred_ema_mm"] > 0 for r in rows)
         if paused:
             assert all("stab_grad_norm" not in r for r in rows)
         else:
             assert all("stab_grad_norm" in r for r in rows if r["mask_fraction"] > 0)
-    from trainer.train import Trainer
-
-    with pytest.raises(ValueError, match="stability_grad_to"):
-        Trainer(tiny_config(root, tmp_path / "bad", "train.stability_grad_to=hand"))
-    with pytest.raises(ValueError, match="stability_grad must be deepsim or finite_difference"):
-        Trainer(tiny_config(root, tmp_path / "bad2", "train.stability_grad=finite-difference"))
+    with pytest.raises(ConfigError, match="train.stability_grad_to: 'hand' is not one of hand_and_object, object"):
+        tiny_config(root, tmp_path / "bad", "train.stability_grad_to=hand")
+    with pytest.raises(ConfigError, match="train.stability_grad: 'finite-difference' is not one of deepsim, "
+                                          "finite_difference"):
+        tiny_config(root, tmp_path / "bad2", "train.stability_grad=finite-difference")
     both = train(tiny_config(root, tmp_path / "both", "train.stability_grad_to=hand_and_object"), resume=False,
                  pool=pool)  # the paper's path (the synthetic CPU default is object)
-    rows = [r for r in both.history if "loss" in r]
+    rows = [r for r in both.state.history if "loss" in r]
     assert len(rows) == 2 and all(np.isfinite(r["loss"]) for r in rows)
     assert all(np.isfinite(r["stab_grad_norm"]) for r in rows if "stab_grad_norm" in r)
 
@@ -121,14 +121,12 @@ def test_the_gate_pauses_the_stability_loss_while_deepsim_is_wrong(tiny_synth, t
 def test_the_object_only_stability_gradient_holds_the_hand(tiny_synth, tmp_path):
     """stability_grad_to=object: DeepSim's SD reaches the object's pose and not the hand mesh or root;
     hand_and_object (the paper): it reaches both. DeepSim's own weights get no gradient either way."""
-    from trainer.train import Trainer
-
     root, _ = tiny_synth
     for mode in ("object", "hand_and_object"):
-        tr = Trainer(tiny_config(root, tmp_path / mode, f"train.stability_grad_to={mode}"))
+        tr = build_run(tiny_config(root, tmp_path / mode, f"train.stability_grad_to={mode}"))
         b = tr.batcher.batch(0)
         out = tr.net(b.images, b.K)
-        sd = tr.predicted_sd(out, b.obj_index)
+        sd = algorithm.predicted_sd(tr, out, b.obj_index)
         assert sd.shape == (len(b),) and torch.isfinite(sd).all()
         g_verts, g_root, g_trans = torch.autograd.grad(sd.sum(), [out.verts, out.root, out.obj_trans],
                                                        allow_unused=True)
@@ -147,23 +145,21 @@ def test_the_contact_loss_pulls_a_lost_object_back_where_the_ground_truth_is_sta
     gradient moves the object back toward the hand, not the hand (stability_grad_to=object)."""
     from types import SimpleNamespace
 
-    from trainer.train import Trainer
-
     root, _ = tiny_synth
-    tr = Trainer(tiny_config(root, tmp_path / "c", "train.lambda_contact=100"))
+    tr = build_run(tiny_config(root, tmp_path / "c", "train.lambda_contact=100"))
     b = tr.batcher.batch(0)
     stable = torch.tensor([bool(s) for s in b.gt_stable])
     assert stable.any() and not stable.all()
     root_joint = b.joints[:, 0]
     gt = SimpleNamespace(verts=b.verts, root=root_joint, obj_rot=b.obj_rot, obj_trans=b.obj_trans)
     terms = {}
-    assert tr.contact_loss(gt, b, terms).item() <= tr.cfg.train.contact_margin_m
+    assert algorithm.contact_loss(tr, gt, b, terms).item() <= tr.cfg.train.contact_margin_m
     away = torch.tensor([0.3, 0.0, 0.0])
     verts = b.verts.clone().requires_grad_()
     trans = (b.obj_trans + away).requires_grad_()
     terms = {}
-    loss = tr.contact_loss(SimpleNamespace(verts=verts, root=root_joint, obj_rot=b.obj_rot, obj_trans=trans), b,
-                           terms)
+    loss = algorithm.contact_loss(tr, SimpleNamespace(verts=verts, root=root_joint, obj_rot=b.obj_rot,
+                                                      obj_trans=trans), b, terms)
     assert terms["contact_lost"] == pytest.approx(stable.float().mean().item())
     assert 0.15 < loss.item() < 0.3 + tr.cfg.train.contact_margin_m
     g_trans, g_verts = torch.autograd.grad(loss, [trans, verts], allow_unused=True)
@@ -175,19 +171,19 @@ def test_the_contact_loss_pulls_a_lost_object_back_where_the_ground_truth_is_sta
 def test_the_baseline_has_no_deepsim_and_the_ablation_logs_gradient_norms(tiny_synth, tmp_path, pool):
     root, _ = tiny_synth
     base = train(tiny_config(root, tmp_path / "base", "train.use_deepsim=false"), resume=False)
-    assert base.labeller is None and all("deepsim_loss" not in r for r in base.history)
+    assert base.run.labels is None and all("deepsim_loss" not in r for r in base.state.history)
     fd = train(tiny_config(root, tmp_path / "fd", "train.stability_grad=finite_difference", "train.joint_steps=1"),
                resume=False, pool=pool)
-    rows = [r for r in fd.history if "stab_grad_norm" in r]
+    rows = [r for r in fd.state.history if "stab_grad_norm" in r]
     assert rows and all(np.isfinite(r["stab_grad_norm"]) or r["mask_fraction"] == 0 for r in rows)
 
 
 def test_evaluate_prints_the_papers_table(tiny_synth, tmp_path, pool):
-    from trainer.evaluate import format_table
-    from trainer.evaluate_cli import evaluate_checkpoint, evaluate_predictions
+    from trainer.evaluate import evaluate_checkpoint, evaluate_predictions, format_table
+
     root, _ = tiny_synth
     tr = train(tiny_config(root, tmp_path / "run", "train.joint_steps=1"), resume=False, pool=pool)
-    m, pred = evaluate_checkpoint(tr.out / "checkpoint.pt", pool, save_predictions=str(tmp_path / "pred.npz"))
+    m, pred = evaluate_checkpoint(tr.checkpoint, pool, save_predictions=str(tmp_path / "pred.npz"))
     again = evaluate_predictions(str(tmp_path / "pred.npz"), pool)
     for k in ("MJE_cm", "MCE_cm", "SMCE_cm", "CP_pct", "PD_cm", "SD_cm", "SR_pct", "AE_mm"):
         assert k in m and m[k] is not None
@@ -204,7 +200,7 @@ def test_configs_and_overrides():
     assert {load_config(n).train.stability_grad_to for n in ("dexycb", "ho3d")} == {"hand_and_object"}
     c = apply_overrides(load_config("synthetic-cpu"), ["train.lr=0.01", "deepsim.variant=lstm_t"])
     assert c.train.lr == 0.01 and c.deepsim.variant == "lstm_t"
-    with pytest.raises(ValueError, match="unknown config key"):
+    with pytest.raises(ConfigError, match="unknown config key"):
         apply_overrides(c, ["train.nope=1"])
 
 
@@ -229,4 +225,6 @@ def test_the_lateral_connections_carry_the_stride_4_stage_to_the_heatmaps():
         assert (not torch.allclose(moved, full.uvd)) == skips
     # a checkpoint written before the option existed had the plain head; today's default is the laterals
     assert checkpoint_config({"config": {"model": {}}}).model.skips is False
+    # a key that no longer exists in a checkpoint written before its removal is dropped, not refused
+    assert checkpoint_config({"config": {"train": {"eval_every": 0, "lr": 0.5}}}).train.lr == 0.5
     assert load_config("synthetic-cpu").model.skips and not load_config("dexycb").model.skips

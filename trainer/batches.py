@@ -35,6 +35,13 @@ class ObjectTable:
         self.symmetries = torch.tensor(sym, dtype=torch.float32)
         self.corners = torch.tensor(np.stack([m.corners for m in self.models]), dtype=torch.float32)
 
+    def assets(self) -> list:
+        """The objects' meshes as simulation assets (``protocol.ObjectMesh``), to serve to workers."""
+        return [m.as_asset() for m in self.models]
+
+    def model_of(self, name: str) -> ObjectModel:
+        return self.models[self.index[str(name)]]
+
 
 @dataclass
 class Batch:

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from protocol import HandTopology, SimJob, SimProfile
+from protocol import DEFAULT_PROFILE_NAME, HandTopology, SimJob, SimProfile, get_profile
 
 from .batches import ObjectTable, make_batch
 
@@ -30,10 +30,17 @@ TABLE_KEYS = [("MJE_cm", "MJE (cm)"), ("MCE_cm", "MCE (cm)"), ("SMCE_cm", "SMCE 
               ("PD_cm", "PD (cm)"), ("SD_cm", "SD (cm)"), ("SR_pct", "SR (%)"), ("AE_mm", "AE (mm)")]
 
 
+def _bar(total: int, desc: str, unit: str):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit=unit, leave=False, disable=None)  # a bar on a terminal only
+
+
 def predict(net, samples, table: ObjectTable, image_size: int, batch_size: int = 32) -> dict[str, np.ndarray]:
+    """The network's predictions for ``samples`` (eval mode, crops without jitter), as numpy arrays."""
     net.eval()
     out = {k: [] for k in ("hand_verts", "joints3d", "root", "obj_rot", "obj_trans")}
-    with torch.no_grad():
+    with torch.no_grad(), _bar(len(samples), "predict", "img") as bar:
         for start in range(0, len(samples), batch_size):
             idx = list(range(start, min(start + batch_size, len(samples))))
             b = make_batch(samples, idx, table, image_size, 0.0, None)
@@ -41,6 +48,7 @@ def predict(net, samples, table: ObjectTable, image_size: int, batch_size: int =
             for k, v in (("hand_verts", o.verts), ("joints3d", o.joints), ("root", o.root), ("obj_rot", o.obj_rot),
                          ("obj_trans", o.obj_trans)):
                 out[k].append(v.double().numpy())
+            bar.update(len(idx))
     pred = {k: np.concatenate(v) for k, v in out.items()}
     pred["obj_name"] = np.array([s.obj_name for s in samples])
     pred["gt_joints3d"] = np.stack([s.joints3d for s in samples])
@@ -50,12 +58,15 @@ def predict(net, samples, table: ObjectTable, image_size: int, batch_size: int =
 
 
 def simulate(labeller, pred: dict, topology: HandTopology, table: ObjectTable, profile: SimProfile):
-    jobs = []
-    for i in range(len(pred["obj_name"])):
-        obj = table.models[table.index[str(pred["obj_name"][i])]]
-        jobs.append(SimJob(f"eval-{i}", pred["hand_verts"][i], topology.hash, obj.hash, pred["obj_rot"][i],
-                           pred["obj_trans"][i], profile.name, profile.hash))
-    return [f.result() for f in labeller.submit_many(jobs)]
+    """The simulator's results for every prediction, in order (``labeller``: a pool or a CachedLabeller)."""
+    jobs = [SimJob.of(f"eval-{i}", hand_verts=pred["hand_verts"][i], hand=topology,
+                      obj=table.model_of(pred["obj_name"][i]).hash, obj_rot=pred["obj_rot"][i],
+                      obj_trans=pred["obj_trans"][i], profile=profile) for i in range(len(pred["obj_name"]))]
+    futures = labeller.submit_many(jobs)
+    with _bar(len(futures), "simulate", "cfg") as bar:
+        for f in futures:
+            f.add_done_callback(lambda _: bar.update(1))
+        return [f.result() for f in futures]
 
 
 def accuracy_metrics(pred: dict, table: ObjectTable) -> dict[str, float]:
@@ -80,15 +91,13 @@ def physics(results) -> dict[str, float]:
     from simworker.report import physics_metrics
     from simworker.results import results_to_arrays
 
-    from protocol import get_profile
-
     prof = get_profile(results[0].profile) if results and results[0].profile else None
     arrays = results_to_arrays(results, prof) if prof else None
     return physics_metrics(arrays) if arrays is not None else {}
 
 
-def deepsim_error(deepsim, trainer_like, pred: dict, results) -> float | None:
-    """AE in mm on the predictions, or None without DeepSim."""
+def deepsim_error(deepsim, features, table: ObjectTable, pred: dict, results) -> float | None:
+    """AE in mm on the predictions, or None without DeepSim (``features``: a DeepSimFeatures)."""
     if deepsim is None:
         return None
     from .models.deepsim import SD_CLAMP_M
@@ -97,9 +106,9 @@ def deepsim_error(deepsim, trainer_like, pred: dict, results) -> float | None:
     if not ok.any():
         return None
     t = lambda k: torch.tensor(pred[k][ok], dtype=torch.float32)  # noqa: E731
-    idx = torch.tensor([trainer_like.table.index[str(n)] for n in pred["obj_name"][ok]])
+    idx = torch.tensor([table.index[str(n)] for n in pred["obj_name"][ok]])
     with torch.no_grad():
-        f = trainer_like.features(t("hand_verts"), t("root"), t("obj_rot"), t("obj_trans"), idx)
+        f = features(t("hand_verts"), t("root"), t("obj_rot"), t("obj_trans"), idx)
         sd_hat = deepsim.predict_sd(f).numpy()
     sd = np.array([r.displacement_m for r in results])[ok]
     return 1e3 * float(np.abs(sd_hat - np.minimum(sd, SD_CLAMP_M)).mean())
@@ -117,3 +126,44 @@ def format_table(rows: dict[str, dict]) -> str:
 
 def write_json(path: str | Path, rows: dict) -> None:
     Path(path).write_text(json.dumps(rows, indent=2) + "\n")
+
+
+# ------------------------------------------------------------------------------------------ whole evaluations
+
+
+def evaluate_checkpoint(checkpoint: str | Path, pool, data: str | None = None, split: str | None = None,
+                        save_predictions: str | None = None) -> tuple[dict, dict]:
+    """(metrics, predictions) of a checkpoint on a split (default: its configuration's test split),
+    simulated through ``pool``."""
+    from .factory import load_samples, load_trained, object_table
+
+    tr = load_trained(checkpoint)
+    cfg = tr.cfg
+    if data:
+        cfg.data.root = data
+    samples = load_samples(cfg, split or cfg.data.test_split, cfg.data.max_test_samples)
+    table = object_table(cfg, samples)
+    pred = predict(tr.net, samples, table, cfg.model.image_size)
+    topology = tr.hand.topology()
+    pool.add_assets(topology, *table.assets())
+    results = simulate(pool, pred, topology, table, get_profile(cfg.pool.profile))
+    metrics = {**accuracy_metrics(pred, table), **physics(results)}
+    metrics["AE_mm"] = deepsim_error(tr.deepsim, tr.features(table), table, pred, results)
+    pred["sim_displacement_m"] = np.array([r.displacement_m for r in results])
+    if save_predictions:
+        np.savez(save_predictions, **pred, hand_faces=tr.hand.faces.numpy(), hand_parts=tr.hand.parts.numpy())
+    return metrics, pred
+
+
+def evaluate_predictions(path: str, pool, profile_name: str = DEFAULT_PROFILE_NAME) -> dict:
+    """The table for a PREDICTIONS.npz file (see the module docstring), simulated through ``pool``."""
+    with np.load(path, allow_pickle=False) as d:
+        pred = {k: d[k] for k in d.files}
+    for k in ("hand_verts", "hand_faces", "hand_parts", "obj_name", "obj_rot", "obj_trans"):
+        if k not in pred:
+            raise ValueError(f"{path}: missing array {k!r}")
+    table = ObjectTable(sorted({str(n) for n in pred["obj_name"]}))
+    topology = HandTopology(pred["hand_faces"], pred["hand_parts"])
+    pool.add_assets(topology, *table.assets())
+    results = simulate(pool, pred, topology, table, get_profile(profile_name))
+    return {**(accuracy_metrics(pred, table) if "joints3d" in pred else {}), **physics(results)}

@@ -84,3 +84,28 @@ def heatmap_loss(prob_uv, prob_z, uvd_gt, image_size: float, depth_radius_m: flo
     ce_uv = -(target * torch.log(prob_uv.clamp(min=1e-12))).sum((-1, -2)).mean()
     ce_z = -(gz * torch.log(prob_z.clamp(min=1e-12))).sum(-1).mean()
     return (ce_uv + ce_z) / np.log(h * w)
+
+
+def accuracy_terms(out, b, table, image_size: int, depth_radius_m: float) -> dict[str, torch.Tensor]:
+    """Every accuracy term of the base network's output ``out`` (``models.base.BaseOutput``) against the
+    batch ``b`` (``batches.Batch``) whose objects are in ``table``: hand, o1, o2, ordinal, uvd, heatmap,
+    and rot (logged only: detached)."""
+    corners, sym = table.corners[b.obj_index], table.symmetries[b.obj_index]
+    terms = {"hand": mean_distance(out.joints, b.joints) + mean_distance(out.mesh_joints, b.joints)}
+    if b.verts is not None:
+        terms["hand"] = terms["hand"] + mean_distance(out.verts, b.verts)
+    terms["o1"] = corner_loss(corners, out.obj_rot, out.obj_trans, b.obj_rot, b.obj_trans)
+    terms["o2"] = symmetric_corner_error(corners, out.obj_rot, out.obj_trans, b.obj_rot, b.obj_trans, sym).mean()
+    # The rotation error in radians, which shows a rotation head that ignores the image (docs/training.md).
+    terms["rot"] = symmetric_rotation_error(out.obj_rot.detach(), b.obj_rot, sym).mean()
+    pc, gc = posed_corners(corners, out.obj_rot, out.obj_trans), posed_corners(corners, b.obj_rot, b.obj_trans)
+    terms["ordinal"] = ordinal_depth_loss(out.joints[..., 2], pc[..., 2], b.joints[..., 2], gc[..., 2])
+    terms["uvd"] = uvd_loss(out.uvd, b.uvd, image_size, depth_radius_m, out.root_depth_m, b.joints[:, 0, 2])
+    terms["heatmap"] = heatmap_loss(out.prob_uv, out.prob_z, b.uvd, image_size, depth_radius_m)
+    return terms
+
+
+def accuracy_loss(terms: dict[str, torch.Tensor], t) -> torch.Tensor:
+    """The weighted sum of :func:`accuracy_terms` with the ``[train]`` section's lambdas."""
+    return (t.lambda_h * terms["hand"] + t.lambda_o1 * terms["o1"] + t.lambda_o2 * terms["o2"]
+            + t.lambda_d * terms["ordinal"] + t.lambda_uvd * terms["uvd"] + t.lambda_heatmap * terms["heatmap"])

@@ -56,13 +56,19 @@ def plot_history(history: list[dict], out_dir: str | Path) -> list[Path]:
     return paths
 
 
-def plot_sd_histograms(sds: dict[str, np.ndarray], path: str | Path) -> Path:
+def plot_sd_histograms(sds: dict[str, np.ndarray], path: str | Path, threshold_m: float | None = None) -> Path:
+    """Histograms of simulated SDs; the dashed line is the stability threshold (default: the default
+    profile's)."""
+    if threshold_m is None:
+        from protocol import DEEPSIMHO_V1
+
+        threshold_m = DEEPSIMHO_V1.stable_threshold_m
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 4))
     bins = np.concatenate([[0], np.logspace(-3.5, 0, 30)])
     for name, sd in sds.items():
         ax.hist(np.clip(sd[np.isfinite(sd)], 0, 1), bins=bins, histtype="step", lw=1.5, label=name)
-    ax.axvline(0.01, color="k", ls="--", lw=1, label="1 cm (stable)")
+    ax.axvline(threshold_m, color="k", ls="--", lw=1, label=f"{100 * threshold_m:g} cm (stable)")
     ax.set_xscale("symlog", linthresh=1e-3)
     ax.set_xlabel("simulated displacement SD (m)")
     ax.set_ylabel("samples")

@@ -20,7 +20,6 @@ relative to the hand root from a heatmap").
 from __future__ import annotations
 
 import logging
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -168,10 +167,3 @@ class BaseNet(nn.Module):
     def head_parameters(self):
         skip = {id(p) for p in self.encoder.parameters()} | {id(p) for p in self.hand.parameters()}
         return [p for p in self.parameters() if id(p) not in skip]
-
-
-def default_threads() -> None:
-    """Use every core for the optimiser. Needed in any process that imported ``simworker``: it sets
-    ``OMP_NUM_THREADS=1`` for the simulation workers before numpy loads, which torch also obeys."""
-    n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    torch.set_num_threads(max(1, n or 1))

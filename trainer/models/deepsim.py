@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..geometry import SDFGrid, matrix_to_rot6d, points_to_mesh_signed_distance
+from ..geometry import SDFGrid, matrix_to_rot6d, points_to_mesh_signed_distance, vertex_faces
 
 SD_CLAMP_M = 0.2
 # Features are metres; scale them to O(1) for the MLP, and clip distances to the near field.
@@ -78,6 +78,22 @@ def deepsim_features(hand_verts: torch.Tensor, root: torch.Tensor, obj_rot: torc
         clip(sd_h2o),
         clip(sd_o2h),
     ], dim=1)
+
+
+class DeepSimFeatures:
+    """DeepSim's input for configurations of one hand mesh topology and a table of objects: call it with
+    hand_verts (B, V, 3), root (B, 3), obj_rot (B, 3, 3), obj_trans (B, 3), obj_index (B,) (camera frame,
+    metres) for the (B, 4V + 4P) features of :func:`deepsim_features`. The one adapter that training,
+    evaluation and the benchmarks share."""
+
+    def __init__(self, objects: list[ObjectGeometry], hand_faces: torch.Tensor, n_hand_verts: int):
+        self.objects = objects
+        self.hand_faces = hand_faces
+        self.vert_faces = vertex_faces(hand_faces, n_hand_verts)
+
+    def __call__(self, hand_verts, root, obj_rot, obj_trans, obj_index) -> torch.Tensor:
+        return deepsim_features(hand_verts, root, obj_rot, obj_trans, obj_index, self.objects, self.hand_faces,
+                                self.vert_faces)
 
 
 @dataclass

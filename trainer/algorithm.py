@@ -1,0 +1,378 @@
+"""DeepSimHO's Algorithm 1, as one loop: :func:`algorithm_1`. Its steps are the functions below it.
+
+The stages, by step (``[train]`` in the configuration):
+
+0. ``base`` (``base_steps``): the base network on the accuracy losses alone. The paper starts from a
+   pretrained base network (ArtiBoost); on the synthetic CPU configuration it is trained here.
+1. ``warmup`` (``warmup_steps``): DeepSim alone, learning from simulator labels of three groups per
+   batch: the base network's predictions, perturbed predictions (object translation + N(0, 5 cm) per
+   axis and a random rotation) and the ground truth.
+2. ``joint`` (``joint_steps``): Algorithm 1. Per batch: label the three groups, update DeepSim on all of
+   them, then update the base network with the accuracy losses plus lambda_s times DeepSim's predicted
+   SD on the samples whose ground truth is stable and where DeepSim and the simulator agree about the
+   stability threshold. The image encoder is frozen in this stage. With ``use_deepsim=False`` the same
+   stage trains on the accuracy losses alone (the paper's "w/o DeepSim" baseline).
+
+No waiting: a batch's labels are requested ``lookahead`` steps before they are used, so the workers
+simulate while the optimiser works; the batch carries the stage decided at its own step. Randomness is
+drawn from generators seeded by (seed, step), so a run stopped at a checkpoint and resumed continues
+exactly as if it had not stopped (:class:`TrainState` is all that changes between steps, besides the
+networks, the optimisers and DeepSim's replay buffer).
+"""
+
+from __future__ import annotations
+
+import collections
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from protocol import STATUS_OK, SimJob, SimResult, packb, unpackb
+
+from .batches import Batch
+from .factory import Run
+from .geometry import random_rotations
+from .losses import accuracy_loss, accuracy_terms
+from .models.base import BaseOutput
+from .models.deepsim import SD_CLAMP_M, SimTargets, object_sdf_at
+
+BASE, WARMUP, JOINT = "base", "warmup", "joint"
+GROUPS = ("pred", "perturbed", "gt")  # the three label groups of a batch, in this order
+
+
+def stage_at(t, step: int) -> str:
+    """The stage of ``step`` under the ``[train]`` section ``t``."""
+    if step < t.base_steps:
+        return BASE
+    return WARMUP if step < t.base_steps + t.warmup_steps else JOINT
+
+
+# ------------------------------------------------------------------------------------------ state
+
+
+@dataclass(eq=False)
+class Pending:
+    """A batch whose three groups went to the simulator and whose updates are still to come."""
+
+    step: int
+    stage: str
+    batch: Batch | None  # rebuilt from (seed, step) after a resume; not saved
+    verts: torch.Tensor  # (3B, V, 3) the three groups, in GROUPS order
+    root: torch.Tensor  # (3B, 3)
+    obj_rot: torch.Tensor
+    obj_trans: torch.Tensor
+    obj_index: torch.Tensor
+    futures: list = field(default_factory=list)
+    results: list[SimResult] | None = None
+
+    def wait(self, clock: dict) -> list[SimResult]:
+        if self.results is None:
+            t0 = time.perf_counter()
+            self.results = [f.result() for f in self.futures]
+            clock["waited_s"] += time.perf_counter() - t0
+        return self.results
+
+    def state_dict(self) -> dict:
+        return {"step": self.step, "stage": self.stage, "indices": self.batch.indices, "verts": self.verts,
+                "root": self.root, "obj_rot": self.obj_rot, "obj_trans": self.obj_trans,
+                "obj_index": self.obj_index, "results": [packb(r.to_wire()) for r in self.results]}
+
+    @classmethod
+    def from_state_dict(cls, d: dict, run: Run) -> "Pending":
+        stage = d.get("stage") or stage_at(run.cfg.train, d["step"])  # checkpoints before "stage" was saved
+        return cls(d["step"], stage, run.batcher.batch(d["step"]), d["verts"], d["root"], d["obj_rot"],
+                   d["obj_trans"], d["obj_index"],
+                   results=[SimResult.from_wire(unpackb(r)) for r in d["results"]])
+
+
+@dataclass(eq=False)
+class TrainState:
+    """What changes from step to step besides the weights: the step, the batches in flight, the rows
+    logged so far, the time spent (and waited for labels), and the stability gate's running error."""
+
+    step: int = 0
+    pending: collections.deque = field(default_factory=collections.deque)
+    history: list[dict] = field(default_factory=list)
+    clock: dict = field(default_factory=lambda: {"waited_s": 0.0, "wall_s": 0.0})
+    ae_pred_ema_mm: float | None = None  # DeepSim's running error on new predictions (the gate)
+
+    @property
+    def waited_fraction(self) -> float:
+        return self.clock["waited_s"] / max(self.clock["wall_s"], 1e-9)
+
+
+# ------------------------------------------------------------------------------------------ the loop
+
+
+def algorithm_1(run: Run, state: TrainState, until: int, on_row: Callable[[dict], None],
+                checkpoint: Callable[[], None]) -> None:
+    """Train from ``state.step`` to ``until``: every step's row goes to ``on_row``, ``checkpoint()`` is
+    called every ``checkpoint_every`` steps. When the last step is reached, the batches still in flight
+    are finished too."""
+    t = run.cfg.train
+    tick = time.perf_counter()
+    while state.step < until:
+        step = state.step
+        stage = stage_at(t, step)  # decided once; a batch in flight keeps its own
+        for g in run.opt_base.param_groups:
+            g["lr"] = t.lr if stage == BASE else t.joint_lr
+        row = {"step": step, "stage": stage}
+        if stage == BASE or (stage == JOINT and not t.use_deepsim):
+            row.update(base_update(run, state, run.batcher.batch(step), stage))  # the accuracy losses alone
+        elif t.use_deepsim:
+            # q0 = f(I): predict this step's batch and send its three groups to the simulator
+            state.pending.append(request_labels(run, step, stage, run.batcher.batch(step)))
+            if len(state.pending) > t.lookahead:
+                # the oldest batch's labels are in: DeepSim learns from them, then the base network
+                row.update(learn_from_labels(run, state, state.pending.popleft()))
+        # else: a warm-up step of the baseline, which has no DeepSim to warm up
+        now = time.perf_counter()
+        state.clock["wall_s"] += now - tick
+        tick = now
+        state.step += 1
+        row["waited_fraction"] = state.waited_fraction
+        state.history.append(row)
+        on_row(row)
+        if t.checkpoint_every and state.step % t.checkpoint_every == 0 and state.step < run.total_steps:
+            checkpoint()
+    if state.step >= run.total_steps:
+        while state.pending:  # finish the batches still in flight
+            p = state.pending.popleft()
+            row = {"step": p.step, "stage": p.stage, "drained": True, **learn_from_labels(run, state, p)}
+            row["waited_fraction"] = state.waited_fraction
+            state.history.append(row)
+            on_row(row)
+
+
+def learn_from_labels(run: Run, state: TrainState, p: Pending) -> dict:
+    """The second half of a step whose labels are in: DeepSim learns from them; in the joint stage the
+    base network is then updated with the masked stability loss."""
+    p.wait(state.clock)
+    row = deepsim_update(run, state, p)
+    if p.stage == JOINT:
+        row.update(base_update(run, state, p.batch, p.stage, labelled=p))
+    return row
+
+
+# ------------------------------------------------------------------------------------------ labels
+
+
+def perturb(rot: torch.Tensor, trans: torch.Tensor, std_m: float, max_deg: float, gen: torch.Generator):
+    """Object translation + N(0, std) per axis and a random rotation about the object's origin
+    (uniform over SO(3) for max_deg >= 180, else up to max_deg about a random axis)."""
+    b = rot.shape[0]
+    noise = torch.randn(b, 3, generator=gen) * std_m
+    if max_deg >= 180:
+        r = random_rotations(b, gen)
+    else:
+        from .hand.lbs import axis_angle_to_matrix
+
+        axis = torch.nn.functional.normalize(torch.randn(b, 3, generator=gen), dim=1)
+        r = axis_angle_to_matrix(axis * torch.rand(b, 1, generator=gen) * np.deg2rad(max_deg))
+    return r @ rot, trans + noise
+
+
+def step_generator(seed: int, step: int, stream: int) -> torch.Generator:
+    """A torch generator drawn from (seed, step, stream) alone: what makes resume exact."""
+    return torch.Generator().manual_seed(int(np.random.default_rng([seed, step, stream]).integers(2**62)))
+
+
+def request_labels(run: Run, step: int, stage: str, b: Batch) -> Pending:
+    """Predict the batch (eval mode), make the three groups, send them to the simulator."""
+    t = run.cfg.train
+    with torch.no_grad():
+        run.net.eval()
+        out = run.net(b.images, b.K)
+        run.net.train()
+    prot, ptrans = perturb(out.obj_rot, out.obj_trans, t.perturb_trans_std_m, t.perturb_rot_deg,
+                           step_generator(t.seed, step, 13))
+    gt_verts = b.verts if b.verts is not None else out.verts  # no mesh ground truth: no gt group label
+    p = Pending(step, stage, b, torch.cat([out.verts, out.verts, gt_verts]),
+                torch.cat([out.root, out.root, b.joints[:, 0]]), torch.cat([out.obj_rot, prot, b.obj_rot]),
+                torch.cat([out.obj_trans, ptrans, b.obj_trans]), torch.cat([b.obj_index] * 3))
+    fd = t.stability_grad == "finite_difference" and stage == JOINT
+    jobs = [SimJob.of(f"{step}-{k}", hand_verts=p.verts[k].double().numpy(), hand=run.topology,
+                      obj=run.table.models[int(p.obj_index[k])].hash, obj_rot=p.obj_rot[k].double().numpy(),
+                      obj_trans=p.obj_trans[k].double().numpy(), profile=run.profile,
+                      gradient=fd and k < len(b))  # the predictions' gradients drive the ablation's update
+            for k in range(len(p.obj_index))]
+    p.futures = run.labels.submit_many(jobs)
+    return p
+
+
+def group_labels(results: list[SimResult], n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """From the 3n results of a batch (GROUPS order: predictions, perturbed, ground truth, each in the
+    batch's sample order) the simulated SD of each prediction and whether its own ground truth is
+    stable: sample i is results[i] and results[2n + i], never another sample's (the reference code
+    indexed a shuffled 3n batch with the unshuffled order)."""
+    if len(results) != 3 * n:
+        raise ValueError(f"expected {3 * n} results for a batch of {n}, got {len(results)}")
+    sim_sd = torch.tensor([r.displacement_m if r.status == STATUS_OK else float("nan") for r in results[:n]])
+    gt_ok = torch.tensor([r.status == STATUS_OK and bool(r.stable) for r in results[2 * n:]])
+    return sim_sd, gt_ok
+
+
+def stability_mask(pred_sd: torch.Tensor, sim_sd: torch.Tensor, gt_stable: torch.Tensor, threshold_m: float):
+    """DeepSimHO's mask: use the stability loss on a sample only if its ground truth is stable and
+    DeepSim's prediction and the simulator's label fall on the same side of the threshold."""
+    agree = (pred_sd < threshold_m) == (sim_sd < threshold_m)
+    return gt_stable & agree & torch.isfinite(sim_sd)
+
+
+# ------------------------------------------------------------------------------------------ DeepSim's update
+
+
+def deepsim_update(run: Run, state: TrainState, p: Pending) -> dict:
+    """DeepSim learns from the batch's fresh labels (all three groups), then, with replay, from
+    ``replay_updates`` minibatches of the labels kept from earlier batches. Its error is measured on the
+    fresh labels before it learns from them: a held-out error, what the stability loss will meet."""
+    ds, t = run.cfg.deepsim, run.cfg.train
+    results = p.results
+    ok = torch.tensor([r.status == STATUS_OK for r in results])
+    if not ok.any():
+        return {"deepsim_loss": float("nan")}
+    with torch.no_grad():
+        feats = run.features(p.verts, p.root, p.obj_rot, p.obj_trans, p.obj_index)[ok]
+    targets = SimTargets.from_results([r for r, k in zip(results, ok) if k], p.obj_rot[ok].numpy(),
+                                      p.obj_trans[ok].numpy())
+    n = len(p.batch)
+    with torch.no_grad():
+        err = (run.deepsim.predict_sd(feats) - targets.displacement_m.clamp(max=SD_CLAMP_M)).abs()
+    is_pred = ok.nonzero()[:, 0] < n  # rows of the predictions group among the ok ones
+    loss = deepsim_step(run, feats, targets)
+    if run.replay is not None:
+        run.replay.add(feats, targets)
+        gen = step_generator(t.seed, p.step, 29)
+        for _ in range(ds.replay_updates):
+            deepsim_step(run, *run.replay.sample(ds.replay_batch, gen))
+    sd = torch.tensor([r.displacement_m if r.status == STATUS_OK else float("nan") for r in results])
+    ae_pred_mm = 1e3 * err[is_pred].mean().item() if is_pred.any() else float("nan")
+    if np.isfinite(ae_pred_mm):
+        a, prev = t.stability_gate_ema, state.ae_pred_ema_mm
+        state.ae_pred_ema_mm = ae_pred_mm if prev is None else (1 - a) * prev + a * ae_pred_mm
+    ema = float("nan") if state.ae_pred_ema_mm is None else state.ae_pred_ema_mm
+    return {"deepsim_loss": loss, "deepsim_ae_mm": 1e3 * err.mean().item(),
+            "deepsim_ae_pred_mm": ae_pred_mm, "deepsim_ae_pred_ema_mm": ema,
+            "sim_sd_pred_cm": 100 * float(torch.nanmean(sd[:n])),
+            "sim_sr_pred": float((sd[:n] < run.profile.stable_threshold_m).float().mean())}
+
+
+def deepsim_step(run: Run, feats: torch.Tensor, targets: SimTargets) -> float:
+    loss = run.deepsim.loss(feats, targets)
+    run.opt_sim.zero_grad()
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(run.deepsim.parameters(), run.cfg.train.grad_clip)
+    run.opt_sim.step()
+    return loss.item()
+
+
+# ------------------------------------------------------------------------------------------ the base network's update
+
+
+def base_update(run: Run, state: TrainState, b: Batch, stage: str, labelled: Pending | None = None) -> dict:
+    """One step of the base network: the accuracy losses, in the joint stage the contact term (when on),
+    and, given a ``labelled`` batch, the stability loss (masked DeepSim SD, or the FD ablation)."""
+    t = run.cfg.train
+    frozen = stage == JOINT and t.freeze_encoder_in_joint
+    if frozen:
+        run.net.encoder.eval()
+        with torch.no_grad():
+            feat = run.net.encode(b.images)
+        out = run.net(b.images, b.K, features=feat)
+    else:
+        out = run.net(b.images, b.K)
+    terms = accuracy_terms(out, b, run.table, run.cfg.model.image_size, run.net.depth_radius_m)
+    loss = accuracy_loss(terms, t)
+    row = {k: v.item() for k, v in terms.items()}
+    if t.lambda_contact > 0 and stage == JOINT:
+        loss = loss + t.lambda_contact * contact_loss(run, out, b, row)
+    stab = stability_loss(run, state, out, b, labelled.results, row) if labelled is not None else None
+    if stab is not None:
+        loss = loss + stab
+    run.opt_base.zero_grad()
+    loss.backward()
+    if frozen:
+        for prm in run.net.encoder.parameters():
+            prm.grad = None
+    torch.nn.utils.clip_grad_norm_(run.net.parameters(), t.grad_clip)
+    run.opt_base.step()
+    row["loss"] = loss.item()
+    return row
+
+
+def stability_loss(run: Run, state: TrainState, out: BaseOutput, b: Batch, results: list[SimResult],
+                   row: dict) -> torch.Tensor | None:
+    """lambda_s times the stability term of a labelled batch: DeepSim's predicted SD over the masked
+    samples (None when no sample passes the mask or the gate is closed), or the finite-difference
+    ablation's surrogate."""
+    t = run.cfg.train
+    sim_sd, gt_ok = group_labels(results, len(b))
+    if t.stability_grad == "finite_difference":
+        return t.lambda_s * fd_stability(out, results[:len(b)], gt_ok, row)
+    pred_sd = predicted_sd(run, out, b.obj_index)
+    mask = stability_mask(pred_sd.detach(), sim_sd, gt_ok, run.profile.stable_threshold_m)
+    gated = stability_gated(t, state)
+    row.update(stability_pred_sd=pred_sd.detach().mean().item(), mask_fraction=float(mask.float().mean()),
+               stability_gated=float(gated))
+    if not mask.any() or gated:
+        return None
+    stab = pred_sd[mask].mean()
+    # |d SD_hat / d q0| over the hand mesh and the object translation: the paper's Figure 4b.
+    grads = torch.autograd.grad(stab, [out.verts, out.obj_trans], retain_graph=True, allow_unused=True)
+    row["stab_grad_norm"] = float(torch.sqrt(sum(g.square().sum() for g in grads if g is not None)))
+    return t.lambda_s * stab
+
+
+def stability_gated(t, state: TrainState) -> bool:
+    """Whether the stability loss pauses now: DeepSim's running error on new predictions is over
+    ``stability_gate_ae_mm`` (see the configuration)."""
+    gate = t.stability_gate_ae_mm
+    return gate > 0 and (state.ae_pred_ema_mm is None or state.ae_pred_ema_mm > gate)
+
+
+def stability_hand(run: Run, out: BaseOutput) -> tuple[torch.Tensor, torch.Tensor]:
+    """The hand mesh and root the physical terms see: detached with ``stability_grad_to=object``, so the
+    hand is held where the accuracy losses put it."""
+    if run.cfg.train.stability_grad_to == "object":
+        return out.verts.detach(), out.root.detach()
+    return out.verts, out.root
+
+
+def predicted_sd(run: Run, out: BaseOutput, obj_index: torch.Tensor) -> torch.Tensor:
+    """DeepSim's SD for the base network's output, differentiable to what ``stability_grad_to`` names
+    (DeepSim's own weights are held)."""
+    run.deepsim.requires_grad_(False)
+    verts, root = stability_hand(run, out)
+    try:
+        return run.deepsim.predict_sd(run.features(verts, root, out.obj_rot, out.obj_trans, obj_index))
+    finally:
+        run.deepsim.requires_grad_(True)
+
+
+def contact_loss(run: Run, out: BaseOutput, b: Batch, row: dict) -> torch.Tensor:
+    """relu(gap + contact_margin_m) averaged over the ground-truth-stable rows, where gap (m) is the
+    nearest predicted hand vertex's signed distance to the predicted object (see the configuration)."""
+    stable = torch.tensor([bool(s) for s in b.gt_stable])
+    verts, _ = stability_hand(run, out)
+    gap = object_sdf_at(verts, out.obj_rot, out.obj_trans, b.obj_index, run.table.geometry).min(dim=1).values
+    row["contact_lost"] = float(((gap > 0) & stable).float().mean())
+    return (torch.relu(gap + run.cfg.train.contact_margin_m) * stable).sum() / stable.sum().clamp(min=1)
+
+
+def fd_stability(out: BaseOutput, results: list[SimResult], gt_ok: torch.Tensor, row: dict) -> torch.Tensor:
+    """The ablation: the simulator's own finite-difference gradient of SD with respect to the initial
+    object position and rotation, applied through a surrogate whose gradient it is (unweighted)."""
+    g = torch.tensor(np.stack([r.grad_obj if r.grad_obj is not None else np.full(6, np.nan) for r in results]),
+                     dtype=out.obj_trans.dtype)
+    mask = gt_ok & torch.isfinite(g).all(dim=1)
+    row["stab_grad_norm"] = float(g[mask].norm(dim=1).mean()) if mask.any() else float("nan")
+    row["mask_fraction"] = float(mask.float().mean())
+    if not mask.any():
+        return out.obj_trans.sum() * 0.0
+    m = out.obj_rot.detach().transpose(1, 2) @ out.obj_rot  # identity now; its tangent is the local rotation
+    omega = 0.5 * torch.stack([m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]], dim=1)
+    surrogate = (g[:, :3] * out.obj_trans).sum(1) + (g[:, 3:] * omega).sum(1)
+    return surrogate[mask].mean()

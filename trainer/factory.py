@@ -1,0 +1,193 @@
+"""Building a run: the one place that turns a configuration into data, a hand model, networks,
+optimisers, a label source and a simulation pool. ``trainer train``, ``trainer evaluate``, the demo and
+the benchmarks all build through here, so they cannot disagree about how a run is made.
+
+- :func:`build_run` -> :class:`Run`: everything :mod:`trainer.algorithm` trains, from a configuration.
+- :func:`open_pool` and :func:`attach_labels`: the simulation pool from ``[pool]``, and the run's assets
+  registered with it behind the label cache.
+- :func:`load_trained`: the networks of a checkpoint, for evaluation and analysis.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from protocol import SimProfile, get_profile
+
+from .batches import Batcher, ObjectTable
+from .config import PoolSection, TrainConfig, checkpoint_config
+from .data import open_dataset
+from .models.base import BaseNet
+from .models.deepsim import DeepSimBase, DeepSimFeatures, ReplayBuffer, feature_dim, make_deepsim
+
+log = logging.getLogger("trainer.factory")
+
+
+def load_samples(cfg: TrainConfig, split: str, limit: int | None = None) -> list:
+    """The samples of a split of the configured data set, in memory (at most ``limit``)."""
+    ds = open_dataset(cfg.data, split)
+    n = len(ds) if limit is None else min(limit, len(ds))
+    return [ds[i] for i in range(n)]
+
+
+def load_hand_model(cfg: TrainConfig):
+    from .hand import load_hand
+
+    return load_hand(cfg.model.hand, cfg.data.mano_dir)
+
+
+def object_table(cfg: TrainConfig, samples) -> ObjectTable:
+    """The objects that ``samples`` hold, with their geometry for DeepSim and the losses."""
+    return ObjectTable(sorted({s.obj_name for s in samples}), cfg.data.ycb_root, cfg.deepsim.sdf_resolution)
+
+
+def depth_radius(samples) -> float:
+    """R of the 2.5D heatmaps: |z - z_root| over joints and object centres of the training data
+    (99th percentile, with a 20% margin)."""
+    rel = [np.abs(np.concatenate([s.joints3d[:, 2], [s.obj_trans[2]]]) - s.joints3d[0, 2]).max() for s in samples]
+    return float(np.percentile(rel, 99) * 1.2)
+
+
+def build_base_net(cfg: TrainConfig, hand, depth_radius_m: float, imagenet: bool = True) -> BaseNet:
+    """The base network; ``imagenet``: start its encoder from local ImageNet weights when there are any
+    (off when a checkpoint's weights replace them anyway)."""
+    m = cfg.model
+    return BaseNet(hand, m.backbone, m.image_size, depth_radius_m, m.deconv_channels,
+                   m.weights_dir if imagenet else None, skips=m.skips)
+
+
+def build_deepsim(cfg: TrainConfig, hand) -> DeepSimBase:
+    return make_deepsim(cfg.deepsim.variant, feature_dim(hand.n_verts), cfg.deepsim.hidden)
+
+
+@dataclass(eq=False)
+class Run:
+    """The pieces of one training run. ``labels`` (a ``CachedLabeller``) is None until a pool is
+    attached, and stays None for a run that never simulates (the baseline)."""
+
+    cfg: TrainConfig
+    out: Path
+    samples: list
+    hand: object  # trainer.hand.HandModel
+    table: ObjectTable
+    features: DeepSimFeatures
+    net: BaseNet
+    deepsim: DeepSimBase
+    opt_base: torch.optim.Optimizer
+    opt_sim: torch.optim.Optimizer
+    replay: ReplayBuffer | None
+    batcher: Batcher
+    profile: SimProfile
+    topology: object  # protocol.HandTopology
+    labels: object | None = None
+
+    @property
+    def total_steps(self) -> int:
+        t = self.cfg.train
+        return t.base_steps + t.warmup_steps + t.joint_steps
+
+    @property
+    def simulates(self) -> bool:
+        """Whether any step needs simulator labels (DeepSim on, and a warm-up or joint stage)."""
+        t = self.cfg.train
+        return t.use_deepsim and (t.warmup_steps + t.joint_steps) > 0
+
+
+def build_run(cfg: TrainConfig) -> Run:
+    """Everything a run trains, from its configuration; the networks initialised from ``train.seed``."""
+    t = cfg.train
+    torch.manual_seed(t.seed)
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    samples = load_samples(cfg, cfg.data.train_split, cfg.data.max_train_samples)
+    hand = load_hand_model(cfg)
+    table = object_table(cfg, samples)
+    net = build_base_net(cfg, hand, depth_radius(samples))
+    batcher = Batcher(samples, table, t.batch_size, cfg.model.image_size, t.seed, t.jitter)
+    features = DeepSimFeatures(table.geometry, hand.faces, hand.n_verts)
+    deepsim = build_deepsim(cfg, hand)
+    return Run(cfg=cfg, out=out, samples=samples, hand=hand, table=table, features=features, net=net,
+               deepsim=deepsim, opt_base=torch.optim.Adam(net.parameters(), lr=t.lr),
+               opt_sim=torch.optim.Adam(deepsim.parameters(), lr=cfg.deepsim.lr),
+               replay=ReplayBuffer(cfg.deepsim.replay_capacity) if cfg.deepsim.replay_capacity > 0 else None,
+               batcher=batcher, profile=get_profile(cfg.pool.profile), topology=hand.topology())
+
+
+def open_pool(pool: PoolSection, **options):
+    """A SimPool from the ``[pool]`` section (local workers, or a router to connect to); ``options``
+    override further ``PoolOptions`` fields."""
+    from .pool import PoolOptions, SimPool
+
+    return SimPool(PoolOptions(namespace=pool.namespace, connect=list(pool.connect), zenoh_config=pool.zenoh_config,
+                               local_workers=0 if pool.connect else pool.local_workers, **options))
+
+
+def attach_labels(pool, topology, table: ObjectTable, label_cache: str | None):
+    """Serve the hand topology and the table's objects through ``pool`` and return a label source that
+    answers repeated configurations from the label cache (``label_cache``: a SQLite path, or None)."""
+    from .label_cache import CachedLabeller, LabelCache
+
+    labels = CachedLabeller(pool, LabelCache(label_cache) if label_cache else None)
+    labels.add_assets(topology, *table.assets())
+    return labels
+
+
+def load_ik_weights(run: Run, say=log.info) -> None:
+    """The IK network is pretrained once per (hand model, IK architecture, steps) on this machine and
+    kept in the cache directory (``$DEEPSIMHO_CACHE_DIR/ik``, beside the CoACD decompositions): it
+    depends on nothing else, and pretraining costs minutes on a CPU."""
+    from simworker.decompose import default_cache_dir
+
+    from .models.ik import pretrain_ik
+
+    ik, steps = run.net.ik, run.cfg.model.ik_steps
+    shapes = ",".join(f"{k}:{tuple(v.shape)}" for k, v in ik.state_dict().items())
+    arch = hashlib.sha256(shapes.encode()).hexdigest()[:8]
+    path = default_cache_dir() / "ik" / f"ik-{run.hand.name}-{run.topology.hash[:12]}-{arch}-{steps}.pt"
+    if path.is_file():
+        ik.load_state_dict(torch.load(path, weights_only=True))
+        return
+    say(f"pretraining the IK network on random poses of the {run.hand.name} hand ({steps} steps)")
+    trained = pretrain_ik(run.hand, steps=steps, seed=0, log=lambda s, e: say(f"  ik step {s}: joint error "
+                                                                             f"{1e3 * e:.1f} mm"))
+    ik.load_state_dict(trained.state_dict())
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
+    torch.save(trained.state_dict(), tmp)
+    os.replace(tmp, path)
+
+
+@dataclass(eq=False)
+class TrainedNets:
+    """A checkpoint's networks in eval mode (``deepsim`` None for a run without DeepSim)."""
+
+    cfg: TrainConfig
+    hand: object
+    net: BaseNet
+    deepsim: DeepSimBase | None
+    checkpoint: dict
+
+    def features(self, table: ObjectTable) -> DeepSimFeatures:
+        return DeepSimFeatures(table.geometry, self.hand.faces, self.hand.n_verts)
+
+
+def load_trained(path: str | Path) -> TrainedNets:
+    """The configuration and networks of a checkpoint written by ``trainer train``."""
+    d = torch.load(path, weights_only=False, map_location="cpu")
+    cfg = checkpoint_config(d)
+    hand = load_hand_model(cfg)
+    net = build_base_net(cfg, hand, d["depth_radius_m"], imagenet=False)
+    net.load_state_dict(d["net"])
+    deepsim = None
+    if cfg.train.use_deepsim:
+        deepsim = build_deepsim(cfg, hand)
+        deepsim.load_state_dict(d["deepsim"])
+        deepsim.eval()
+    return TrainedNets(cfg, hand, net.eval(), deepsim, d)
