@@ -60,7 +60,7 @@ def test_synth_refuses_a_test_fraction_outside_0_1(tmp_path):
     assert r.returncode == 2 and "--test-fraction must be in [0, 1]" in r.stderr and not out.exists()
     r = subprocess.run([sys.executable, "-m", "trainer", "synth", "--out", str(out), "--num", "4",
                         "--views", "sideways", "--local-workers", "1"], capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2 and "--views must be one of any, upright" in r.stderr and not out.exists()
+    assert r.returncode == 2 and "argument --views: invalid choice: 'sideways'" in r.stderr and not out.exists()
 
 
 def test_samples_are_consistent_and_2d_joints_are_projections(tiny_synth):
@@ -206,3 +206,21 @@ def test_show_data_draws_a_contact_sheet(tiny_synth, tmp_path):
 
     img = np.asarray(Image.open(out))
     assert img.shape == (224, 4 * 224, 3) and img.std() > 10  # one row of four tiles
+
+
+def test_a_process_that_rendered_can_still_import_torchvision():
+    """Mesa's llvmpipe and Triton both carry LLVM: importing Triton (torchvision does) after llvmpipe drew
+    a frame crashed the process, until the renderer imported Triton first (trainer.render)."""
+    import subprocess
+    import sys
+
+    code = ("import trainer\n"
+            "from trainer.render import MeshRenderer, MeshSpec, intrinsics\n"
+            "from trainer.objects import load_object\n"
+            "o = load_object('061_foam_brick')\n"
+            "with MeshRenderer(32, 32) as r:\n"
+            "    r.render([MeshSpec(o.verts + [0, 0, 0.5], o.faces)], intrinsics(32, 32, 40.0))\n"
+            "import torchvision\n"
+            "print('ok')\n")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0 and p.stdout.strip() == "ok", p.stderr[-2000:]

@@ -1,0 +1,68 @@
+"""What the ``trainer`` subcommands share: the one-line error, the transport options, the pool."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from simworker.clihelp import HelpFormatter
+
+EXIT_USAGE = 2
+
+
+class CliError(Exception):
+    """One line for the user; the command exits with status 2."""
+
+
+def add_parser(sub, name: str, help: str, description: str | None = None) -> argparse.ArgumentParser:
+    return sub.add_parser(name, help=help, description=description or help, formatter_class=HelpFormatter)
+
+
+def say(message: str) -> None:
+    """A line on stderr that leaves any progress bar intact."""
+    from tqdm import tqdm
+
+    tqdm.write(message, file=sys.stderr)
+
+
+def add_transport_args(p: argparse.ArgumentParser, local: bool = True) -> None:
+    g = p.add_mutually_exclusive_group(required=local)
+    g.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="Zenoh router endpoint the workers are connected to, e.g. tcp/10.0.0.5:7447 (repeatable)")
+    if local:
+        g.add_argument("--local-workers", type=int, metavar="N",
+                       help="start N simworker processes on this machine, connected to this process")
+    p.add_argument("--namespace", default="default", help="key namespace: deepsimho/<NS>/...")
+    p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config (user/password, TLS, ...)")
+    p.add_argument("--connect-timeout", type=float, default=30.0, metavar="S",
+                   help="keep trying to reach the router for this long (s)")
+
+
+def check_transport(args) -> None:
+    from protocol.keys import check_name
+
+    try:
+        check_name(args.namespace)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    if args.zenoh_config and not Path(args.zenoh_config).is_file():
+        raise CliError(f"--zenoh-config {args.zenoh_config}: no such file")
+    if getattr(args, "local_workers", None) is not None and args.local_workers < 1:
+        raise CliError("--local-workers must be at least 1")
+
+
+def pool_options(args, **over):
+    from ..pool import PoolOptions
+
+    return PoolOptions(namespace=args.namespace, connect=args.connect or [], zenoh_config=args.zenoh_config,
+                       local_workers=args.local_workers or 0, connect_timeout_s=args.connect_timeout,
+                       cache_dir=getattr(args, "cache_dir", None), **over)
+
+
+def open_pool(args, **over):
+    """A SimPool from the transport options, after checking them."""
+    from ..pool import SimPool
+
+    check_transport(args)
+    return SimPool(pool_options(args, **over))

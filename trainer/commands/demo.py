@@ -1,0 +1,37 @@
+"""``trainer demo``: the main job on the embedded default (:func:`trainer.demo.run_demo`)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from .common import CliError, add_parser, add_transport_args, open_pool, say
+
+SCALE_ENV = "DEEPSIMHO_DEMO_SCALE"
+
+
+def register(sub) -> None:
+    p = add_parser(sub, "demo", "the main job on the embedded default: synth, train with DeepSim, evaluate")
+    p.add_argument("--out", default="out/demo", metavar="DIR", help="where the run, the table and the pictures go")
+    p.add_argument("--data", default="out/demo/synth", metavar="DIR", help="the synthetic data set's folder")
+    p.add_argument("--num", type=int, default=240, help="synthetic samples")
+    p.add_argument("--image-size", type=int, default=96, help="image side in pixels")
+    p.add_argument("--scale", type=float, default=float(os.environ.get(SCALE_ENV, "1")),
+                   help=f"multiplies the data set size and every step count (default: ${SCALE_ENV} or 1)")
+    p.add_argument("--seed", type=int, default=0, help="data and training seed")
+    p.add_argument("--label-cache", default=None, metavar="FILE", help="label cache (default: OUT/labels.sqlite)")
+    add_transport_args(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..demo import run_demo
+    from ..pool import PoolError
+
+    with open_pool(args) as pool:
+        try:
+            run_demo(Path(args.out), Path(args.data), pool, args.num, args.image_size, args.scale, args.label_cache,
+                     args.seed, log=say)
+        except (PoolError, FileNotFoundError, ValueError) as exc:
+            raise CliError(str(exc)) from None
+    return 0
