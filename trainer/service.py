@@ -1,0 +1,165 @@
+"""The label service from any Python program: hand meshes and object poses in, stability labels out.
+
+For another training codebase (its own PyTorch loop, its own hand model) that wants DeepSimHO's labels
+without this trainer::
+
+    from trainer.service import LabelService
+
+    with LabelService(local_workers=2) as service:         # or LabelService(connect=["tcp/router:7447"])
+        labels = service.label(hand_verts, hand_faces, hand_parts, obj_verts, obj_faces, obj_rot, obj_trans)
+        labels.stable, labels.displacement_m                 # numpy arrays, one row per configuration
+        future = service.submit(...)                         # the same, without waiting: future.result()
+
+Arguments are numpy arrays or torch tensors (on any device), in the simulation frame (the OpenCV camera
+frame, gravity +y) and metres: ``hand_verts`` (N, V, 3); ``hand_faces`` (F, 3) and ``hand_parts`` (V,)
+(a part label per vertex, e.g. the argmax of the skinning weights); the object's mesh ``obj_verts``
+(M, 3) and ``obj_faces`` (K, 3) in its canonical frame; its poses ``obj_rot`` (N, 3, 3) and
+``obj_trans`` (N, 3), ``x_sim = obj_rot @ x_obj + obj_trans``. One object per call; calls may overlap.
+The hand topology and the object mesh are sent to the workers once (by content hash), the profile's
+name and hash and the job ids are filled in, and the answers come back in the rows' order.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+from concurrent.futures import Future
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from protocol import DEFAULT_NAMESPACE, DEFAULT_PROFILE_NAME, HandTopology, ObjectMesh, SimJob, SimResult, get_profile
+
+
+def as_array(x, name: str, shape: tuple, dtype=np.float64) -> np.ndarray:
+    """``x`` (a numpy array, a torch tensor on any device, or nested lists) as a numpy array of ``shape``
+    (None: any length), or a ValueError naming the argument."""
+    if hasattr(x, "detach"):  # a torch tensor: no torch import needed here
+        x = x.detach().cpu().numpy()
+    a = np.asarray(x, dtype=dtype)
+    if a.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, a.shape)):
+        want = str(tuple("N" if s is None else s for s in shape)).replace("'", "")
+        raise ValueError(f"{name}: expected shape {want}, got {tuple(a.shape)}")
+    return a
+
+
+@dataclass
+class Labels:
+    """The simulator's answers for N configurations, row by row (NaN where a row's status is not ok)."""
+
+    displacement_m: np.ndarray  # (N,) SD: how far the object's canonical origin moved in the run
+    stable: np.ndarray  # (N,) bool: displacement_m < the profile's stable_threshold_m
+    contact: np.ndarray  # (N,) bool: hand and object touch at the initial pose
+    penetration_m: np.ndarray  # (N,) deepest hand vertex inside the object (0 when none)
+    final_trans_m: np.ndarray  # (N, 3) the object's final position
+    final_rot: np.ndarray  # (N, 3, 3) and rotation
+    trajectory_m: np.ndarray  # (N, S, 3) the object's origin every trajectory_every_steps steps
+    status: np.ndarray  # (N,) ok, invalid, diverged or error
+    error: np.ndarray  # (N,) why, when the status is not ok
+    results: list[SimResult]  # the messages themselves
+    arrays: dict[str, np.ndarray]  # the same as RESULTS.npz arrays (docs/protocol.md)
+
+    @classmethod
+    def from_results(cls, results: list[SimResult], profile) -> "Labels":
+        from simworker.results import results_to_arrays
+
+        a = results_to_arrays(results, profile)
+        return cls(a["displacement"], a["stable"], a["contact"], a["penetration"], a["final_trans"], a["final_rot"],
+                   a["trajectory"], a["status"], a["error"], results, a)
+
+    def __len__(self) -> int:
+        return len(self.results)
+
+    def save(self, path: str | Path) -> None:
+        """Write them as a RESULTS.npz, the file ``simworker simulate`` writes."""
+        from simworker.results import write_npz_atomic
+
+        write_npz_atomic(path, self.arrays)
+
+    def as_tensors(self, device=None) -> dict:
+        """The numeric labels as torch tensors on ``device`` (float32, stable and contact as bool)."""
+        import torch
+
+        out = {k: torch.as_tensor(np.asarray(getattr(self, k), np.float32), device=device)
+               for k in ("displacement_m", "penetration_m", "final_trans_m", "final_rot", "trajectory_m")}
+        out.update(stable=torch.as_tensor(self.stable, device=device), contact=torch.as_tensor(self.contact,
+                                                                                                device=device))
+        return out
+
+
+class LabelsFuture:
+    """The labels of one :meth:`LabelService.submit` call, when they are in."""
+
+    def __init__(self, futures: list[Future], profile):
+        self._futures, self._profile = futures, profile
+
+    def done(self) -> bool:
+        return all(f.done() for f in self._futures)
+
+    def result(self, timeout: float | None = None) -> Labels:
+        """Wait for every row (``timeout`` seconds per row at most); raises the pool's error if a row
+        could not be simulated at all (no worker, every attempt failed)."""
+        return Labels.from_results([f.result(timeout) for f in self._futures], self._profile)
+
+
+class LabelService:
+    """A client of the simulation pool: local worker processes (``local_workers=N``, no router needed)
+    or the workers behind a Zenoh router (``connect=[endpoint, ...]``). ``label_cache``: a SQLite file
+    that answers configurations seen before without simulating them again. ``pool_options``: further
+    ``trainer.pool.PoolOptions`` fields (``batch_size``, ``query_timeout_s``, ...)."""
+
+    def __init__(self, local_workers: int = 0, connect: Sequence[str] = (), *, namespace: str = DEFAULT_NAMESPACE,
+                 zenoh_config: str | None = None, profile: str = DEFAULT_PROFILE_NAME,
+                 label_cache: str | Path | None = None, **pool_options):
+        from .label_cache import CachedLabeller, LabelCache
+        from .pool import PoolOptions, SimPool
+
+        if not local_workers and not connect:
+            raise ValueError("LabelService needs local_workers=N or connect=[router endpoint, ...]")
+        self.profile = get_profile(profile)
+        self.pool = SimPool(PoolOptions(namespace=namespace, connect=list(connect), zenoh_config=zenoh_config,
+                                        local_workers=0 if connect else local_workers, **pool_options))
+        try:
+            if local_workers and not connect:  # spread the first batch over all of them
+                self.pool.wait_for_workers(local_workers, self.pool.options.no_worker_timeout_s)
+        except BaseException:
+            self.pool.close()
+            raise
+        self._labels = CachedLabeller(self.pool, LabelCache(label_cache) if label_cache else None)
+        self._calls = itertools.count()
+
+    def submit(self, hand_verts, hand_faces, hand_parts, obj_verts, obj_faces, obj_rot, obj_trans,
+               gravity_mps2=None) -> LabelsFuture:
+        """Send N configurations of one hand topology and one object; returns at once."""
+        verts = as_array(hand_verts, "hand_verts", (None, None, 3))
+        n, v = verts.shape[:2]
+        topology = HandTopology(as_array(hand_faces, "hand_faces", (None, 3), np.int64),
+                                as_array(hand_parts, "hand_parts", (v,), np.int64))
+        mesh = ObjectMesh(as_array(obj_verts, "obj_verts", (None, 3)), as_array(obj_faces, "obj_faces", (None, 3),
+                                                                               np.int64))
+        rot = as_array(obj_rot, "obj_rot", (n, 3, 3))
+        trans = as_array(obj_trans, "obj_trans", (n, 3))
+        gravity = None if gravity_mps2 is None else as_array(gravity_mps2, "gravity_mps2", (3,))
+        self._labels.add_assets(topology, mesh)
+        call = next(self._calls)
+        jobs = [SimJob.of(f"{call}-{i}", hand_verts=verts[i], hand=topology, obj=mesh, obj_rot=rot[i],
+                          obj_trans=trans[i], profile=self.profile, gravity_mps2=gravity) for i in range(n)]
+        return LabelsFuture(self._labels.submit_many(jobs), self.profile)
+
+    def label(self, hand_verts, hand_faces, hand_parts, obj_verts, obj_faces, obj_rot, obj_trans,
+              gravity_mps2=None) -> Labels:
+        """:meth:`submit`, then wait for the labels."""
+        return self.submit(hand_verts, hand_faces, hand_parts, obj_verts, obj_faces, obj_rot, obj_trans,
+                           gravity_mps2).result()
+
+    def close(self) -> None:
+        self.pool.close()
+        if self._labels.cache is not None:
+            self._labels.cache.close()
+
+    def __enter__(self) -> "LabelService":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
