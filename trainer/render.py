@@ -25,6 +25,17 @@ from simworker.meshio import to_msh  # noqa: E402
 _HEADLESS_BACKENDS = {"egl": "mujoco.egl", "osmesa": "mujoco.osmesa"}
 
 
+def load_triton_first() -> None:
+    """Import Triton (torch's kernel compiler, installed with CUDA builds of torch) before Mesa's
+    llvmpipe draws anything: both carry LLVM, and a process in which llvmpipe has compiled a shader
+    crashes (segmentation fault) when it imports Triton afterwards, which torchvision does on import
+    (docs/environment.md). Imported first, both work. Nothing happens where Triton is not installed."""
+    import importlib.util
+
+    if importlib.util.find_spec("triton") is not None:
+        import triton  # noqa: F401
+
+
 def use_headless_gl() -> str:
     """Make sure MuJoCo's renderer gets an OpenGL context without a display; returns the backend name.
 
@@ -113,6 +124,7 @@ class MeshRenderer:
 
     def __init__(self, width: int = 640, height: int = 480):
         self.width, self.height = width, height
+        load_triton_first()
         self.backend = use_headless_gl()
         self._renderer = None
         self._model = None
