@@ -246,3 +246,23 @@ def test_decompose_fills_the_cache_that_simulate_then_reads(tmp_path):
     assert "(cache," in p.stdout
     p = run_cli("decompose", tmp_path / "missing.obj", check=False)
     assert p.returncode == 2 and "not a readable mesh" in p.stderr
+
+
+# Content hashes of every RESULTS array for mixed_batch(), recorded with mujoco 4.0.1 (pinned): a change of
+# any label, of any profile field or of the file's layout shows here. Recorded before the trainer's
+# restructuring and unchanged by it.
+GOLDEN_RESULTS = {"deepsimho-v1": "55d6651a2b0e0cbb48266cbc2eed7951",
+                  "deepsimho-v1-fast": "7d4fad87cf6e4bdbcb935eaa92196f43"}
+
+
+@pytest.mark.parametrize("profile", sorted(GOLDEN_RESULTS))
+def test_the_labels_of_a_fixed_input_do_not_change(configs, tmp_path, profile):
+    out = tmp_path / "results.npz"
+    run_cli("simulate", configs, "--out", out, "--profile", profile, "--quiet")
+    r = load_results(out)
+    h = hashlib.sha256()
+    for k in sorted(r):
+        a = np.ascontiguousarray(r[k])
+        h.update(f"{k}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.tobytes())
+    assert h.hexdigest()[:32] == GOLDEN_RESULTS[profile]
