@@ -9,7 +9,7 @@ MiB = 1 << 20
 
 @dataclass(frozen=True)
 class Limits:
-    # A whole encoded message. Zenoh silently drops single puts of ~100 MB (FACTS.md section 4),
+    # A whole encoded message. Zenoh silently drops single puts of ~100 MB (docs/facts.md, Zenoh),
     # so we stay well below that and refuse larger messages loudly instead.
     max_message_bytes: int = 64 * MiB
     # One numpy array inside a message.

@@ -6,7 +6,7 @@ is decomposed once, in the parent, before any child starts; children stay alive 
 
 Children are forked when that is safe: forking is 3x faster to start than ``spawn`` (which re-imports
 MuJoCo, trimesh and libigl in every child), but a process that has opened a Zenoh session must not
-fork (FACTS.md section 4), so once ``zenoh`` has been imported we use ``forkserver`` instead.
+fork (docs/facts.md, Zenoh), so once ``zenoh`` has been imported we use ``forkserver`` instead.
 """
 
 from __future__ import annotations

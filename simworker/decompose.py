@@ -1,6 +1,6 @@
 """Convex decomposition of object meshes with CoACD, cached on disk by content hash and parameters.
 
-CoACD takes seconds per object (FACTS.md section 3), while a training run simulates the same few
+CoACD takes seconds per object (docs/facts.md, CoACD), while a training run simulates the same few
 objects millions of times, so every decomposition is computed once per (mesh, parameters, CoACD
 version) and then read back from ``<cache dir>/coacd/<key>.npz``. A mesh that is already convex
 needs no decomposition: it is its own single piece.

@@ -2,7 +2,7 @@
 
 ``.msh`` (MuJoCo's legacy binary mesh) is four int32 counts (vertices, normals, texture
 coordinates, faces) followed by float32 vertex coordinates and int32 face indices. Compiling from
-it is about twice as fast as from vertex text (FACTS.md section 3), and the float32 values are
+it is about twice as fast as from vertex text (docs/facts.md, MuJoCo), and the float32 values are
 exactly those MuJoCo stores, so an exported scene reproduces a run bit for bit.
 """
 

@@ -2,7 +2,7 @@
 
 The object body gets an explicit inertial computed from the watertight mesh at the profile's
 density, never from its collision geoms: CoACD pieces overlap, and summing their volumes inflates
-the mass (a defect of the reference code, FACTS.md section 2).
+the mass (a defect of the reference implementation, docs/facts.md).
 """
 
 from __future__ import annotations
