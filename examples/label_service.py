@@ -5,7 +5,7 @@
 Grasps of the embedded synthetic generator stand in for a pose network's output: any (N, V, 3) hand
 vertices and (N, 3, 3), (N, 3) object poses in the camera frame, in metres, as tensors or arrays, work
 the same. Two local worker processes simulate them; `LabelService(connect=["tcp/<router>:7447"])` uses the
-workers behind a router instead. It writes the labels to labels.npz, the RESULTS.npz format.
+workers behind a router instead. It writes the labels to out/labels.npz, the RESULTS.npz format.
 """
 
 import numpy as np
@@ -28,4 +28,4 @@ with LabelService(local_workers=2) as service:  # or LabelService(connect=["tcp/
     moved = future.result()  # submit() returns at once; the workers simulate meanwhile
 print("stable:", labels.stable, "SD (cm):", np.round(100 * labels.displacement_m, 2))
 print("moved 1 cm along each axis, stable:", moved.stable)
-labels.save("labels.npz")  # what `simworker simulate` writes for the same configurations
+labels.save("out/labels.npz")  # what `simworker simulate` writes for the same configurations

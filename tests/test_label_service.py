@@ -33,7 +33,7 @@ def test_the_example_runs_and_gives_the_labels_of_simworker_simulate(tmp_path):
     p = subprocess.run([sys.executable, str(EXAMPLE)], cwd=tmp_path, capture_output=True, text=True, timeout=240)
     assert p.returncode == 0, p.stderr[-3000:]
     assert "stable:" in p.stdout and "moved 1 cm" in p.stdout
-    with np.load(tmp_path / "labels.npz") as d:
+    with np.load(tmp_path / "out" / "labels.npz") as d:
         api = {k: d[k] for k in d.files}
 
     # the same configurations, as the example makes them, through the offline command
@@ -56,7 +56,7 @@ def test_the_example_runs_and_gives_the_labels_of_simworker_simulate(tmp_path):
     assert sorted(api) == sorted(offline)
     for k in offline:
         np.testing.assert_array_equal(api[k], offline[k], err_msg=k)
-    assert (tmp_path / "labels.npz").read_bytes() == (tmp_path / "offline.npz").read_bytes()
+    assert (tmp_path / "out" / "labels.npz").read_bytes() == (tmp_path / "offline.npz").read_bytes()
     assert set(api["status"]) == {"ok"} and 0 < api["stable"].sum() < 8  # both kinds of grasp are there
 
 
