@@ -89,6 +89,15 @@ class SimProfile:
     def duration_s(self) -> float:
         return self.n_steps * self.timestep_s
 
+    @property
+    def sd_cap_m(self) -> float:
+        """The displacement of a free fall over the run (semi-implicit Euler from rest:
+        |g| dt^2 n (n + 1) / 2, 0.198 m for deepsimho-v1): what an object the hand does not hold moves.
+        The metrics count a prediction whose simulation failed (diverged, invalid) as unstable with
+        this SD. Derived from the fields, not one of them: the hash does not change."""
+        g = float(sum(x * x for x in self.gravity_mps2) ** 0.5)
+        return g * self.timestep_s ** 2 * self.n_steps * (self.n_steps + 1) / 2
+
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 

@@ -98,6 +98,26 @@ def test_every_variant_learns_a_small_set(scene, variant):
     assert net.predict_sd(f).shape == (16,)
 
 
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_no_variant_predicts_a_negative_sd(scene, variant):
+    """A stability loss must not be able to push DeepSim's SD below zero, whatever its weights: every
+    variant's output is pushed as far negative as its last layer allows and still reads >= 0."""
+    torch.manual_seed(0)
+    f, _, _, _ = batch_features(scene, b=16)
+    net = make_deepsim(variant, f.shape[1], hidden=[64, 64, 64, 32, 16, 8])
+    last = [m for m in net.modules() if isinstance(m, torch.nn.Linear)][-1]
+    with torch.no_grad():
+        last.bias.fill_(-10.0)
+        sd = net.predict_sd(f * 100)
+    assert sd.shape == (16,) and torch.isfinite(sd).all() and (sd >= 0).all()
+    if variant == "mlp_s":  # the softplus: a tiny positive SD, and identity-like above 5 cm
+        assert (sd < 1e-6).all()
+        from trainer.models.deepsim import SD_SOFTPLUS_BETA
+
+        x = torch.tensor([0.05, 0.2])
+        assert torch.allclose(torch.nn.functional.softplus(x, beta=SD_SOFTPLUS_BETA), x, atol=7e-5)
+
+
 def test_paper_sizes():
     net = make_deepsim("mlp_s", 7112)
     widths = [m.out_features for m in net.modules() if isinstance(m, torch.nn.Linear)]

@@ -251,3 +251,29 @@ def test_finite_difference_gradient_of_sd():
     assert r.status == "ok" and np.isfinite(r.grad_obj).all() and np.abs(r.grad_obj).max() > 1e-3
     plain = sim.simulate(job(pads(0.002, sides=(-1,))[0], HandTopology(*pads(0.002, sides=(-1,))[1:]), obj))
     assert plain.grad_obj is None and plain.displacement_m == r.displacement_m
+
+
+def test_the_metrics_count_failed_simulations_as_unstable_and_exclude_only_errors():
+    """Four scored rows and one left out, with answers known by hand: an ok stable row (SD 2 mm, in
+    contact 3 mm deep), an ok unstable one (SD 5 cm, no contact), a diverged one (in contact 1 mm deep at
+    the start), an invalid one (NaN input: nothing measured) and a job that could not run (error)."""
+    from simworker.report import format_metrics, physics_metrics
+
+    nan = float("nan")
+    results = {
+        "status": np.array(["ok", "ok", "diverged", "invalid", "error"]),
+        "displacement": np.array([0.002, 0.05, nan, nan, nan]),
+        "stable": np.array([True, False, False, False, False]),
+        "contact": np.array([True, False, True, False, False]),
+        "penetration": np.array([0.003, 0.0, 0.001, nan, nan]),
+        "profile_json": np.array(DEEPSIMHO_V1.to_json()),
+    }
+    m = physics_metrics(results)
+    cap = free_fall_m(100, 0.002)  # 0.19796 m: the object falls freely for the whole run
+    assert DEEPSIMHO_V1.sd_cap_m == pytest.approx(cap, rel=1e-12)
+    assert (m["n"], m["failed"], m["excluded"]) == (4, 2, 1)
+    assert m["SR_pct"] == pytest.approx(25.0)
+    assert m["SD_cm"] == pytest.approx(100 * (0.002 + 0.05 + 2 * cap) / 4)
+    assert m["CP_pct"] == pytest.approx(50.0) and m["PD_cm"] == pytest.approx(100 * (0.003 + 0.001) / 2)
+    text = format_metrics(m)
+    assert "2 rows diverged or invalid, counted unstable" in text and "1 rows with status error, excluded" in text

@@ -228,3 +228,99 @@ def test_the_lateral_connections_carry_the_stride_4_stage_to_the_heatmaps():
     # a key that no longer exists in a checkpoint written before its removal is dropped, not refused
     assert checkpoint_config({"config": {"train": {"eval_every": 0, "lr": 0.5}}}).train.lr == 0.5
     assert load_config("synthetic-cpu").model.skips and not load_config("dexycb").model.skips
+
+
+class _Labels:
+    """Stands in for the pool in the unit tests of one step: answers every job with the SD ``sd_of(job)``
+    (no transport or simulator is under test here; the end-to-end tests above use real workers)."""
+
+    def __init__(self, sd_of):
+        self.sd_of = sd_of
+
+    def submit_many(self, jobs):
+        from concurrent.futures import Future
+
+        out = []
+        for j in jobs:
+            f = Future()
+            sd = float(self.sd_of(j))
+            f.set_result(SimResult(j.job_id, "ok", displacement_m=sd, stable=sd < 0.01, contact=True,
+                                   penetration_m=0.0, final_trans=j.obj_trans, final_rot=j.obj_rot,
+                                   trajectory=np.tile(j.obj_trans, (10, 1))))
+            out.append(f)
+        return out
+
+
+def _perturb_batchnorm(net):
+    """Running statistics far from any batch's: train- and eval-mode outputs then differ a lot."""
+    g = torch.Generator().manual_seed(1)
+    for m in net.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.copy_(torch.randn(m.running_mean.shape, generator=g) * 0.5)
+            m.running_var.copy_(torch.rand(m.running_var.shape, generator=g) + 0.5)
+
+
+def test_labels_and_gradients_come_from_the_same_configuration(tiny_synth, tmp_path):
+    """With BatchNorm's train-mode statistics the configuration that got the gradient was not the one
+    simulated. In the joint stage the network now runs in eval mode: with lookahead 0 the simulated
+    configuration and the one receiving the gradient are the same (lag 0) although train- and eval-mode
+    outputs differ by centimetres here, and the mask is DeepSim's verdict on the simulated configuration."""
+    root, _ = tiny_synth
+    run = build_run(tiny_config(root, tmp_path / "lag", "train.lookahead=0", "train.lambda_s=1"))
+    _perturb_batchnorm(run.net)
+    b = run.batcher.batch(0)
+    with torch.no_grad():
+        train_mode = run.net.train()(b.images, b.K).obj_trans
+        eval_mode = run.net.eval()(b.images, b.K).obj_trans
+    run.net.train()
+    assert (train_mode - eval_mode).norm(dim=-1).mean() > 0.01  # the two modes disagree by > 1 cm
+    run.labels = _Labels(lambda j: 0.005)  # every group stable: the mask is DeepSim's agreement alone
+    p = algorithm.request_labels(run, 0, algorithm.JOINT, b)
+    p.wait({"waited_s": 0.0})
+    row = algorithm.base_update(run, algorithm.TrainState(), b, algorithm.JOINT, labelled=p)
+    assert row["label_lag_obj_mm"] == 0.0 and row["label_lag_hand_mm"] == 0.0
+    n = len(b)
+    with torch.no_grad():
+        on_simulated = run.deepsim.predict_sd(run.features(p.verts[:n], p.root[:n], p.obj_rot[:n], p.obj_trans[:n],
+                                                           p.obj_index[:n]))
+    expected = stability_mask(on_simulated, torch.full((n,), 0.005), torch.ones(n, dtype=torch.bool), 0.01)
+    assert row["mask_fraction"] == pytest.approx(expected.float().mean().item())
+    # the running statistics did not move in the joint stage
+    bn = next(m for m in run.net.modules() if isinstance(m, torch.nn.BatchNorm2d))
+    before = bn.running_mean.clone()
+    algorithm.base_update(run, algorithm.TrainState(), b, algorithm.JOINT, labelled=p)
+    assert torch.equal(bn.running_mean, before)
+
+
+def _stability_only(root, out, mode):
+    """A run whose base update is the stability loss alone (every accuracy weight 0, gate off)."""
+    zero = [f"train.{k}=0" for k in ("lambda_h", "lambda_o1", "lambda_o2", "lambda_d", "lambda_uvd",
+                                      "lambda_heatmap")]
+    return build_run(tiny_config(root, out, f"train.stability_grad_to={mode}", "train.lambda_s=100",
+                                 "train.joint_lr=1e-2", *zero))
+
+
+@pytest.mark.parametrize("mode", ["object", "hand_and_object"])
+def test_object_only_means_no_hand_output_changes(tiny_synth, tmp_path, mode):
+    """stability_grad_to=object: one stability-only step moves the object's predicted pose and leaves every
+    hand output (joints, mesh, root depth) exactly as it was; the root depth, through which the object's
+    translation is lifted, used to move the hand. hand_and_object (the paper) moves both."""
+    root, _ = tiny_synth
+    run = _stability_only(root, tmp_path / mode, mode)
+    b = run.batcher.batch(0)
+    run.labels = _Labels(lambda j: 0.0)  # all stable: the mask passes what the untrained DeepSim calls stable
+    p = algorithm.request_labels(run, 0, algorithm.JOINT, b)
+    p.wait({"waited_s": 0.0})
+    with torch.no_grad():
+        before = run.net.eval()(b.images, b.K)
+    row = algorithm.base_update(run, algorithm.TrainState(), b, algorithm.JOINT, labelled=p)
+    assert row["mask_fraction"] > 0 and np.isfinite(row["stab_grad_norm"])
+    with torch.no_grad():
+        after = run.net.eval()(b.images, b.K)
+    moved_object = (after.obj_trans - before.obj_trans).abs().max() + (after.obj_rot - before.obj_rot).abs().max()
+    assert moved_object > 0
+    hand = [(before.joints, after.joints), (before.verts, after.verts), (before.root_depth_m, after.root_depth_m)]
+    if mode == "object":
+        assert all(torch.equal(x, y) for x, y in hand)
+    else:
+        assert not all(torch.equal(x, y) for x, y in hand)

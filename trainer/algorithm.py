@@ -274,11 +274,19 @@ def deepsim_step(run: Run, feats: torch.Tensor, targets: SimTargets) -> float:
 
 def base_update(run: Run, state: TrainState, b: Batch, stage: str, labelled: Pending | None = None) -> dict:
     """One step of the base network: the accuracy losses, in the joint stage the contact term (when on),
-    and, given a ``labelled`` batch, the stability loss (masked DeepSim SD, or the FD ablation)."""
+    and, given a ``labelled`` batch, the stability loss (masked DeepSim SD, or the FD ablation).
+
+    In the joint stage the network runs in eval mode (BatchNorm with its running statistics, which no
+    longer change): the forward that receives the stability gradient is then the same function of the
+    weights as the one whose predictions were simulated (:func:`request_labels`), and with
+    ``lookahead=0`` the very same configuration. The physical terms' gradient goes where
+    ``stability_grad_to`` says: with ``object``, only to the parameters that move the object alone."""
     t = run.cfg.train
-    frozen = stage == JOINT and t.freeze_encoder_in_joint
+    joint = stage == JOINT
+    frozen = joint and t.freeze_encoder_in_joint
+    if joint:
+        run.net.eval()
     if frozen:
-        run.net.encoder.eval()
         with torch.no_grad():
             feat = run.net.encode(b.images)
         out = run.net(b.images, b.K, features=feat)
@@ -287,43 +295,95 @@ def base_update(run: Run, state: TrainState, b: Batch, stage: str, labelled: Pen
     terms = accuracy_terms(out, b, run.table, run.cfg.model.image_size, run.net.depth_radius_m)
     loss = accuracy_loss(terms, t)
     row = {k: v.item() for k, v in terms.items()}
-    if t.lambda_contact > 0 and stage == JOINT:
-        loss = loss + t.lambda_contact * contact_loss(run, out, b, row)
-    stab = stability_loss(run, state, out, b, labelled.results, row) if labelled is not None else None
-    if stab is not None:
-        loss = loss + stab
+    physical = []  # contact and stability: the terms whose gradient stability_grad_to directs
+    if t.lambda_contact > 0 and joint:
+        physical.append(t.lambda_contact * contact_loss(run, out, b, row))
+    if labelled is not None:
+        row.update(label_lag(out, labelled, len(b)))
+        stab = stability_loss(run, state, out, b, labelled, row)
+        if stab is not None:
+            physical.append(stab)
     run.opt_base.zero_grad()
-    loss.backward()
+    if physical and t.stability_grad_to == "object":
+        phys = sum(physical)
+        owned = run.net.object_parameters()
+        grads = torch.autograd.grad(phys, [prm for prm, _ in owned], retain_graph=True, allow_unused=True)
+        loss.backward()
+        for (prm, rows), g in zip(owned, grads):
+            if g is None:
+                continue
+            if rows is not None:  # only the object's own rows of a layer it shares with the hand
+                keep = torch.zeros_like(g)
+                keep[rows] = g[rows]
+                g = keep
+            prm.grad = g if prm.grad is None else prm.grad + g
+        loss = loss + phys.detach()
+    else:
+        loss = loss + sum(physical) if physical else loss
+        loss.backward()
     if frozen:
         for prm in run.net.encoder.parameters():
             prm.grad = None
     torch.nn.utils.clip_grad_norm_(run.net.parameters(), t.grad_clip)
     run.opt_base.step()
+    run.net.train()
     row["loss"] = loss.item()
     return row
 
 
-def stability_loss(run: Run, state: TrainState, out: BaseOutput, b: Batch, results: list[SimResult],
+def label_lag(out: BaseOutput, p: Pending, n: int) -> dict:
+    """How far the configuration that receives the gradient is from the one that was simulated (the
+    predictions group of ``p``): the mean object translation and hand vertex differences, mm. Zero with
+    ``lookahead=0``; with ``lookahead=k``, what k base-network updates moved the predictions."""
+    with torch.no_grad():
+        return {"label_lag_obj_mm": 1e3 * (out.obj_trans - p.obj_trans[:n]).norm(dim=-1).mean().item(),
+                "label_lag_hand_mm": 1e3 * (out.verts - p.verts[:n]).norm(dim=-1).mean().item()}
+
+
+def stability_loss(run: Run, state: TrainState, out: BaseOutput, b: Batch, p: Pending,
                    row: dict) -> torch.Tensor | None:
     """lambda_s times the stability term of a labelled batch: DeepSim's predicted SD over the masked
     samples (None when no sample passes the mask or the gate is closed), or the finite-difference
-    ablation's surrogate."""
+    ablation's surrogate. The mask compares DeepSim and the simulator on the same configuration: the one
+    that was simulated (``p``), while the gradient flows through the network's current output."""
     t = run.cfg.train
-    sim_sd, gt_ok = group_labels(results, len(b))
+    n = len(b)
+    sim_sd, gt_ok = group_labels(p.results, n)
     if t.stability_grad == "finite_difference":
-        return t.lambda_s * fd_stability(out, results[:len(b)], gt_ok, row)
+        return t.lambda_s * fd_stability(out, p.results[:n], gt_ok, row)
     pred_sd = predicted_sd(run, out, b.obj_index)
-    mask = stability_mask(pred_sd.detach(), sim_sd, gt_ok, run.profile.stable_threshold_m)
+    with torch.no_grad():
+        simulated_sd = run.deepsim.predict_sd(run.features(p.verts[:n], p.root[:n], p.obj_rot[:n], p.obj_trans[:n],
+                                                           p.obj_index[:n]))
+    mask = stability_mask(simulated_sd, sim_sd, gt_ok, run.profile.stable_threshold_m)
     gated = stability_gated(t, state)
     row.update(stability_pred_sd=pred_sd.detach().mean().item(), mask_fraction=float(mask.float().mean()),
                stability_gated=float(gated))
     if not mask.any() or gated:
         return None
     stab = pred_sd[mask].mean()
-    # |d SD_hat / d q0| over the hand mesh and the object translation: the paper's Figure 4b.
-    grads = torch.autograd.grad(stab, [out.verts, out.obj_trans], retain_graph=True, allow_unused=True)
-    row["stab_grad_norm"] = float(torch.sqrt(sum(g.square().sum() for g in grads if g is not None)))
+    row["stab_grad_norm"] = float(pose_gradient_norms(run, out, b.obj_index)[mask].mean())
     return t.lambda_s * stab
+
+
+def pose_gradient_norms(run: Run, out: BaseOutput, obj_index: torch.Tensor) -> torch.Tensor:
+    """(B,) |d SD_hat / d (object position, rotation tangent)| per sample, the hand held: the same six
+    variables as the simulator's finite-difference gradient (``simworker.run.fd_gradient``: position,
+    then the free joint's body-frame rotation), so the two norms compare (the paper's Figure 4b)."""
+    trans = out.obj_trans.detach().requires_grad_(True)
+    omega = torch.zeros_like(trans, requires_grad=True)
+    zero = torch.zeros_like(omega[:, 0])
+    skew = torch.stack([torch.stack([zero, -omega[:, 2], omega[:, 1]], -1),
+                        torch.stack([omega[:, 2], zero, -omega[:, 0]], -1),
+                        torch.stack([-omega[:, 1], omega[:, 0], zero], -1)], 1)
+    rot = out.obj_rot.detach() @ (torch.eye(3, dtype=skew.dtype) + skew)  # R exp([w]x) to first order
+    run.deepsim.requires_grad_(False)
+    try:
+        sd = run.deepsim.predict_sd(run.features(out.verts.detach(), out.root.detach(), rot, trans, obj_index))
+        g_t, g_w = torch.autograd.grad(sd.sum(), [trans, omega])
+    finally:
+        run.deepsim.requires_grad_(True)
+    return torch.cat([g_t, g_w], dim=1).norm(dim=1)
 
 
 def stability_gated(t, state: TrainState) -> bool:
@@ -368,7 +428,7 @@ def fd_stability(out: BaseOutput, results: list[SimResult], gt_ok: torch.Tensor,
     g = torch.tensor(np.stack([r.grad_obj if r.grad_obj is not None else np.full(6, np.nan) for r in results]),
                      dtype=out.obj_trans.dtype)
     mask = gt_ok & torch.isfinite(g).all(dim=1)
-    row["stab_grad_norm"] = float(g[mask].norm(dim=1).mean()) if mask.any() else float("nan")
+    row["stab_grad_norm"] = float(g[mask].norm(dim=1).mean()) if mask.any() else float("nan")  # per sample, 6-D
     row["mask_fraction"] = float(mask.float().mean())
     if not mask.any():
         return out.obj_trans.sum() * 0.0

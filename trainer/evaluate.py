@@ -5,7 +5,9 @@ on a data set, or for a file of predictions.
 - MCE (cm): mean distance of the 8 bounding-box corners; SMCE: the same, minimised over the object's
   symmetry rotations (Hampali et al.).
 - CP, PD, SD, SR: the physics metrics of the predictions, simulated with the profile
-  (``simworker.report``).
+  (``simworker.report``). Every prediction counts: one whose simulation diverged or was refused as
+  invalid is unstable, with SD at the profile's cap; ``n`` rows are scored, ``failed`` of them so, and
+  ``excluded`` (jobs that could not run at all) are left out.
 - AE (mm): DeepSim's approximation error on the predictions, |predicted SD - simulated SD|.
 
 ``PREDICTIONS.npz`` (written by ``trainer evaluate --checkpoint ... --save-predictions``, or by any
@@ -27,7 +29,8 @@ from protocol import DEFAULT_PROFILE_NAME, HandTopology, SimJob, SimProfile, get
 from .batches import ObjectTable, make_batch
 
 TABLE_KEYS = [("MJE_cm", "MJE (cm)"), ("MCE_cm", "MCE (cm)"), ("SMCE_cm", "SMCE (cm)"), ("CP_pct", "CP (%)"),
-              ("PD_cm", "PD (cm)"), ("SD_cm", "SD (cm)"), ("SR_pct", "SR (%)"), ("AE_mm", "AE (mm)")]
+              ("PD_cm", "PD (cm)"), ("SD_cm", "SD (cm)"), ("SR_pct", "SR (%)"), ("AE_mm", "AE (mm)"), ("n", "n"),
+              ("failed", "failed"), ("excluded", "excluded")]
 
 
 def _bar(total: int, desc: str, unit: str):
@@ -96,6 +99,13 @@ def physics(results) -> dict[str, float]:
     return physics_metrics(arrays) if arrays is not None else {}
 
 
+def scored_sd(results, profile: SimProfile) -> np.ndarray:
+    """Each prediction's SD as the metrics count it: simulated, or the profile's cap where the simulation
+    failed (NaN only for jobs that could not run)."""
+    return np.array([r.displacement_m if r.status == "ok" else (np.nan if r.status == "error" else profile.sd_cap_m)
+                     for r in results])
+
+
 def deepsim_error(deepsim, features, table: ObjectTable, pred: dict, results) -> float | None:
     """AE in mm on the predictions, or None without DeepSim (``features``: a DeepSimFeatures)."""
     if deepsim is None:
@@ -119,7 +129,8 @@ def format_table(rows: dict[str, dict]) -> str:
     head = f"{'method':<22}" + "".join(f"{h:>11}" for _, h in keys)
     lines = [head, "-" * len(head)]
     for name, r in rows.items():
-        cells = "".join(f"{r[k]:>11.2f}" if r.get(k) is not None and np.isfinite(r[k]) else f"{'-':>11}" for k, _ in keys)
+        cells = "".join(f"{'-':>11}" if r.get(k) is None or not np.isfinite(r[k])
+                        else f"{r[k]:>11d}" if isinstance(r[k], (int, np.integer)) else f"{r[k]:>11.2f}" for k, _ in keys)
         lines.append(f"{name:<22}{cells}")
     return "\n".join(lines)
 
@@ -149,7 +160,7 @@ def evaluate_checkpoint(checkpoint: str | Path, pool, data: str | None = None, s
     results = simulate(pool, pred, topology, table, get_profile(cfg.pool.profile))
     metrics = {**accuracy_metrics(pred, table), **physics(results)}
     metrics["AE_mm"] = deepsim_error(tr.deepsim, tr.features(table), table, pred, results)
-    pred["sim_displacement_m"] = np.array([r.displacement_m for r in results])
+    pred["sim_displacement_m"] = scored_sd(results, get_profile(cfg.pool.profile))
     if save_predictions:
         np.savez(save_predictions, **pred, hand_faces=tr.hand.faces.numpy(), hand_parts=tr.hand.parts.numpy())
     return metrics, pred

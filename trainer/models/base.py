@@ -161,6 +161,15 @@ class BaseNet(nn.Module):
         return BaseOutput(uvd, z_root, prob_uv, prob_z, joints, root, obj_trans, obj_rot, hand_rot, betas,
                           out.verts + offset[:, None], out.joints + offset[:, None])
 
+    def object_parameters(self) -> list[tuple[nn.Parameter, slice | None]]:
+        """The parameters that move the object's pose and nothing of the hand's, with the rows of each
+        that do (None: all of it): the rotation head, and the object-centre keypoint's output channels of
+        the last heatmap layer (the deconvolutions, the root depth and the IK network are shared with
+        the hand). Channel k * depth_bins + d is depth bin d of keypoint k; the object is the last."""
+        rows = slice(N_HAND * self.depth_bins, N_KEYPOINTS * self.depth_bins)
+        return [(self.heatmaps.weight, rows), (self.heatmaps.bias, rows),
+                *((p, None) for p in self.obj_rot_head.parameters())]
+
     def encoder_parameters(self):
         return self.encoder.parameters()
 

@@ -12,8 +12,10 @@ Variants (the paper's Table 3), by name in :data:`VARIANTS`:
 - ``mlp_rt``: MLP predicting the final displacement and rotation
 - ``lstm_t``: LSTM predicting the residual displacement every 10 steps (SD: norm of their sum)
 
-All predict SD in metres; targets are clamped to ``SD_CLAMP_M`` as in the reference (0.2 m is a
-free fall over the 0.2 s run).
+All predict SD in metres, and never a negative one (a stability loss could otherwise be driven below
+zero, which no configuration can reach): ``mlp_s`` passes its output through a softplus, the others
+predict SD as a norm. Targets are clamped to ``SD_CLAMP_M`` as in the reference (0.2 m is about a free
+fall over the 0.2 s run).
 """
 
 from __future__ import annotations
@@ -32,6 +34,8 @@ POSITION_SCALE = 10.0
 DISTANCE_CLIP_M = 0.05
 DISTANCE_SCALE = 20.0
 HIDDEN = [1024, 1024, 1024, 512, 256, 128]
+# mlp_s's output is softplus(beta x) / beta: positive, smooth, and within 0.07 mm of x above 5 cm (1/m)
+SD_SOFTPLUS_BETA = 100.0
 
 
 @dataclass
@@ -220,7 +224,7 @@ class MLPS(DeepSimBase):
         self.mlp = _MLP(in_dim, 1, hidden)
 
     def predict_sd(self, features):
-        return self.mlp(features)[:, 0]
+        return F.softplus(self.mlp(features)[:, 0], beta=SD_SOFTPLUS_BETA)
 
     def loss(self, features, targets):
         return F.l1_loss(self.predict_sd(features), targets.displacement_m.clamp(max=SD_CLAMP_M))
