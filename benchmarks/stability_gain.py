@@ -230,10 +230,12 @@ def finished_run(path: Path, cfg) -> dict | None:
 
 def markdown(table: dict) -> str:
     keys = [("MJE_cm", "MJE (cm)"), ("SMCE_cm", "SMCE (cm)"), ("MCE_cm", "MCE (cm)"), ("CP_pct", "CP (%)"),
-            ("PD_cm", "PD (cm)"), ("SD_cm", "SD (cm)"), ("SR_pct", "SR (%)"), ("AE_mm", "AE (mm)")]
+            ("PD_cm", "PD (cm)"), ("SD_cm", "SD (cm)"), ("SR_pct", "SR (%)"), ("AE_mm", "AE (mm)"), ("n", "n"),
+            ("failed", "failed")]
     lines = ["| method | " + " | ".join(h for _, h in keys) + " |", "|---" * (len(keys) + 1) + "|"]
     for name, r in table.items():
-        cells = [f"{r[k]:.2f}" if r.get(k) is not None else "-" for k, _ in keys]
+        cells = ["-" if r.get(k) is None else str(int(r[k])) if k in ("n", "failed") else f"{r[k]:.2f}"
+                 for k, _ in keys]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

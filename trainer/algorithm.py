@@ -67,6 +67,7 @@ class Pending:
     obj_index: torch.Tensor
     futures: list = field(default_factory=list)
     results: list[SimResult] | None = None
+    features: torch.Tensor | None = None  # DeepSim's features of the 3B configurations, once computed; not saved
 
     def wait(self, clock: dict) -> list[SimResult]:
         if self.results is None:
@@ -234,8 +235,10 @@ def deepsim_update(run: Run, state: TrainState, p: Pending) -> dict:
     ok = torch.tensor([r.status == STATUS_OK for r in results])
     if not ok.any():
         return {"deepsim_loss": float("nan")}
-    with torch.no_grad():
-        feats = run.features(p.verts, p.root, p.obj_rot, p.obj_trans, p.obj_index)[ok]
+    if p.features is None:  # kept on the batch: the mask reads the predictions' rows again
+        with torch.no_grad():
+            p.features = run.features(p.verts, p.root, p.obj_rot, p.obj_trans, p.obj_index)
+    feats = p.features[ok]
     targets = SimTargets.from_results([r for r, k in zip(results, ok) if k], p.obj_rot[ok].numpy(),
                                       p.obj_trans[ok].numpy())
     n = len(p.batch)
@@ -353,8 +356,7 @@ def stability_loss(run: Run, state: TrainState, out: BaseOutput, b: Batch, p: Pe
         return t.lambda_s * fd_stability(out, p.results[:n], gt_ok, row)
     pred_sd = predicted_sd(run, out, b.obj_index)
     with torch.no_grad():
-        simulated_sd = run.deepsim.predict_sd(run.features(p.verts[:n], p.root[:n], p.obj_rot[:n], p.obj_trans[:n],
-                                                           p.obj_index[:n]))
+        simulated_sd = run.deepsim.predict_sd(simulated_features(run, p, n))
     mask = stability_mask(simulated_sd, sim_sd, gt_ok, run.profile.stable_threshold_m)
     gated = stability_gated(t, state)
     row.update(stability_pred_sd=pred_sd.detach().mean().item(), mask_fraction=float(mask.float().mean()),
@@ -384,6 +386,14 @@ def pose_gradient_norms(run: Run, out: BaseOutput, obj_index: torch.Tensor) -> t
     finally:
         run.deepsim.requires_grad_(True)
     return torch.cat([g_t, g_w], dim=1).norm(dim=1)
+
+
+def simulated_features(run: Run, p: Pending, n: int) -> torch.Tensor:
+    """DeepSim's features of the first ``n`` (the predictions') configurations that were simulated."""
+    if p.features is not None:
+        return p.features[:n]
+    with torch.no_grad():
+        return run.features(p.verts[:n], p.root[:n], p.obj_rot[:n], p.obj_trans[:n], p.obj_index[:n])
 
 
 def stability_gated(t, state: TrainState) -> bool:

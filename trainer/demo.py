@@ -5,6 +5,9 @@
 3. evaluate on the test split: the paper's table, printed and written as JSON
 4. pictures: a contact sheet of the data, the training curves, the SD histogram of the test
    predictions, and renders of a stable and an unstable test prediction before and after simulation
+5. DeepSim's effect where it can be measured: the refinement benchmark's two arms (a refiner of noisy
+   ground-truth grasps at the paper's error level, trained without and with DeepSim) at a small budget
+   (``trainer.refine.two_arm_table``; ``benchmarks/refine_gain.py`` is the full benchmark)
 
 The default budget takes about 15 minutes on a 2-core machine (18 with the install from scratch);
 ``--scale`` multiplies every step count and the data set size.
@@ -21,7 +24,9 @@ from tqdm import tqdm
 
 
 def run_demo(out: Path, data: Path, pool, num: int = 240, image_size: int = 96, scale: float = 1.0,
-             label_cache: str | None = None, seed: int = 0, log=print) -> dict:
+             label_cache: str | None = None, seed: int = 0, log=print, refine_budget: float | None = None) -> dict:
+    """The demo's five steps (the module docstring); ``refine_budget`` scales step 5 (default: ``scale``;
+    0 skips it)."""
     import torch
 
     from protocol import DEFAULT_PROFILE_NAME, get_profile
@@ -35,10 +40,11 @@ def run_demo(out: Path, data: Path, pool, num: int = 240, image_size: int = 96, 
     from .train import train
 
     out.mkdir(parents=True, exist_ok=True)
+    refine_budget = scale if refine_budget is None else refine_budget
     t0 = time.perf_counter()
     profile = get_profile(DEFAULT_PROFILE_NAME)
     n = max(24, int(num * scale))  # the floors keep a smoke run (tests: --scale 0.02) meaningful
-    log(f"[1/4] synthetic data set: {n} samples in {data}")
+    log(f"[1/5] synthetic data set: {n} samples in {data}")
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # while generating, the cores belong to the renderer and the workers
     try:
@@ -54,16 +60,16 @@ def run_demo(out: Path, data: Path, pool, num: int = 240, image_size: int = 96, 
         f"train.base_steps={steps(250)}", f"train.warmup_steps={steps(30)}", f"train.joint_steps={steps(60)}",
         f"model.ik_steps={max(50, int(500 * scale))}", "train.log_every=50", "train.checkpoint_every=100",
         f"pool.label_cache={label_cache or out / 'labels.sqlite'}"])
-    log(f"[2/4] training: {cfg.train.base_steps} base, {cfg.train.warmup_steps} DeepSim warm-up, "
+    log(f"[2/5] training: {cfg.train.base_steps} base, {cfg.train.warmup_steps} DeepSim warm-up, "
         f"{cfg.train.joint_steps} joint steps")
     tr = train(cfg, resume=True, log_fn=lambda m: log("      " + m), pool=pool)
     waited = tr.state.waited_fraction
     log(f"      done ({time.perf_counter() - t0:.0f} s); waited for labels {waited:.1%} of the training time")
-    log("[3/4] evaluation on the test split")
+    log("[3/5] evaluation on the test split")
     metrics, pred = evaluate_checkpoint(tr.checkpoint, pool)
     table = {"ours (DeepSim, MLP+S)": metrics}
     write_json(out / "metrics.json", table)
-    log("[4/4] pictures")
+    log("[4/5] pictures")
     threshold_m = profile.stable_threshold_m
     pictures = [out / "samples.png", *plot_history(tr.state.history, out),
                 plot_sd_histograms({"test predictions": pred["sim_displacement_m"]}, out / "sd_histogram.png",
@@ -71,10 +77,29 @@ def run_demo(out: Path, data: Path, pool, num: int = 240, image_size: int = 96, 
     ds = SyntheticDataset(data, "test")
     contact_sheet([ds[i] for i in range(min(8, len(ds)))], str(out / "samples.png"))
     pictures += render_examples(out, pred, tr.run, threshold_m)
-    summary = {"metrics": metrics, "seconds": round(time.perf_counter() - t0, 1), "waited_fraction": waited,
-               "pictures": [str(p) for p in pictures], "samples": n}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
     print(format_table(table))
+    refine = None
+    if refine_budget > 0:
+        from .label_cache import CachedLabeller, LabelCache
+        from .refine import format_rows, two_arm_table
+
+        log("[5/5] DeepSim's effect on a refiner of noisy ground-truth grasps at the paper's error level")
+        t5 = time.perf_counter()
+        k = refine_budget
+        refine = two_arm_table(out / "refine", CachedLabeller(pool, LabelCache(out / "refine" / "labels.sqlite")),
+                               lambda m: log("      " + m), train_num=max(24, int(300 * k)),
+                               test_num=max(24, int(200 * k)), warmup_steps=max(2, int(150 * k)),
+                               joint_steps=max(2, int(150 * k)))
+        print(format_rows(refine["rows"]))
+        t = refine["mcnemar"]
+        print(f"with DeepSim against w/o DeepSim: {t['gained']} samples became stable, {t['lost']} unstable "
+              f"(McNemar p = {t['p_value']:.3g}); {time.perf_counter() - t5:.0f} s")
+        refine = {name: {k2: v for k2, v in m.items() if k2 not in ("stable", "sd_m")}
+                  for name, m in refine["rows"].items()} | {"mcnemar": t}
+        write_json(out / "refine.json", refine)
+    summary = {"metrics": metrics, "seconds": round(time.perf_counter() - t0, 1), "waited_fraction": waited,
+               "pictures": [str(p) for p in pictures], "samples": n, "refine": refine}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
     log(f"wrote {out / 'metrics.json'} and {len(pictures)} pictures in {out} ({summary['seconds']:.0f} s in all)")
     return summary
 

@@ -1,0 +1,96 @@
+"""The refinement benchmark's pieces (trainer/refine.py) against known answers, and the benchmark end to end."""
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from trainer import refine as rf
+from trainer.batches import ObjectTable
+from trainer.hand import load_hand
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return load_hand("procedural")
+
+
+def random_configs(hand, n=200, seed=0):
+    """Hand poses of the model's own range with objects in front of them: no simulation needed."""
+    g = torch.Generator().manual_seed(seed)
+    from trainer.hand.lbs import axis_angle_to_matrix
+
+    rot = axis_angle_to_matrix(hand.axis_angle(hand.random_pose(n, g)))
+    obj_rot = axis_angle_to_matrix(torch.randn(n, 3, generator=g))
+    return rf.Config(rot, torch.zeros(n, hand.n_shape), torch.randn(n, 3, generator=g) * 0.05,
+                     obj_rot, torch.randn(n, 3, generator=g) * 0.05 + torch.tensor([0.0, 0.0, 0.5]),
+                     torch.randint(0, 2, (n,), generator=g))
+
+
+def test_the_noise_has_the_stated_spread(hand):
+    c = random_configs(hand, 4000)
+    noise = rf.Noise(hand_rot_rad=0.0, finger_rad=0.0, root_m=0.004, obj_rot_rad=0.0, obj_trans_m=0.01)
+    noisy = noise.apply(c, torch.Generator().manual_seed(1))
+    np.testing.assert_allclose((noisy.obj_trans - c.obj_trans).std(0).numpy(), [0.01] * 3, rtol=0.05)
+    np.testing.assert_allclose((noisy.trans - c.trans).std(0).numpy(), [0.004] * 3, rtol=0.05)
+    assert torch.equal(noisy.rot, c.rot) and torch.allclose(noisy.obj_rot, c.obj_rot)
+    turned = rf.Noise(0.0, 0.0, 0.0, 0.05, 0.0).apply(c, torch.Generator().manual_seed(2))
+    rel = turned.obj_rot @ c.obj_rot.transpose(1, 2)
+    angle = torch.arccos(((rel.diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2).clamp(-1, 1))
+    # the angle of a rotation vector with N(0, s^2) per axis is Maxwell distributed: mean 2 s sqrt(2 / pi)
+    assert angle.mean().item() == pytest.approx(2 * 0.05 * np.sqrt(2 / np.pi), rel=0.05)
+
+
+def test_calibration_lands_on_the_targets_without_simulation(hand):
+    table = ObjectTable(["061_foam_brick", "004_sugar_box"], sdf_resolution=16)
+    gt = random_configs(hand, 300)
+    noise, cal = rf.calibrate(rf.Noise(), hand, table, gt, 1.12, 1.7, seed=5)
+    assert cal["MJE_cm"] == pytest.approx(1.12, abs=0.01) and cal["SMCE_cm"] == pytest.approx(1.7, abs=0.01)
+    mje, smce = rf.errors_cm(hand, table, noise.apply(gt, torch.Generator().manual_seed(5)), gt)
+    assert (mje, smce) == pytest.approx((cal["MJE_cm"], cal["SMCE_cm"]))
+    assert rf.errors_cm(hand, table, gt, gt) == (0.0, 0.0)
+
+
+def test_an_untrained_refiner_returns_its_input(hand):
+    c = random_configs(hand, 8)
+    ref = rf.Refiner(16, hand.n_shape, 2, 50)
+    out = ref(c, torch.zeros(8, 3), torch.randn(8, 50))
+    for a, b in ((out.rot, c.rot), (out.trans, c.trans), (out.obj_rot, c.obj_rot), (out.obj_trans, c.obj_trans)):
+        assert torch.allclose(a, b, atol=1e-6)
+
+
+def test_mcnemar_and_the_bootstrap_on_known_answers():
+    a = np.zeros(100, bool)
+    b = a.copy()
+    b[:8] = True  # eight samples became stable, none was lost
+    m = rf.mcnemar(a, b)
+    assert (m["gained"], m["lost"]) == (8, 0) and m["p_value"] == pytest.approx(2 * 0.5 ** 8)
+    assert rf.mcnemar(a, a)["p_value"] == 1.0
+    lo, hi = rf.bootstrap_sr_diff(a, b)
+    assert lo < 8.0 < hi and lo >= 0.0  # the difference is 8 points; never negative when nothing was lost
+
+
+@pytest.mark.timeout(180)
+def test_the_benchmark_runs_end_to_end_quickly(tmp_path):
+    t0 = time.perf_counter()
+    p = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "refine_gain.py"), "--quick", "--out",
+                        str(tmp_path)], capture_output=True, text=True, timeout=170)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    report = json.loads((tmp_path / "refine_gain.json").read_text())
+    arms = report["arms"]
+    for name in ("noisy input", "w/o DeepSim", "with DeepSim (MLP+S)", "with DeepSim (MLP+T)",
+                 "with DeepSim (MLP+RT)", "with DeepSim (LSTM+T)", "with FD gradient"):
+        assert name in arms and arms[name]["n"] == report["calibration"]["n_test"] > 0, name
+        assert all(k in arms[name] for k in ("MJE_cm", "SMCE_cm", "CP_pct", "PD_cm", "SD_cm", "SR_pct", "seeds"))
+    assert 0.0 <= arms["with DeepSim (MLP+S)"]["p_value"] <= 1.0 and len(arms["with FD gradient"]["sr_diff_95"]) == 2
+    assert report["calibration"]["MJE_cm"] == pytest.approx(1.12, abs=0.01)
+    assert set(report["tto"]) >= {"DeepSim gradient", "FD gradient", "cross-entropy method (simulator)", "n"}
+    assert (tmp_path / "refine_gain_fig4.png").stat().st_size > 0 and "McNemar" in p.stdout
+    print(f"refine_gain.py --quick: {time.perf_counter() - t0:.0f} s")
