@@ -3,7 +3,7 @@ accuracy? The refinement benchmark: noisy ground-truth grasps at the paper's err
 trained with and without DeepSim (trainer/refine.py), the paper's Table 1 columns, Table 3 and Figure 4.
 
     python benchmarks/refine_gain.py [--out out/refine] [--docs docs] [--quick]
-        [--train-num 1500] [--test-num 600] [--seeds 0 1 2] [--warmup-steps 600] [--joint-steps 300]
+        [--train-num 1500] [--test-num 600] [--seeds 0 1 2] [--warmup-steps 400] [--joint-steps 200]
         [--batch-size 32] [--lambda-s 1] [--noise-x 3] [--skip variants fd tto x3]
 
 1. Grasp sets: ``--train-num`` training grasps of the synthetic generator (seed 0) and ``--test-num``
@@ -15,7 +15,8 @@ trained with and without DeepSim (trainer/refine.py), the paper's Table 1 column
    the noisy inputs' own table are printed.
 3. DeepSim's warm-up (Algorithm 1's stage 1: DeepSim alone on the three label groups of the untrained,
    identity refiner) once per variant, cached in ``--out`` and shared by every arm and seed; its AE on the
-   held-out inputs is printed after 5k, 20k and 60k labels (the precondition: AE at most 3 mm).
+   held-out inputs is printed after 5k and 20k labels and at the end (38k labels at the defaults; the
+   precondition: AE at most 3 mm).
 4. The arms, same seeds, same batches, same number of refiner updates (``--joint-steps``): w/o DeepSim
    (accuracy losses alone), with DeepSim MLP+S (Algorithm 1), for every seed; MLP+T, MLP+RT, LSTM+T and the
    finite-difference gradient (mjd_transitionFD through the object's pose) for the first seed; the main
@@ -68,8 +69,8 @@ def main() -> None:
     ap.add_argument("--train-num", type=int, default=1500)
     ap.add_argument("--test-num", type=int, default=600)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    ap.add_argument("--warmup-steps", type=int, default=600)
-    ap.add_argument("--joint-steps", type=int, default=300)
+    ap.add_argument("--warmup-steps", type=int, default=400)
+    ap.add_argument("--joint-steps", type=int, default=200)
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--lambda-s", type=float, default=1.0)
     ap.add_argument("--lr", type=float, default=1e-3, help="the refiner's learning rate")
@@ -113,7 +114,11 @@ def main() -> None:
         ae_res = rf.simulate_configs(labels, ae_cfg, setup.table.assets(), setup.hand.topology(), setup.train_profile,
                                      "ae", hand=setup.hand)
         ae_sd = np.array([x.displacement_m if x.status == "ok" else np.nan for x in ae_res])
-        marks = (2 * 3 * args.batch_size,) if args.quick else (5000, 20000, 60000)
+        clamped = np.minimum(ae_sd[np.isfinite(ae_sd)], 0.2)
+        # what DeepSim must beat: the error of one constant prediction (the median) for every input
+        report["ae_constant_mm"] = 1e3 * float(np.abs(clamped - np.median(clamped)).mean())
+        say(f"AE of one constant prediction (the median SD) on the held-out inputs: {report['ae_constant_mm']:.2f} mm")
+        marks = (2 * 3 * args.batch_size,) if args.quick else (5000, 20000)
         variants = ["mlp_s"] + ([] if "variants" in args.skip else ["mlp_t", "mlp_rt", "lstm_t"])
         t0 = time.perf_counter()
         states = rf.warm_up_states(setup, [replace(base_rc, variant=v) for v in variants], out, say, marks,

@@ -81,8 +81,9 @@ def run_services(svc: dict, endpoint: str, mapping: dict[str, str], tmp_path: Pa
                               capture_output=True, text=True, env=env, timeout=500)
         assert demo.returncode == 0, demo.stderr[-3000:]
         assert "SR (%)" in demo.stdout
+        assert "with DeepSim (MLP+S)" in demo.stdout and "McNemar p = " in demo.stdout  # the refinement's two arms
         out = Path(mapping["/checkpoints"]) / "demo"
-        assert (out / "metrics.json").is_file() and list(out.glob("*.png"))
+        assert (out / "metrics.json").is_file() and list(out.glob("*.png")) and (out / "refine.json").is_file()
     finally:
         worker.terminate()
         assert worker.wait(60) == 0

@@ -271,7 +271,7 @@ class RefineConfig:
     deepsim_lr: float = 1e-4
     deepsim_hidden: list[int] = field(default_factory=lambda: [1024, 1024, 1024, 512, 256, 128])
     replay_capacity: int = 8192
-    replay_updates: int = 4
+    replay_updates: int = 2
     replay_batch: int = 64
     lambda_h: float = 0.5
     lambda_o2: float = 0.2
@@ -330,10 +330,11 @@ def build_refine_run(rc: RefineConfig, hand, table: ObjectTable, grasps: GraspSe
     n_dist = hand.n_verts + len(table.geometry[0].points)
     refiner = Refiner(16, hand.n_shape, len(table.names), n_dist)
     deepsim = make_deepsim(rc.variant, feature_dim(hand.n_verts, len(table.geometry[0].points)), rc.deepsim_hidden)
+    fused = {"fused": True} if not torch.cuda.is_available() else {}  # the CPU's fused Adam: ~10% of a step less
     return RefineRun(rc, hand, table, grasps, noise, features, deepsim,
-                     torch.optim.Adam(deepsim.parameters(), lr=rc.deepsim_lr),
+                     torch.optim.Adam(deepsim.parameters(), lr=rc.deepsim_lr, **fused),
                      ReplayBuffer(rc.replay_capacity) if rc.replay_capacity > 0 else None, refiner,
-                     torch.optim.Adam(refiner.parameters(), lr=rc.lr), profile, hand.topology(), labels)
+                     torch.optim.Adam(refiner.parameters(), lr=rc.lr, **fused), profile, hand.topology(), labels)
 
 
 def posed(r: RefineRun, c: Config):
