@@ -3,6 +3,8 @@
 #   docker compose up --build --scale simworker=4   # more worker containers (each one process per core)
 # Workers on other machines: see deploy/README.md. Secure variant (user/password, access control, TLS):
 #   docker compose -f docker-compose.yml -f deploy/compose.secure.yml up --build
+# A training run on the GPU besides (profile gpu; needs the NVIDIA container toolkit; the workers stay on CPUs):
+#   docker compose --profile gpu up --build          # or: ... up --build trainer-gpu (router, worker, GPU run)
 # Format 2.4: understood by both `docker compose` and the older `docker-compose` (health conditions
 # need 2.x). The project name defaults to this folder's name; set COMPOSE_PROJECT_NAME to change it.
 version: "2.4"
@@ -55,6 +57,35 @@ services:
     depends_on:
       simworker:
         condition: service_healthy
+
+  trainer-gpu:
+    profiles: ["gpu"]
+    build:  # the trainer's image (pip resolves torch's CUDA wheels on Linux x86-64)
+      context: .
+      dockerfile: deploy/trainer.Dockerfile
+    image: deepsimho/trainer:0.1.0
+    # Its own synthetic data set (resumed if there), then training with the model on the GPU.
+    command: ["sh", "-c", "trainer synth --out /data/synth-gpu --num 240 --image-size 96 --connect tcp/router:7447 --quiet
+              && exec trainer train --config synthetic-cpu data.root=/data/synth-gpu out_dir=/checkpoints/gpu
+              model.image_size=96 pool.connect=tcp/router:7447 pool.label_cache=/labels/gpu.sqlite train.device=cuda"]
+    environment:
+      DEEPSIMHO_CACHE_DIR: /cache
+      MUJOCO_GL: egl
+    volumes:
+      - data:/data
+      - checkpoints:/checkpoints
+      - labels:/labels
+      - decompositions:/cache
+    depends_on:
+      simworker:
+        condition: service_healthy
+    deploy:
+      resources:
+        reservations:
+          devices:
+            - driver: nvidia
+              count: 1
+              capabilities: [gpu]
 
 volumes:
   data:

@@ -30,3 +30,12 @@ services:
     volumes:
       - ./deploy/zenoh/client-tls.json5:/etc/zenoh/client-tls.json5:ro
       - ./deploy/certs/ca.pem:/etc/zenoh/certs/ca.pem:ro
+
+  trainer-gpu:  # profile gpu (docker-compose.yml)
+    command: ["sh", "-c", "trainer synth --out /data/synth-gpu --num 240 --image-size 96 --connect tls/router:7447
+              --zenoh-config /etc/zenoh/client-tls.json5 --quiet && exec trainer train --config synthetic-cpu
+              data.root=/data/synth-gpu out_dir=/checkpoints/gpu model.image_size=96 pool.connect=tls/router:7447
+              pool.zenoh_config=/etc/zenoh/client-tls.json5 pool.label_cache=/labels/gpu.sqlite train.device=cuda"]
+    volumes:
+      - ./deploy/zenoh/client-tls.json5:/etc/zenoh/client-tls.json5:ro
+      - ./deploy/certs/ca.pem:/etc/zenoh/certs/ca.pem:ro

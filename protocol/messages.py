@@ -298,6 +298,12 @@ class SimResult:
     # d SD / d initial object state, (6,): position (3), rotation tangent (3); only when the job asked.
     grad_obj: np.ndarray | None = None
 
+    @property
+    def worker_s(self) -> float:
+        """The worker seconds this label cost: the sum of its timings (``timing_s`` also carries the
+        rigid fit's residual, in metres, which is not a time)."""
+        return float(sum(v for k, v in self.timing_s.items() if k != "rigid_fit_residual_m"))
+
     def to_wire(self) -> dict:
         return {
             "job_id": self.job_id,

@@ -52,7 +52,7 @@ class WorkerStats:
                 self.by_status[r.status] += 1
                 self._latency.append(now - arrived)
                 if "step" in r.timing_s:
-                    self._sim.append(sum(v for k, v in r.timing_s.items() if k != "rigid_fit_residual_m"))
+                    self._sim.append(r.worker_s)
                 self._done_times.append(now)
 
     def snapshot(self) -> dict:

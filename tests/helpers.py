@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import trimesh
 
@@ -59,3 +61,18 @@ def job(verts, topo: HandTopology, obj: ObjectMesh, rot=None, trans=None, profil
 def free_fall_m(n_steps: int, dt: float, g: float = G) -> float:
     """Semi-implicit Euler from rest: v_k = k g dt, x_n = sum_k v_k dt = g dt^2 n (n + 1) / 2."""
     return g * dt * dt * n_steps * (n_steps + 1) / 2
+
+
+def write_ycb_obj(path, verts, faces, seams: bool = False) -> None:
+    """An OBJ like YCB's textured_simple.obj; with ``seams`` every face has its own vertices (and UVs),
+    as a texture atlas splits them."""
+    verts, faces = np.asarray(verts, float), np.asarray(faces, int)
+    if seams:
+        verts, faces = verts[faces].reshape(-1, 3), np.arange(3 * len(faces)).reshape(-1, 3)
+    lines = ["mtllib textured_simple.obj.mtl"]
+    lines += [f"v {x:.9f} {y:.9f} {z:.9f}" for x, y, z in verts]
+    lines += [f"vt {(i % 7) / 7:.4f} {(i % 5) / 5:.4f}" for i in range(len(verts))]
+    lines += ["f " + " ".join(f"{i + 1}/{i + 1}" for i in face) for face in faces]
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n")

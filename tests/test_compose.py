@@ -3,6 +3,7 @@ as a local process with the same arguments (no Docker engine runs here: the rout
 router session loaded from the same config file, hosts and container paths are mapped to local ones)."""
 
 import os
+import shlex
 import shutil
 import subprocess
 import sys
@@ -37,12 +38,62 @@ def test_compose_files_validate(files):
     p = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert p.returncode == 0, p.stderr
     svc = services(*files)
-    assert set(svc) == {"router", "simworker", "trainer"}
+    assert set(svc) == {"router", "simworker", "trainer", "trainer-gpu"}
     assert svc["router"]["image"].startswith("eclipse/zenoh:1.")  # pinned
-    for name in ("simworker", "trainer"):
+    for name in ("simworker", "trainer", "trainer-gpu"):
         assert ":" in svc[name]["image"] and not svc[name]["image"].endswith(":latest")
     worker = (ROOT / "deploy" / "worker.Dockerfile").read_text()
     assert "pip install ." in worker and "[trainer]" not in worker  # the worker image has no torch
+
+
+def _gpu_devices(service: dict) -> list[dict]:
+    return service.get("deploy", {}).get("resources", {}).get("reservations", {}).get("devices", [])
+
+
+@pytest.mark.parametrize("files", [[COMPOSE], [COMPOSE, SECURE]], ids=["plain", "secure"])
+def test_the_gpu_profile_adds_a_trainer_on_the_gpu_and_nothing_else(files):
+    """`docker compose --profile gpu up` adds trainer-gpu (one GPU reserved, train.device=cuda); the workers
+    reserve no GPU, and a plain `docker compose up` does not start it."""
+    exe = shutil.which("docker-compose")
+    if exe is None:
+        pytest.skip("docker-compose is not installed (.ci/run installs Debian's package)")
+    base = [exe] + [a for f in files for a in ("-f", str(f))]
+
+    def compose(*args):
+        p = subprocess.run(base + list(args), cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert p.returncode == 0, p.stderr
+        return p.stdout
+
+    assert compose("config", "--profiles").split() == ["gpu"]
+    resolved = yaml.safe_load(compose("--profile", "gpu", "config"))["services"]
+    default = {n for n, v in yaml.safe_load(compose("config"))["services"].items() if not v.get("profiles")}
+    assert default == {"router", "simworker", "trainer"}  # what a plain `up` starts
+    gpu = resolved["trainer-gpu"]
+    assert gpu["profiles"] == ["gpu"]
+    devices = _gpu_devices(gpu)
+    assert len(devices) == 1 and devices[0]["driver"] == "nvidia" and "gpu" in devices[0]["capabilities"]
+    assert devices[0].get("count") in (1, "all")
+    for name in ("router", "simworker", "trainer"):
+        assert _gpu_devices(resolved[name]) == [] and "runtime" not in resolved[name]
+    assert gpu["depends_on"]["simworker"]["condition"] == "service_healthy"
+
+    # The command: a synthetic data set through the workers, then training with train.device=cuda; both
+    # parse, and the overrides are configuration keys with valid values.
+    from trainer.cli import build_parser
+    from trainer.config import load_config
+
+    sh, flag, script = gpu["command"]
+    assert (sh, flag) == ("sh", "-c")
+    synth, train = (shlex.split(part) for part in script.split("&&"))
+    assert synth[:2] == ["trainer", "synth"] and train[:3] == ["exec", "trainer", "train"]
+    router = resolved["simworker"]["command"][3]  # the endpoint the workers are behind
+    zenoh_config = "/etc/zenoh/client-tls.json5" if SECURE in files else None
+    s = build_parser().parse_args(synth[1:])
+    assert s.connect == [router] and s.zenoh_config == zenoh_config
+    t = build_parser().parse_args(train[2:])
+    cfg = load_config(t.config, t.overrides)
+    assert cfg.train.device == "cuda" and cfg.data.root == s.out and cfg.model.image_size == s.image_size
+    assert cfg.pool.connect == [router] and cfg.pool.zenoh_config == zenoh_config
 
 
 def router_session(config_file: Path, endpoint: str, replace: dict[str, str]):

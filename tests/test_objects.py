@@ -35,6 +35,8 @@ from trainer.objects import (
 from trainer.objects import library
 from trainer.objects.model import surface_sample
 
+from helpers import write_ycb_obj as _write_obj
+
 ROOT = Path(__file__).resolve().parents[1]
 NAMES = list(DEXYCB_OBJECTS.values())
 
@@ -299,20 +301,6 @@ def test_imports_without_torch_and_is_the_same_in_a_fresh_process():
 
 
 # --------------------------------------------------------------------------- real models (DexYCB layout)
-
-
-def _write_obj(path: Path, verts, faces, seams: bool = False) -> None:
-    """An OBJ like YCB's textured_simple.obj; with ``seams`` every face has its own vertices (and UVs),
-    as a texture atlas splits them."""
-    verts, faces = np.asarray(verts, float), np.asarray(faces, int)
-    if seams:
-        verts, faces = verts[faces].reshape(-1, 3), np.arange(3 * len(faces)).reshape(-1, 3)
-    lines = ["mtllib textured_simple.obj.mtl"]
-    lines += [f"v {x:.9f} {y:.9f} {z:.9f}" for x, y, z in verts]
-    lines += [f"vt {(i % 7) / 7:.4f} {(i % 5) / 5:.4f}" for i in range(len(verts))]
-    lines += ["f " + " ".join(f"{i + 1}/{i + 1}" for i in face) for face in faces]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(lines) + "\n")
 
 
 def _box_mesh(extents_m, centre_m=(0.0, 0.0, 0.0)):

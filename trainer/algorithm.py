@@ -33,6 +33,7 @@ import torch
 from protocol import STATUS_OK, SimJob, SimResult, packb, unpackb
 
 from .batches import Batch
+from .device import autocast
 from .factory import Run
 from .geometry import random_rotations
 from .losses import accuracy_loss, accuracy_terms
@@ -74,18 +75,21 @@ class Pending:
             t0 = time.perf_counter()
             self.results = [f.result() for f in self.futures]
             clock["waited_s"] += time.perf_counter() - t0
+            clock["labels"] = clock.get("labels", 0) + len(self.results)
+            clock["sim_s"] = clock.get("sim_s", 0.0) + sum(r.worker_s for r in self.results)
         return self.results
 
     def state_dict(self) -> dict:
-        return {"step": self.step, "stage": self.stage, "indices": self.batch.indices, "verts": self.verts,
-                "root": self.root, "obj_rot": self.obj_rot, "obj_trans": self.obj_trans,
-                "obj_index": self.obj_index, "results": [packb(r.to_wire()) for r in self.results]}
+        return {"step": self.step, "stage": self.stage, "indices": self.batch.indices, "verts": self.verts.cpu(),
+                "root": self.root.cpu(), "obj_rot": self.obj_rot.cpu(), "obj_trans": self.obj_trans.cpu(),
+                "obj_index": self.obj_index.cpu(), "results": [packb(r.to_wire()) for r in self.results]}
 
     @classmethod
     def from_state_dict(cls, d: dict, run: Run) -> "Pending":
         stage = d.get("stage") or stage_at(run.cfg.train, d["step"])  # checkpoints before "stage" was saved
-        return cls(d["step"], stage, run.batcher.batch(d["step"]), d["verts"], d["root"], d["obj_rot"],
-                   d["obj_trans"], d["obj_index"],
+        dev = run.device  # saved on any device, resumed on this run's
+        return cls(d["step"], stage, run.batch(d["step"]), d["verts"].to(dev), d["root"].to(dev),
+                   d["obj_rot"].to(dev), d["obj_trans"].to(dev), d["obj_index"].to(dev),
                    results=[SimResult.from_wire(unpackb(r)) for r in d["results"]])
 
 
@@ -103,6 +107,22 @@ class TrainState:
     @property
     def waited_fraction(self) -> float:
         return self.clock["waited_s"] / max(self.clock["wall_s"], 1e-9)
+
+    def feed(self, workers: int | None) -> dict:
+        """Whether the simulation keeps up: the labels per second the trainer consumed, the ones it would
+        consume if it never waited, the worker seconds a label costs, and the worker cores that rate needs
+        (``workers``: how many there are now, None when unknown)."""
+        c = self.clock
+        labels, wall = c.get("labels", 0), c["wall_s"]
+        if not labels or wall <= 0:
+            return {}
+        busy = max(wall - c["waited_s"], 1e-9)
+        per_label_s = c.get("sim_s", 0.0) / labels
+        out = {"labels_per_s": labels / wall, "labels_per_s_unwaited": labels / busy,
+               "worker_s_per_label": per_label_s, "workers_needed": labels / busy * per_label_s}
+        if workers is not None:
+            out["workers"] = workers
+        return out
 
 
 # ------------------------------------------------------------------------------------------ the loop
@@ -122,10 +142,10 @@ def algorithm_1(run: Run, state: TrainState, until: int, on_row: Callable[[dict]
             g["lr"] = t.lr if stage == BASE else t.joint_lr
         row = {"step": step, "stage": stage}
         if stage == BASE or (stage == JOINT and not t.use_deepsim):
-            row.update(base_update(run, state, run.batcher.batch(step), stage))  # the accuracy losses alone
+            row.update(base_update(run, state, run.batch(step), stage))  # the accuracy losses alone
         elif t.use_deepsim:
             # q0 = f(I): predict this step's batch and send its three groups to the simulator
-            state.pending.append(request_labels(run, step, stage, run.batcher.batch(step)))
+            state.pending.append(request_labels(run, step, stage, run.batch(step)))
             if len(state.pending) > t.lookahead:
                 # the oldest batch's labels are in: DeepSim learns from them, then the base network
                 row.update(learn_from_labels(run, state, state.pending.popleft()))
@@ -134,7 +154,7 @@ def algorithm_1(run: Run, state: TrainState, until: int, on_row: Callable[[dict]
         state.clock["wall_s"] += now - tick
         tick = now
         state.step += 1
-        row["waited_fraction"] = state.waited_fraction
+        close_row(run, state, row)
         state.history.append(row)
         on_row(row)
         if t.checkpoint_every and state.step % t.checkpoint_every == 0 and state.step < run.total_steps:
@@ -143,9 +163,21 @@ def algorithm_1(run: Run, state: TrainState, until: int, on_row: Callable[[dict]
         while state.pending:  # finish the batches still in flight
             p = state.pending.popleft()
             row = {"step": p.step, "stage": p.stage, "drained": True, **learn_from_labels(run, state, p)}
-            row["waited_fraction"] = state.waited_fraction
+            close_row(run, state, row)
             state.history.append(row)
             on_row(row)
+
+
+def close_row(run: Run, state: TrainState, row: dict) -> None:
+    """A step's row gets the run's device and whether the simulation keeps up (:meth:`TrainState.feed`)."""
+    row["waited_fraction"] = state.waited_fraction
+    row.update(state.feed(pool_workers(run)), device=str(run.device))
+
+
+def pool_workers(run: Run) -> int | None:
+    """How many simulation workers the run's pool sees now (None without a pool)."""
+    pool = getattr(run.labels, "pool", None)
+    return len(pool.workers) if pool is not None and hasattr(pool, "workers") else None
 
 
 def learn_from_labels(run: Run, state: TrainState, p: Pending) -> dict:
@@ -165,7 +197,7 @@ def perturb(rot: torch.Tensor, trans: torch.Tensor, std_m: float, max_deg: float
     """Object translation + N(0, std) per axis and a random rotation about the object's origin
     (uniform over SO(3) for max_deg >= 180, else up to max_deg about a random axis)."""
     b = rot.shape[0]
-    noise = torch.randn(b, 3, generator=gen) * std_m
+    noise = torch.randn(b, 3, generator=gen) * std_m  # drawn on the CPU: the same on every device
     if max_deg >= 180:
         r = random_rotations(b, gen)
     else:
@@ -173,7 +205,7 @@ def perturb(rot: torch.Tensor, trans: torch.Tensor, std_m: float, max_deg: float
 
         axis = torch.nn.functional.normalize(torch.randn(b, 3, generator=gen), dim=1)
         r = axis_angle_to_matrix(axis * torch.rand(b, 1, generator=gen) * np.deg2rad(max_deg))
-    return r @ rot, trans + noise
+    return r.to(rot) @ rot, trans + noise.to(trans)
 
 
 def step_generator(seed: int, step: int, stream: int) -> torch.Generator:
@@ -184,7 +216,7 @@ def step_generator(seed: int, step: int, stream: int) -> torch.Generator:
 def request_labels(run: Run, step: int, stage: str, b: Batch) -> Pending:
     """Predict the batch (eval mode), make the three groups, send them to the simulator."""
     t = run.cfg.train
-    with torch.no_grad():
+    with torch.no_grad(), autocast(run.device, run.amp):
         run.net.eval()
         out = run.net(b.images, b.K)
         run.net.train()
@@ -195,11 +227,12 @@ def request_labels(run: Run, step: int, stage: str, b: Batch) -> Pending:
                 torch.cat([out.root, out.root, b.joints[:, 0]]), torch.cat([out.obj_rot, prot, b.obj_rot]),
                 torch.cat([out.obj_trans, ptrans, b.obj_trans]), torch.cat([b.obj_index] * 3))
     fd = t.stability_grad == "finite_difference" and stage == JOINT
-    jobs = [SimJob.of(f"{step}-{k}", hand_verts=p.verts[k].double().numpy(), hand=run.topology,
-                      obj=run.table.models[int(p.obj_index[k])].hash, obj_rot=p.obj_rot[k].double().numpy(),
-                      obj_trans=p.obj_trans[k].double().numpy(), profile=run.profile,
+    verts, rot, trans = (x.detach().double().cpu().numpy() for x in (p.verts, p.obj_rot, p.obj_trans))
+    objs = p.obj_index.tolist()
+    jobs = [SimJob.of(f"{step}-{k}", hand_verts=verts[k], hand=run.topology, obj=run.table.models[objs[k]].hash,
+                      obj_rot=rot[k], obj_trans=trans[k], profile=run.profile,
                       gradient=fd and k < len(b))  # the predictions' gradients drive the ablation's update
-            for k in range(len(p.obj_index))]
+            for k in range(len(objs))]
     p.futures = run.labels.submit_many(jobs)
     return p
 
@@ -232,15 +265,15 @@ def deepsim_update(run: Run, state: TrainState, p: Pending) -> dict:
     fresh labels before it learns from them: a held-out error, what the stability loss will meet."""
     ds, t = run.cfg.deepsim, run.cfg.train
     results = p.results
-    ok = torch.tensor([r.status == STATUS_OK for r in results])
+    ok = torch.tensor([r.status == STATUS_OK for r in results], device=run.device)
     if not ok.any():
         return {"deepsim_loss": float("nan")}
     if p.features is None:  # kept on the batch: the mask reads the predictions' rows again
         with torch.no_grad():
             p.features = run.features(p.verts, p.root, p.obj_rot, p.obj_trans, p.obj_index)
     feats = p.features[ok]
-    targets = SimTargets.from_results([r for r, k in zip(results, ok) if k], p.obj_rot[ok].numpy(),
-                                      p.obj_trans[ok].numpy())
+    targets = SimTargets.from_results([r for r in results if r.status == STATUS_OK], p.obj_rot[ok].cpu().numpy(),
+                                      p.obj_trans[ok].cpu().numpy()).to(run.device)
     n = len(p.batch)
     with torch.no_grad():
         err = (run.deepsim.predict_sd(feats) - targets.displacement_m.clamp(max=SD_CLAMP_M)).abs()
@@ -289,12 +322,13 @@ def base_update(run: Run, state: TrainState, b: Batch, stage: str, labelled: Pen
     frozen = joint and t.freeze_encoder_in_joint
     if joint:
         run.net.eval()
-    if frozen:
-        with torch.no_grad():
-            feat = run.net.encode(b.images)
-        out = run.net(b.images, b.K, features=feat)
-    else:
-        out = run.net(b.images, b.K)
+    with autocast(run.device, run.amp):  # the convolutions in bf16 with train.amp; the heads are fp32
+        if frozen:
+            with torch.no_grad():
+                feat = run.net.encode(b.images)
+            out = run.net(b.images, b.K, features=feat)
+        else:
+            out = run.net(b.images, b.K)
     terms = accuracy_terms(out, b, run.table, run.cfg.model.image_size, run.net.depth_radius_m)
     loss = accuracy_loss(terms, t)
     row = {k: v.item() for k, v in terms.items()}
@@ -351,7 +385,7 @@ def stability_loss(run: Run, state: TrainState, out: BaseOutput, b: Batch, p: Pe
     that was simulated (``p``), while the gradient flows through the network's current output."""
     t = run.cfg.train
     n = len(b)
-    sim_sd, gt_ok = group_labels(p.results, n)
+    sim_sd, gt_ok = (x.to(run.device) for x in group_labels(p.results, n))
     if t.stability_grad == "finite_difference":
         return t.lambda_s * fd_stability(out, p.results[:n], gt_ok, row)
     pred_sd = predicted_sd(run, out, b.obj_index)
@@ -378,7 +412,7 @@ def pose_gradient_norms(run: Run, out: BaseOutput, obj_index: torch.Tensor) -> t
     skew = torch.stack([torch.stack([zero, -omega[:, 2], omega[:, 1]], -1),
                         torch.stack([omega[:, 2], zero, -omega[:, 0]], -1),
                         torch.stack([-omega[:, 1], omega[:, 0], zero], -1)], 1)
-    rot = out.obj_rot.detach() @ (torch.eye(3, dtype=skew.dtype) + skew)  # R exp([w]x) to first order
+    rot = out.obj_rot.detach() @ (torch.eye(3, dtype=skew.dtype, device=skew.device) + skew)  # R exp([w]x) to first order
     run.deepsim.requires_grad_(False)
     try:
         sd = run.deepsim.predict_sd(run.features(out.verts.detach(), out.root.detach(), rot, trans, obj_index))
@@ -425,7 +459,7 @@ def predicted_sd(run: Run, out: BaseOutput, obj_index: torch.Tensor) -> torch.Te
 def contact_loss(run: Run, out: BaseOutput, b: Batch, row: dict) -> torch.Tensor:
     """relu(gap + contact_margin_m) averaged over the ground-truth-stable rows, where gap (m) is the
     nearest predicted hand vertex's signed distance to the predicted object (see the configuration)."""
-    stable = torch.tensor([bool(s) for s in b.gt_stable])
+    stable = torch.tensor([bool(s) for s in b.gt_stable], device=out.verts.device)
     verts, _ = stability_hand(run, out)
     gap = object_sdf_at(verts, out.obj_rot, out.obj_trans, b.obj_index, run.table.geometry).min(dim=1).values
     row["contact_lost"] = float(((gap > 0) & stable).float().mean())
@@ -436,7 +470,7 @@ def fd_stability(out: BaseOutput, results: list[SimResult], gt_ok: torch.Tensor,
     """The ablation: the simulator's own finite-difference gradient of SD with respect to the initial
     object position and rotation, applied through a surrogate whose gradient it is (unweighted)."""
     g = torch.tensor(np.stack([r.grad_obj if r.grad_obj is not None else np.full(6, np.nan) for r in results]),
-                     dtype=out.obj_trans.dtype)
+                     dtype=out.obj_trans.dtype, device=out.obj_trans.device)
     mask = gt_ok & torch.isfinite(g).all(dim=1)
     row["stab_grad_norm"] = float(g[mask].norm(dim=1).mean()) if mask.any() else float("nan")  # per sample, 6-D
     row["mask_fraction"] = float(mask.float().mean())

@@ -7,6 +7,7 @@ grid for DeepSim, the simulation asset) comes from one :class:`ObjectTable` buil
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,6 +36,13 @@ class ObjectTable:
         self.symmetries = torch.tensor(sym, dtype=torch.float32)
         self.corners = torch.tensor(np.stack([m.corners for m in self.models]), dtype=torch.float32)
 
+    def to(self, device) -> "ObjectTable":
+        """Move the tensors the losses and DeepSim's features read (surface samples, SDF grids, corners,
+        symmetries) to ``device``, in place; the meshes stay numpy arrays."""
+        self.geometry = [ObjectGeometry(g.name, g.points.to(device), g.sdf.to(device)) for g in self.geometry]
+        self.symmetries, self.corners = self.symmetries.to(device), self.corners.to(device)
+        return self
+
     def assets(self) -> list:
         """The objects' meshes as simulation assets (``protocol.ObjectMesh``), to serve to workers."""
         return [m.as_asset() for m in self.models]
@@ -59,6 +67,20 @@ class Batch:
 
     def __len__(self) -> int:
         return len(self.indices)
+
+    TENSORS = ("images", "K", "joints", "uvd", "verts", "obj_rot", "obj_trans", "obj_index")
+
+    def _map(self, fn) -> "Batch":
+        return dataclasses.replace(self, **{k: None if getattr(self, k) is None else fn(getattr(self, k))
+                                            for k in self.TENSORS})
+
+    def to(self, device, non_blocking: bool = False) -> "Batch":
+        """The batch with its tensors on ``device`` (from pinned memory, ``non_blocking`` copies overlap)."""
+        return self._map(lambda t: t.to(device, non_blocking=non_blocking))
+
+    def pin_memory(self) -> "Batch":
+        """Page-locked copies of the tensors (a DataLoader with ``pin_memory`` calls this)."""
+        return self._map(lambda t: t.pin_memory())
 
 
 def make_batch(samples: list[HandObjectSample], indices: list[int], table: ObjectTable, image_size: int,

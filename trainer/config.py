@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 import types
 import typing
 from dataclasses import dataclass, field
@@ -30,6 +31,9 @@ from typing import Literal
 
 class ConfigError(ValueError):
     """A configuration value, key or file that cannot be used; the message is one line."""
+
+
+REAL_DATA_KINDS = ("dexycb", "ho3d")  # data sets whose objects are the real YCB models
 
 
 @dataclass
@@ -42,6 +46,13 @@ class DataConfig:
     ycb_root: str | None = None  # YCB models for DexYCB/HO3D objects (default: procedural look-alikes)
     max_train_samples: int | None = None
     max_test_samples: int | None = None
+    # Processes that decode and crop the images of the coming batches (a torch DataLoader, prefetching
+    # 2 batches each) while the trainer works; 0 decodes in the training process (the same batches).
+    num_workers: int = 0
+
+    def __post_init__(self):
+        if self.num_workers < 0:
+            raise ConfigError(f"config key data.num_workers: {self.num_workers} is not a count (>= 0)")
 
 
 @dataclass
@@ -53,7 +64,12 @@ class ModelConfig:
     # Lateral connections from the encoder's stages into the deconvolutions (BaseNet); False is the
     # paper's plain deconvolution head. Trained from scratch, keypoints are localised sooner with them.
     skips: bool = True
-    weights_dir: str | None = None  # ImageNet weights, only if present locally
+    # ImageNet weights for the encoder, found under their torchvision file name in weights_dir or in
+    # torchvision's cache ($TORCH_HOME/hub/checkpoints, default ~/.cache/torch/hub/checkpoints); never downloaded.
+    weights_dir: str | None = None
+    # A base network trained elsewhere: a checkpoint of trainer train (its network is taken, not its
+    # optimiser or step). The paper's configurations start from one, as the paper starts from ArtiBoost's.
+    init_checkpoint: str | None = None
     ik_steps: int = 3000
 
 
@@ -71,9 +87,22 @@ class DeepSimConfig:
     replay_batch: int = 64
 
 
+DEVICE_PATTERN = re.compile(r"auto|cpu|mps|cuda(:\d+)?")
+
+
+def check_device(spec: str) -> str:
+    """``spec`` if it is a device ``train.device`` accepts, else a :class:`ConfigError`."""
+    if not isinstance(spec, str) or not DEVICE_PATTERN.fullmatch(spec):
+        raise ConfigError(f"config key train.device: {spec!r} is not one of auto, cpu, cuda, cuda:N, mps")
+    return spec
+
+
 @dataclass
 class TrainSection:
     seed: int = 0
+    # auto (CUDA if torch sees one, else MPS, else the CPU), cpu, cuda, cuda:N or mps
+    device: str = "auto"
+    amp: bool = False  # bf16 autocast of the base network's convolutions on CUDA (DeepSim stays fp32)
     batch_size: int = 16
     lr: float = 1e-3  # the base stage, training the base network from scratch on synthetic data
     # The warm-up and joint stages: the paper's 5e-5 (docs/training.md says why the CPU configuration keeps it).
@@ -81,6 +110,11 @@ class TrainSection:
     base_steps: int = 1500  # stage 0: accuracy losses only, whole network (the paper starts pretrained)
     warmup_steps: int = 300  # stage 1: DeepSim alone, on labelled predictions/perturbed/ground truth
     joint_steps: int = 600  # stage 2: Algorithm 1
+    # The same stages in epochs of the training set (the paper's schedule); when set, the stage lasts
+    # ceil(epochs * samples // batch_size) steps and its *_steps value is ignored.
+    base_epochs: float | None = None
+    warmup_epochs: float | None = None
+    joint_epochs: float | None = None
     use_deepsim: bool = True  # False: the "w/o DeepSim" baseline (same stages, no stability loss)
     # deepsim, or the ablation finite_difference (MuJoCo's mjd_transitionFD through the simulator)
     stability_grad: Literal["deepsim", "finite_difference"] = "deepsim"
@@ -114,6 +148,20 @@ class TrainSection:
     grad_clip: float = 1.0
     log_every: int = 25
     checkpoint_every: int = 200
+
+    def __post_init__(self):
+        check_device(self.device)
+        for k in ("base_epochs", "warmup_epochs", "joint_epochs"):
+            v = getattr(self, k)
+            if v is not None and v < 0:
+                raise ConfigError(f"config key train.{k}: {v!r} is negative")
+
+    def with_epochs(self, steps_per_epoch: int) -> "TrainSection":
+        """This section with every stage given in epochs turned into steps (``steps_per_epoch`` batches
+        make an epoch)."""
+        kw = {f"{k}_steps": math.ceil(getattr(self, f"{k}_epochs") * steps_per_epoch)
+              for k in ("base", "warmup", "joint") if getattr(self, f"{k}_epochs") is not None}
+        return dataclasses.replace(self, **kw)
 
 
 @dataclass
@@ -287,16 +335,18 @@ def checkpoint_config(checkpoint: dict) -> TrainConfig:
 
 
 def _paper(kind: str, test_split: str, lambda_o1: float, lambda_o2: float) -> TrainConfig:
-    """The paper's setting on a real data set: ResNet-34, 224 crops, batch 128, Adam 5e-5, MANO,
+    """The paper's setting on a real data set: from a trained base network (``model.init_checkpoint``),
+    DeepSim's warm-up for 40 epochs and the joint stage for 25, ResNet-34, 224 crops, batch 128, Adam 5e-5, MANO,
     lambda_h 0.5, lambda_d 0.1, lambda_s 0.1; the object loss per data set; workers behind a router;
     Algorithm 1 as published (no DeepSim replay, no gate on the stability loss, its gradient to the hand
     and the object)."""
     return TrainConfig(
         name=kind, out_dir=f"out/{kind}",
-        data=DataConfig(kind=kind, root=f"data/{kind}", test_split=test_split, mano_dir="models/mano"),
+        data=DataConfig(kind=kind, root=f"data/{kind}", test_split=test_split, mano_dir="models/mano", num_workers=8),
         model=ModelConfig(hand="mano", backbone="resnet34", image_size=224, deconv_channels=256,
                           skips=False),
-        train=TrainSection(batch_size=128, lr=5e-5, joint_lr=5e-5, base_steps=0, lambda_o1=lambda_o1,
+        train=TrainSection(batch_size=128, lr=5e-5, joint_lr=5e-5, base_steps=0, warmup_epochs=40.0,
+                           joint_epochs=25.0, lambda_o1=lambda_o1,
                            lambda_o2=lambda_o2, lambda_s=0.1, stability_gate_ae_mm=0.0,
                            stability_grad_to="hand_and_object"),
         deepsim=DeepSimConfig(replay_capacity=0),

@@ -13,7 +13,13 @@ on a data set, or for a file of predictions.
 ``PREDICTIONS.npz`` (written by ``trainer evaluate --checkpoint ... --save-predictions``, or by any
 other method): ``hand_verts`` (N, V, 3), ``hand_faces`` (F, 3), ``hand_parts`` (V,), ``joints3d``
 (N, 21, 3), ``obj_name`` (N,), ``obj_rot`` (N, 3, 3), ``obj_trans`` (N, 3), all camera frame, metres;
-optional ground truth ``gt_joints3d``, ``gt_obj_rot``, ``gt_obj_trans`` for the accuracy metrics.
+optional ground truth ``gt_joints3d``, ``gt_obj_rot``, ``gt_obj_trans`` for the accuracy metrics, and
+``data_kind`` (a string: synthetic, dexycb or ho3d; written by ``--save-predictions``).
+
+Objects: the procedural look-alikes (:mod:`trainer.objects`), or with a YCB root the real models. Synthetic
+data's objects are the procedural ones; real data's (DexYCB, HO3D; a predictions file without
+``data_kind`` whose objects are all YCB objects counts as real) are the YCB models, and scoring them
+against the look-alikes is a choice the command line makes the user state (``--procedural-objects``).
 """
 
 from __future__ import annotations
@@ -27,6 +33,10 @@ import torch
 from protocol import DEFAULT_PROFILE_NAME, HandTopology, SimJob, SimProfile, get_profile
 
 from .batches import ObjectTable, make_batch
+from .config import REAL_DATA_KINDS
+from .objects.ids import resolve_name
+
+PREDICTION_KEYS = ("hand_verts", "hand_faces", "hand_parts", "obj_name", "obj_rot", "obj_trans")
 
 TABLE_KEYS = [("MJE_cm", "MJE (cm)"), ("MCE_cm", "MCE (cm)"), ("SMCE_cm", "SMCE (cm)"), ("CP_pct", "CP (%)"),
               ("PD_cm", "PD (cm)"), ("SD_cm", "SD (cm)"), ("SR_pct", "SR (%)"), ("AE_mm", "AE (mm)"), ("n", "n"),
@@ -40,17 +50,19 @@ def _bar(total: int, desc: str, unit: str):
 
 
 def predict(net, samples, table: ObjectTable, image_size: int, batch_size: int = 32) -> dict[str, np.ndarray]:
-    """The network's predictions for ``samples`` (eval mode, crops without jitter), as numpy arrays."""
+    """The network's predictions for ``samples`` (eval mode, crops without jitter, on the network's
+    device), as numpy arrays."""
     net.eval()
+    dev = next(net.parameters()).device
     out = {k: [] for k in ("hand_verts", "joints3d", "root", "obj_rot", "obj_trans")}
     with torch.no_grad(), _bar(len(samples), "predict", "img") as bar:
         for start in range(0, len(samples), batch_size):
             idx = list(range(start, min(start + batch_size, len(samples))))
-            b = make_batch(samples, idx, table, image_size, 0.0, None)
+            b = make_batch(samples, idx, table, image_size, 0.0, None).to(dev)
             o = net(b.images, b.K)
             for k, v in (("hand_verts", o.verts), ("joints3d", o.joints), ("root", o.root), ("obj_rot", o.obj_rot),
                          ("obj_trans", o.obj_trans)):
-                out[k].append(v.double().numpy())
+                out[k].append(v.double().cpu().numpy())
             bar.update(len(idx))
     pred = {k: np.concatenate(v) for k, v in out.items()}
     pred["obj_name"] = np.array([s.obj_name for s in samples])
@@ -115,11 +127,12 @@ def deepsim_error(deepsim, features, table: ObjectTable, pred: dict, results) ->
     ok = np.array([r.status == "ok" for r in results])
     if not ok.any():
         return None
-    t = lambda k: torch.tensor(pred[k][ok], dtype=torch.float32)  # noqa: E731
-    idx = torch.tensor([table.index[str(n)] for n in pred["obj_name"][ok]])
+    dev = next(deepsim.parameters()).device  # the features' tables are on DeepSim's device
+    t = lambda k: torch.tensor(pred[k][ok], dtype=torch.float32, device=dev)  # noqa: E731
+    idx = torch.tensor([table.index[str(n)] for n in pred["obj_name"][ok]], device=dev)
     with torch.no_grad():
         f = features(t("hand_verts"), t("root"), t("obj_rot"), t("obj_trans"), idx)
-        sd_hat = deepsim.predict_sd(f).numpy()
+        sd_hat = deepsim.predict_sd(f).cpu().numpy()
     sd = np.array([r.displacement_m for r in results])[ok]
     return 1e3 * float(np.abs(sd_hat - np.minimum(sd, SD_CLAMP_M)).mean())
 
@@ -142,16 +155,51 @@ def write_json(path: str | Path, rows: dict) -> None:
 # ------------------------------------------------------------------------------------------ whole evaluations
 
 
-def evaluate_checkpoint(checkpoint: str | Path, pool, data: str | None = None, split: str | None = None,
-                        save_predictions: str | None = None) -> tuple[dict, dict]:
-    """(metrics, predictions) of a checkpoint on a split (default: its configuration's test split),
-    simulated through ``pool``."""
-    from .factory import load_samples, load_trained, object_table
+def is_real_data(kind: str | None, obj_names) -> bool:
+    """Whether predictions are of a real data set (its objects the YCB models): by the data set kind
+    where known, else by the objects, real when every one is a YCB object of the catalog."""
+    if kind is not None:
+        return str(kind) in REAL_DATA_KINDS
+    try:
+        for n in obj_names:
+            resolve_name(str(n))
+    except (KeyError, TypeError):
+        return False  # not a catalog object: ObjectTable names it
+    return True
 
-    tr = load_trained(checkpoint)
+
+def load_predictions(path: str | Path) -> dict[str, np.ndarray]:
+    """A PREDICTIONS.npz file's arrays (see the module docstring); ValueError naming a missing one."""
+    with np.load(path, allow_pickle=False) as d:
+        pred = {k: d[k] for k in d.files}
+    for k in PREDICTION_KEYS:
+        if k not in pred:
+            raise ValueError(f"{path}: missing array {k!r}")
+    return pred
+
+
+def predictions_kind(pred: dict) -> str | None:
+    """The data set kind a predictions file names (``data_kind``), or None."""
+    return str(pred["data_kind"]) if "data_kind" in pred else None
+
+
+def evaluate_checkpoint(checkpoint, pool, data: str | None = None, split: str | None = None,
+                        save_predictions: str | None = None, *, ycb_root: str | None = None,
+                        procedural_objects: bool = False) -> tuple[dict, dict]:
+    """(metrics, predictions) of a checkpoint (a path, or the ``factory.load_trained`` of one) on a split
+    (default: its configuration's test split), simulated through ``pool``. Objects: the real models under
+    ``ycb_root`` (default: the configuration's ``data.ycb_root``), the procedural ones without one or with
+    ``procedural_objects``."""
+    from .factory import TrainedNets, load_samples, load_trained, object_table
+
+    tr = checkpoint if isinstance(checkpoint, TrainedNets) else load_trained(checkpoint)
     cfg = tr.cfg
     if data:
         cfg.data.root = data
+    if ycb_root:
+        cfg.data.ycb_root = str(ycb_root)
+    if procedural_objects:
+        cfg.data.ycb_root = None
     samples = load_samples(cfg, split or cfg.data.test_split, cfg.data.max_test_samples)
     table = object_table(cfg, samples)
     pred = predict(tr.net, samples, table, cfg.model.image_size)
@@ -162,18 +210,18 @@ def evaluate_checkpoint(checkpoint: str | Path, pool, data: str | None = None, s
     metrics["AE_mm"] = deepsim_error(tr.deepsim, tr.features(table), table, pred, results)
     pred["sim_displacement_m"] = scored_sd(results, get_profile(cfg.pool.profile))
     if save_predictions:
-        np.savez(save_predictions, **pred, hand_faces=tr.hand.faces.numpy(), hand_parts=tr.hand.parts.numpy())
+        np.savez(save_predictions, **pred, hand_faces=tr.hand.faces.cpu().numpy(),
+                 hand_parts=tr.hand.parts.cpu().numpy(),
+                 data_kind=np.array(cfg.data.kind))
     return metrics, pred
 
 
-def evaluate_predictions(path: str, pool, profile_name: str = DEFAULT_PROFILE_NAME) -> dict:
-    """The table for a PREDICTIONS.npz file (see the module docstring), simulated through ``pool``."""
-    with np.load(path, allow_pickle=False) as d:
-        pred = {k: d[k] for k in d.files}
-    for k in ("hand_verts", "hand_faces", "hand_parts", "obj_name", "obj_rot", "obj_trans"):
-        if k not in pred:
-            raise ValueError(f"{path}: missing array {k!r}")
-    table = ObjectTable(sorted({str(n) for n in pred["obj_name"]}))
+def evaluate_predictions(predictions, pool, profile_name: str = DEFAULT_PROFILE_NAME,
+                         ycb_root: str | None = None) -> dict:
+    """The table for a PREDICTIONS.npz file (a path, or its :func:`load_predictions` arrays), simulated
+    through ``pool``, against the real models under ``ycb_root`` or, without one, the procedural objects."""
+    pred = predictions if isinstance(predictions, dict) else load_predictions(predictions)
+    table = ObjectTable(sorted({str(n) for n in pred["obj_name"]}), ycb_root)
     topology = HandTopology(pred["hand_faces"], pred["hand_parts"])
     pool.add_assets(topology, *table.assets())
     results = simulate(pool, pred, topology, table, get_profile(profile_name))

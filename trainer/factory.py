@@ -10,6 +10,8 @@ the benchmarks all build through here, so they cannot disagree about how a run i
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import hashlib
 import logging
 import os
@@ -21,11 +23,12 @@ import torch
 
 from protocol import SimProfile, get_profile
 
-from .batches import Batcher, ObjectTable
-from .config import PoolSection, TrainConfig, checkpoint_config
+from .batches import Batch, Batcher, ObjectTable
+from .config import REAL_DATA_KINDS, ConfigError, PoolSection, TrainConfig, checkpoint_config
 from .data import open_dataset
+from .loader import BatchStream
 from .models.base import BaseNet
-from .models.deepsim import DeepSimBase, DeepSimFeatures, ReplayBuffer, feature_dim, make_deepsim
+from .models.deepsim import DeepSimBase, DeepSimFeatures, ObjectGeometry, ReplayBuffer, feature_dim, make_deepsim
 
 log = logging.getLogger("trainer.factory")
 
@@ -70,7 +73,8 @@ def build_deepsim(cfg: TrainConfig, hand) -> DeepSimBase:
 @dataclass(eq=False)
 class Run:
     """The pieces of one training run. ``labels`` (a ``CachedLabeller``) is None until a pool is
-    attached, and stays None for a run that never simulates (the baseline)."""
+    attached, and stays None for a run that never simulates (the baseline). ``cfg`` is the resolved
+    configuration: stages given in epochs are in steps here too."""
 
     cfg: TrainConfig
     out: Path
@@ -86,6 +90,8 @@ class Run:
     batcher: Batcher
     profile: SimProfile
     topology: object  # protocol.HandTopology
+    device: torch.device = torch.device("cpu")
+    stream: BatchStream | None = None
     labels: object | None = None
 
     @property
@@ -99,25 +105,88 @@ class Run:
         t = self.cfg.train
         return t.use_deepsim and (t.warmup_steps + t.joint_steps) > 0
 
+    @property
+    def amp(self) -> bool:
+        return self.cfg.train.amp and self.device.type == "cuda"
+
+    def batch(self, step: int) -> Batch:
+        """The training batch of ``step``, on the run's device."""
+        if self.stream is None:
+            return self.batcher.batch(step).to(self.device)
+        return self.stream(step)
+
+    def close(self) -> None:
+        if self.stream is not None:
+            self.stream.close()
+
+
+def check_startable(cfg: TrainConfig) -> None:
+    """A configuration on a real data set trains DeepSim against a trained base network: one from
+    ``model.init_checkpoint`` or one trained first for ``train.base_epochs`` (or ``base_steps``)."""
+    t = cfg.train
+    if cfg.data.kind in REAL_DATA_KINDS and not cfg.model.init_checkpoint and not t.base_epochs and not t.base_steps:
+        raise ConfigError(f"{cfg.name}: DeepSim is trained against a trained base network: set "
+                          f"model.init_checkpoint=FILE (a trainer checkpoint), or train.base_epochs=N to train one first")
+
+
+def load_init_checkpoint(path: str) -> dict:
+    """The base network's weights and depth radius from ``model.init_checkpoint``."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"model.init_checkpoint: no file {p}")
+    d = torch.load(p, map_location="cpu", weights_only=True)
+    if not isinstance(d, dict) or "net" not in d or "depth_radius_m" not in d:
+        raise ConfigError(f"model.init_checkpoint {p}: not a checkpoint of trainer train (it needs 'net' and "
+                         f"'depth_radius_m'; docs/training.md says how to convert other weights)")
+    return d
+
+
+def load_net_weights(net: BaseNet, state: dict, source: str) -> None:
+    """``net.load_state_dict(state)``, or a one-line ConfigError (a ValueError) saying what does not fit."""
+    own = net.state_dict()
+    missing = [k for k in own if k not in state]
+    extra = [k for k in state if k not in own]
+    shapes = [k for k in own if k in state and tuple(state[k].shape) != tuple(own[k].shape)]
+    if missing or extra or shapes:
+        parts = [f"{len(v)} {what} (e.g. {v[0]})" for what, v in
+                 (("missing keys", missing), ("unexpected keys", extra), ("shape mismatches", shapes)) if v]
+        raise ConfigError(f"{source}: its network does not fit this configuration's model: {'; '.join(parts)}")
+    net.load_state_dict(state)
+
 
 def build_run(cfg: TrainConfig) -> Run:
-    """Everything a run trains, from its configuration; the networks initialised from ``train.seed``."""
-    t = cfg.train
-    torch.manual_seed(t.seed)
+    """Everything a run trains, from its configuration, on ``train.device``; the networks initialised
+    from ``train.seed`` (the base network from ``model.init_checkpoint`` when one is given)."""
+    from .device import resolve_device
+
+    check_startable(cfg)
+    device = resolve_device(cfg.train.device)
+    torch.manual_seed(cfg.train.seed)
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     samples = load_samples(cfg, cfg.data.train_split, cfg.data.max_train_samples)
     hand = load_hand_model(cfg)
     table = object_table(cfg, samples)
-    net = build_base_net(cfg, hand, depth_radius(samples))
+    t = cfg.train
     batcher = Batcher(samples, table, t.batch_size, cfg.model.image_size, t.seed, t.jitter)
-    features = DeepSimFeatures(table.geometry, hand.faces, hand.n_verts)
+    cfg = dataclasses.replace(cfg, train=t.with_epochs(batcher.per_epoch))
+    t = cfg.train
+    init = load_init_checkpoint(cfg.model.init_checkpoint) if cfg.model.init_checkpoint else None
+    net = build_base_net(cfg, hand, init["depth_radius_m"] if init else depth_radius(samples), imagenet=init is None)
+    if init:
+        load_net_weights(net, init["net"], f"model.init_checkpoint {cfg.model.init_checkpoint}")
     deepsim = build_deepsim(cfg, hand)
+    net.to(device)  # the hand model is the network's module: its buffers move with it
+    deepsim.to(device)
+    table.to(device)
+    features = DeepSimFeatures(table.geometry, hand.faces, hand.n_verts)
+    stream = BatchStream(batcher, device, cfg.data.num_workers, end=t.base_steps + t.warmup_steps + t.joint_steps)
     return Run(cfg=cfg, out=out, samples=samples, hand=hand, table=table, features=features, net=net,
                deepsim=deepsim, opt_base=torch.optim.Adam(net.parameters(), lr=t.lr),
                opt_sim=torch.optim.Adam(deepsim.parameters(), lr=cfg.deepsim.lr),
                replay=ReplayBuffer(cfg.deepsim.replay_capacity) if cfg.deepsim.replay_capacity > 0 else None,
-               batcher=batcher, profile=get_profile(cfg.pool.profile), topology=hand.topology())
+               batcher=batcher, profile=get_profile(cfg.pool.profile), topology=hand.topology(), device=device,
+               stream=stream)
 
 
 def open_pool(pool: PoolSection, **options):
@@ -155,7 +224,7 @@ def load_ik_weights(run: Run, say=log.info) -> None:
         ik.load_state_dict(torch.load(path, weights_only=True))
         return
     say(f"pretraining the IK network on random poses of the {run.hand.name} hand ({steps} steps)")
-    trained = pretrain_ik(run.hand, steps=steps, seed=0, log=lambda s, e: say(f"  ik step {s}: joint error "
+    trained = pretrain_ik(copy.deepcopy(run.hand).cpu(), steps=steps, seed=0, log=lambda s, e: say(f"  ik step {s}: joint error "
                                                                              f"{1e3 * e:.1f} mm"))
     ik.load_state_dict(trained.state_dict())
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -174,20 +243,35 @@ class TrainedNets:
     deepsim: DeepSimBase | None
     checkpoint: dict
 
+    @property
+    def device(self) -> torch.device:
+        return next(self.net.parameters()).device
+
     def features(self, table: ObjectTable) -> DeepSimFeatures:
-        return DeepSimFeatures(table.geometry, self.hand.faces, self.hand.n_verts)
+        """DeepSim's features for ``table``'s objects, on the networks' device."""
+        geometry = [ObjectGeometry(g.name, g.points.to(self.device), g.sdf.to(self.device)) for g in table.geometry]
+        return DeepSimFeatures(geometry, self.hand.faces, self.hand.n_verts)
 
 
-def load_trained(path: str | Path) -> TrainedNets:
-    """The configuration and networks of a checkpoint written by ``trainer train``."""
-    d = torch.load(path, weights_only=False, map_location="cpu")
+def load_trained(path: str | Path, device: str | torch.device = "cpu") -> TrainedNets:
+    """The configuration and networks of a checkpoint written by ``trainer train``, on ``device`` (a
+    ``train.device`` value or a torch device), whatever device it was trained on."""
+    from .device import resolve_device
+
+    d = read_checkpoint(path)
     cfg = checkpoint_config(d)
+    device = resolve_device(device) if isinstance(device, str) else device
     hand = load_hand_model(cfg)
     net = build_base_net(cfg, hand, d["depth_radius_m"], imagenet=False)
-    net.load_state_dict(d["net"])
+    load_net_weights(net, d["net"], f"checkpoint {path}")
     deepsim = None
     if cfg.train.use_deepsim:
         deepsim = build_deepsim(cfg, hand)
         deepsim.load_state_dict(d["deepsim"])
-        deepsim.eval()
-    return TrainedNets(cfg, hand, net.eval(), deepsim, d)
+        deepsim.to(device).eval()
+    return TrainedNets(cfg, hand, net.to(device).eval(), deepsim, d)
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    """A checkpoint's contents on the CPU (tensors saved on any device are mapped there)."""
+    return torch.load(path, weights_only=False, map_location="cpu")

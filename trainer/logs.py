@@ -24,9 +24,22 @@ CONSOLE_KEYS = ("loss", "hand", "o2", "rot", "uvd", "deepsim_loss", "deepsim_ae_
                 "sim_sd_pred_cm", "mask_fraction", "stability_gated", "stab_grad_norm", "contact_lost")
 
 
+WAITING = 0.05  # a waited-for-labels fraction over this adds the simulation's shortfall to the console line
+
+
 def format_row(row: dict) -> str:
     parts = [f"{k}={row[k]:.4g}" for k in CONSOLE_KEYS if k in row]
-    return f"step {row['step']:>6} [{row['stage']}] " + " ".join(parts) + f" waited={row['waited_fraction']:.1%}"
+    line = f"step {row['step']:>6} [{row['stage']}] " + " ".join(parts) + f" waited={row['waited_fraction']:.1%}"
+    return line + (f"; {shortfall(row)}" if row["waited_fraction"] > WAITING and "workers_needed" in row else "")
+
+
+def shortfall(row: dict) -> str:
+    """What the simulation lacks, from a row's feed figures (:meth:`trainer.algorithm.TrainState.feed`)."""
+    need = math.ceil(row["workers_needed"])
+    has = row.get("workers")
+    more = f", {need - has} more than the {has} there are" if has is not None and need > has else ""
+    return (f"labels {row['labels_per_s']:.0f}/s, {row['labels_per_s_unwaited']:.0f}/s without waiting: at "
+            f"{1e3 * row['worker_s_per_label']:.1f} ms a label that needs {need} worker cores{more}")
 
 
 def _jsonable(row: dict) -> dict:

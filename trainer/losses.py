@@ -75,11 +75,11 @@ def heatmap_loss(prob_uv, prob_z, uvd_gt, image_size: float, depth_radius_m: flo
     cu = uvd_gt[..., 0] / image_size * w - 0.5
     cv = uvd_gt[..., 1] / image_size * h - 0.5
     cz = (uvd_gt[..., 2] / depth_radius_m + 1) / 2 * d - 0.5
-    gx = torch.exp(-0.5 * ((torch.arange(w, dtype=prob_uv.dtype) - cu[..., None]) / sigma_bins) ** 2)
-    gy = torch.exp(-0.5 * ((torch.arange(h, dtype=prob_uv.dtype) - cv[..., None]) / sigma_bins) ** 2)
+    gx = torch.exp(-0.5 * ((torch.arange(w, dtype=prob_uv.dtype, device=prob_uv.device) - cu[..., None]) / sigma_bins) ** 2)
+    gy = torch.exp(-0.5 * ((torch.arange(h, dtype=prob_uv.dtype, device=prob_uv.device) - cv[..., None]) / sigma_bins) ** 2)
     target = gy[..., :, None] * gx[..., None, :]
     target = target / target.sum((-1, -2), keepdim=True).clamp(min=1e-12)
-    gz = torch.exp(-0.5 * ((torch.arange(d, dtype=prob_z.dtype) - cz[..., None]) / sigma_bins) ** 2)
+    gz = torch.exp(-0.5 * ((torch.arange(d, dtype=prob_z.dtype, device=prob_z.device) - cz[..., None]) / sigma_bins) ** 2)
     gz = gz / gz.sum(-1, keepdim=True).clamp(min=1e-12)
     ce_uv = -(target * torch.log(prob_uv.clamp(min=1e-12))).sum((-1, -2)).mean()
     ce_z = -(gz * torch.log(prob_z.clamp(min=1e-12))).sum(-1).mean()

@@ -443,8 +443,7 @@ class SimPool:
 
         def on_done() -> None:
             timing.round_trip_s = time.perf_counter() - sent
-            timing.sim_s = sum(sum(v for k, v in r.timing_s.items() if k != "rigid_fit_residual_m")
-                               for r in got.values())
+            timing.sim_s = sum(r.worker_s for r in got.values())
             self.batch_timings.append(timing)
             error = state["error"] or ("" if got else f"worker {worker.worker_id} ended the query without a reply")
             self._finish(worker, batch, got, error, state["retry"], state["timed_out"])

@@ -18,7 +18,8 @@ import torch
 
 from .algorithm import Pending, TrainState, algorithm_1
 from .config import TrainConfig, checkpoint_config, config_diff
-from .factory import Run, attach_labels, build_run, load_ik_weights, open_pool
+from .device import device_name
+from .factory import Run, attach_labels, build_run, load_ik_weights, open_pool, read_checkpoint
 from .logs import MetricsPublisher, RunLog
 
 log = logging.getLogger("trainer.train")
@@ -38,7 +39,8 @@ def save_checkpoint(run: Run, state: TrainState, path: Path | None = None) -> Pa
          "opt_sim": run.opt_sim.state_dict(), "pending": [p.state_dict() for p in state.pending],
          "history": state.history, "clock": state.clock,
          "replay": None if run.replay is None else run.replay.state_dict(),
-         "ae_pred_ema_mm": state.ae_pred_ema_mm, "depth_radius_m": run.net.depth_radius_m}
+         "ae_pred_ema_mm": state.ae_pred_ema_mm, "depth_radius_m": run.net.depth_radius_m,
+         "device": str(run.device), "device_name": device_name(run.device)}
     tmp = path.with_suffix(".tmp")
     torch.save(d, tmp)
     os.replace(tmp, path)
@@ -48,8 +50,8 @@ def save_checkpoint(run: Run, state: TrainState, path: Path | None = None) -> Pa
 def load_checkpoint(run: Run, path: Path, say=log.info) -> TrainState:
     """Restore the networks, optimisers and replay buffer of ``run`` from ``path``; its TrainState. A
     checkpoint written with another configuration is resumed with this one, after a warning listing
-    the differences."""
-    d = torch.load(path, weights_only=False)
+    the differences; one written on another device resumes on this run's."""
+    d = read_checkpoint(path)
     diff = config_diff(checkpoint_config(d), run.cfg)
     if diff:
         say(f"warning: resuming {path} with a different configuration: {'; '.join(diff)}")
@@ -58,7 +60,7 @@ def load_checkpoint(run: Run, path: Path, say=log.info) -> TrainState:
     run.opt_base.load_state_dict(d["opt_base"])
     run.opt_sim.load_state_dict(d["opt_sim"])
     if run.replay is not None and d.get("replay"):
-        run.replay.load_state_dict(d["replay"])
+        run.replay.load_state_dict(d["replay"], run.device)
     return TrainState(step=d["step"], pending=collections.deque(Pending.from_state_dict(p, run) for p in d["pending"]),
                       history=d["history"], clock=d["clock"], ae_pred_ema_mm=d.get("ae_pred_ema_mm"))
 
@@ -82,6 +84,9 @@ def train(cfg: TrainConfig, resume: bool = True, log_fn=None, until: int | None 
     row (default: the Zenoh publisher on the pool's session). ``log_fn``: where console lines go."""
     say = log_fn or log.info
     run = build_run(cfg)
+    cfg = run.cfg  # resolved: stages given in epochs are in steps too
+    say(f"training on {run.device} ({device_name(run.device)}){', bf16 autocast' if run.amp else ''}"
+        + (" (train.amp is for CUDA: off here)" if cfg.train.amp and not run.amp else ""))
     path = run.out / CHECKPOINT
     resumed = resume and path.is_file()
     if resumed:
@@ -89,7 +94,8 @@ def train(cfg: TrainConfig, resume: bool = True, log_fn=None, until: int | None 
         say(f"resumed from {path} at step {state.step}")
     else:
         state = TrainState()
-        load_ik_weights(run, say)
+        if not cfg.model.init_checkpoint:  # a base network from elsewhere brings its own IK network
+            load_ik_weights(run, say)
     (run.out / CONFIG_FILE).write_text(cfg.to_yaml())
     until = run.total_steps if until is None else min(until, run.total_steps)
     own_pool = pool is None and run.simulates
@@ -114,4 +120,5 @@ def train(cfg: TrainConfig, resume: bool = True, log_fn=None, until: int | None 
             publisher.close()
         if own_pool and pool is not None:
             pool.close()
+        run.close()
     return TrainResult(run, state)

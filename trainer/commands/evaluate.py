@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from .common import CliError, add_parser, add_transport_args, open_pool
+from .common import CliError, add_parser, add_transport_args, check_transport, open_pool, say
 
 
 def register(sub) -> None:
@@ -18,22 +18,64 @@ def register(sub) -> None:
     p.add_argument("--json", metavar="FILE", help="write the table as JSON (default: next to the checkpoint)")
     p.add_argument("--save-predictions", metavar="FILE", help="write the predictions as PREDICTIONS.npz")
     p.add_argument("--name", default=None, help="row name in the table (default: the run's folder name)")
+    objects = p.add_mutually_exclusive_group()
+    objects.add_argument("--ycb-root", metavar="DIR",
+                         help="the YCB models to score against, DIR/models/<name>/textured_simple.obj "
+                              "(default: the checkpoint's data.ycb_root)")
+    objects.add_argument("--procedural-objects", action="store_true",
+                         help="score real-data predictions (DexYCB, HO3D) against the procedural look-alike "
+                              "objects instead of the real YCB models")
+    p.add_argument("--device", default="auto",
+                   help="where the checkpoint's networks run: auto, cpu, cuda, cuda:N or mps (any device trained on)")
     add_transport_args(p)
     p.set_defaults(func=run)
+
+
+def _objects(real: bool, kind: str | None, ycb_root: str | None, procedural: bool, what: str) -> str | None:
+    """The YCB root to score against (None: the procedural objects), after checking the choice."""
+    if procedural:
+        if real:
+            say(f"warning: {what}: the figures are against procedural look-alike objects, not the real YCB meshes")
+        return None
+    if ycb_root:
+        if not Path(ycb_root).is_dir():
+            raise CliError(f"YCB root {ycb_root}: no such folder (pass --ycb-root DIR or --procedural-objects)")
+        return ycb_root
+    if real:
+        data = f"{kind} data" if kind else "real data (YCB objects, no data_kind)"
+        raise CliError(f"{what}: {data} needs --ycb-root DIR (the real YCB models) or --procedural-objects "
+                       "(score against procedural look-alikes)")
+    return None
 
 
 def run(args) -> int:
     from .. import evaluate as ev
 
+    check_transport(args)
+    try:
+        if args.checkpoint:
+            from ..factory import load_trained
+
+            tr = load_trained(Path(args.checkpoint), args.device)
+            kind = tr.cfg.data.kind
+            ycb_root = _objects(kind in ev.REAL_DATA_KINDS, kind, args.ycb_root or tr.cfg.data.ycb_root,
+                                args.procedural_objects, args.checkpoint)
+        else:
+            pred = ev.load_predictions(args.predictions)
+            kind = ev.predictions_kind(pred)
+            ycb_root = _objects(ev.is_real_data(kind, pred["obj_name"]), kind, args.ycb_root,
+                                args.procedural_objects, args.predictions)
+    except (FileNotFoundError, ValueError, KeyError) as exc:
+        raise CliError(str(exc)) from None
     with open_pool(args) as pool:
         try:
             if args.checkpoint:
-                metrics, _ = ev.evaluate_checkpoint(Path(args.checkpoint), pool, args.data, args.split,
-                                                    args.save_predictions)
+                metrics, _ = ev.evaluate_checkpoint(tr, pool, args.data, args.split, args.save_predictions,
+                                                    ycb_root=ycb_root, procedural_objects=ycb_root is None)
                 name = args.name or Path(args.checkpoint).parent.name
                 out = args.json or str(Path(args.checkpoint).with_name("metrics.json"))
             else:
-                metrics = ev.evaluate_predictions(args.predictions, pool)
+                metrics = ev.evaluate_predictions(pred, pool, ycb_root=ycb_root)
                 name = args.name or Path(args.predictions).stem
                 out = args.json
         except (FileNotFoundError, ValueError, KeyError) as exc:

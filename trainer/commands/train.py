@@ -39,9 +39,11 @@ def run(args) -> int:
     from ..train import train
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", stream=sys.stderr)
+    from ..config import ConfigError
+
     try:
         tr = train(cfg, resume=not args.no_resume, log_fn=say)
-    except FileNotFoundError as exc:
+    except (FileNotFoundError, ConfigError) as exc:
         raise CliError(str(exc)) from None
     plots = plot_history(tr.state.history, Path(cfg.out_dir) / "plots")
     print(f"trained {tr.state.step} steps in {tr.state.clock['wall_s']:.0f} s (waited for labels "

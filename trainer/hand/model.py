@@ -166,7 +166,8 @@ class HandModel(nn.Module):
     # ------------------------------------------------------------------ helpers
 
     def rest(self, betas: torch.Tensor | None = None) -> HandOutput:
-        return self.forward(torch.zeros(1, 48) if not self.use_pca else torch.zeros(1, self.pose_dim), betas)
+        dev = self.v_template.device
+        return self.forward(torch.zeros(1, 48 if not self.use_pca else self.pose_dim, device=dev), betas)
 
     def topology(self) -> HandTopology:
         """The simulator's view of this hand: faces, parts (argmax of the skinning weights) and the

@@ -29,6 +29,7 @@ import torch.nn.functional as F
 import torchvision
 from torch import nn
 
+from ..config import ConfigError
 from ..geometry import rot6d_to_matrix
 from ..hand import HandModel
 from .ik import IKNet
@@ -44,7 +45,9 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 def resnet_encoder(name: str, weights_dir: str | None = None) -> tuple[nn.Module, int]:
     """A torchvision ResNet without its head. ImageNet weights are loaded when a file for them is
-    found locally (``weights_dir``, $TORCH_HOME or torch's hub cache); nothing is ever downloaded."""
+    found locally under torchvision's own file name (``resnet34-b627a593.pth``): in ``weights_dir``, else
+    in torchvision's cache ($TORCH_HOME/hub/checkpoints, default ~/.cache/torch/hub/checkpoints);
+    nothing is ever downloaded. A file there whose keys or shapes do not fit is a ValueError naming it."""
     ctor = getattr(torchvision.models, name)
     net = ctor(weights=None)
     enum = getattr(torchvision.models, f"ResNet{name[6:]}_Weights").IMAGENET1K_V1
@@ -53,7 +56,14 @@ def resnet_encoder(name: str, weights_dir: str | None = None) -> tuple[nn.Module
     candidates.append(Path(torch.hub.get_dir()) / "checkpoints" / fname)
     for c in candidates:
         if c.is_file():
-            net.load_state_dict(torch.load(c, map_location="cpu", weights_only=True))
+            state = torch.load(c, map_location="cpu", weights_only=True)
+            own = net.state_dict()
+            bad = sorted(set(own) ^ set(state)) if isinstance(state, dict) else ["(not a state dict)"]
+            bad += [k for k in own if k in state and tuple(state[k].shape) != tuple(own[k].shape)]
+            if bad:
+                raise ConfigError(f"ImageNet weights {c}: not torchvision's {name} weights ({len(bad)} keys do not "
+                                 f"fit, e.g. {bad[0]}); remove the file or convert it (docs/training.md)")
+            net.load_state_dict(state)
             log.info("loaded ImageNet weights %s", c)
             break
     else:
@@ -132,9 +142,14 @@ class BaseNet(nn.Module):
 
     def forward(self, images: torch.Tensor, K: torch.Tensor, features: list[torch.Tensor] | None = None) -> BaseOutput:
         stages = self.encode(images) if features is None else features
-        feat = stages[-1]
-        b = feat.shape[0]
         hm = self.heatmaps(self.decode(stages))  # (B, 22 * D, H, W)
+        # Under autocast (train.amp) the convolutions above ran in bf16; the soft-argmax, the heads, the
+        # IK network and the hand model run in fp32, as does everything that reads their output.
+        with torch.autocast(hm.device.type, enabled=False):
+            return self._lift(hm.float(), stages[-1].float(), K.float())
+
+    def _lift(self, hm: torch.Tensor, feat: torch.Tensor, K: torch.Tensor) -> BaseOutput:
+        b = feat.shape[0]
         d, h, w = self.depth_bins, hm.shape[-2], hm.shape[-1]
         prob = F.softmax(hm.reshape(b, N_KEYPOINTS, -1), dim=-1).reshape(b, N_KEYPOINTS, d, h, w)
         s = self.image_size

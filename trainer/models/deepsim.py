@@ -150,9 +150,11 @@ class ReplayBuffer:
     def add(self, features: torch.Tensor, targets: SimTargets) -> None:
         fields = (targets.displacement_m, targets.delta_trans_m, targets.delta_rot, targets.traj_residual_m)
         if self.features is None:
-            self.features = torch.zeros(self.capacity, features.shape[1], dtype=features.dtype)
-            self.targets = SimTargets(*(torch.zeros((self.capacity, *t.shape[1:]), dtype=t.dtype) for t in fields))
-        rows = (self.next + torch.arange(features.shape[0])) % self.capacity
+            dev = features.device  # kept where DeepSim trains
+            self.features = torch.zeros(self.capacity, features.shape[1], dtype=features.dtype, device=dev)
+            self.targets = SimTargets(*(torch.zeros((self.capacity, *t.shape[1:]), dtype=t.dtype, device=dev)
+                                        for t in fields))
+        rows = (self.next + torch.arange(features.shape[0], device=self.features.device)) % self.capacity
         self.features[rows] = features.detach()
         for store, t in zip(self._fields(), fields):
             store[rows] = t.detach()
@@ -164,7 +166,7 @@ class ReplayBuffer:
         return (t.displacement_m, t.delta_trans_m, t.delta_rot, t.traj_residual_m)
 
     def sample(self, n: int, generator: torch.Generator) -> tuple[torch.Tensor, SimTargets]:
-        idx = torch.randint(0, self.size, (n,), generator=generator)
+        idx = torch.randint(0, self.size, (n,), generator=generator).to(self.features.device)  # CPU draws: any device
         return self.features[idx], SimTargets(*(f[idx] for f in self._fields()))
 
     def state_dict(self) -> dict:
@@ -173,12 +175,14 @@ class ReplayBuffer:
                 "features": None if self.features is None else self.features[:n].clone(),
                 "targets": None if self.targets is None else [f[:n].clone() for f in self._fields()]}
 
-    def load_state_dict(self, d: dict) -> None:
+    def load_state_dict(self, d: dict, device=None) -> None:
+        """Restore a :meth:`state_dict`, onto ``device`` (default: where it was saved from)."""
         self.__init__(d["capacity"])
         if d["features"] is not None:
             n = d["size"]
             # re-create the storage and put the rows back where they were
-            self.add(d["features"], SimTargets(*d["targets"]))
+            device = device if device is not None else d["features"].device
+            self.add(d["features"].to(device), SimTargets(*d["targets"]).to(device))
             self.size, self.next = n, d["next"]
 
 
