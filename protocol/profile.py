@@ -11,6 +11,7 @@ y down, z forward), in m/s^2. Lengths are metres, times seconds, densities kg/m^
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 from dataclasses import dataclass, field
@@ -105,9 +106,10 @@ class SimProfile:
         """Canonical JSON: sorted keys, no whitespace; the input of :attr:`hash`."""
         return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
 
-    @property
+    @functools.cached_property
     def hash(self) -> str:
-        """Content hash of every field (name and version included), 16 hex digits."""
+        """Content hash of every field (name and version included), 16 hex digits. Computed once per
+        instance (the fields are frozen; every job checks it, and hashing costs about 1 ms)."""
         return hashlib.sha256(self.to_json().encode()).hexdigest()[:16]
 
     @classmethod

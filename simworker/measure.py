@@ -14,6 +14,8 @@ import numpy as np
 
 from .objects import PreparedObject
 
+HULL_SLACK_M = 1e-9  # far above the plane test's rounding (~1e-17 m at object scale), far below any depth
+
 
 def displacement_m(initial_trans: np.ndarray, final_trans: np.ndarray) -> float:
     return float(np.linalg.norm(np.asarray(final_trans) - np.asarray(initial_trans)))
@@ -24,12 +26,20 @@ def penetration_depth_m(
 ) -> float:
     # Into the object's canonical frame: x_obj = R^T (x_sim - t).
     p = (np.asarray(hand_verts_sim, np.float64) - obj_trans) @ obj_rot
-    # Only vertices inside the object's bounding box can be inside the object.
+    # Only vertices inside the object's bounding box can be inside the object, and of those only the
+    # ones inside its convex hull (kept within HULL_SLACK_M of a facet, so that rounding in the plane
+    # test never drops a vertex on or just inside the surface). The signed distance of a vertex does
+    # not depend on which others are queried, so culling gives the very PD of all vertices; when none
+    # is left, libigl (about 2 ms per call to build its tree, whatever the number of points) is not called.
     inside_box = np.all((p >= obj.aabb_min_m) & (p <= obj.aabb_max_m), axis=1)
     if not inside_box.any():
         return 0.0
+    cand = p[inside_box]
+    in_hull = (cand @ obj.hull_normals.T + obj.hull_offsets_m <= HULL_SLACK_M).all(axis=1)
+    if not in_hull.any():
+        return 0.0
     sd, _, _, _ = igl.signed_distance(
-        np.ascontiguousarray(p[inside_box]), obj.verts, obj.faces,
+        np.ascontiguousarray(cand[in_hull]), obj.verts, obj.faces,
         sign_type=igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL,
     )
     return float(max(0.0, -sd.min()))

@@ -37,6 +37,10 @@ class PreparedObject:
     pieces_source: str  # "convex", "cache" or "coacd"
     aabb_min_m: np.ndarray
     aabb_max_m: np.ndarray
+    # The convex hull of the mesh as half-spaces n . x + d <= 0 (canonical frame): a point outside it
+    # cannot be inside the object (simworker.measure's culling).
+    hull_normals: np.ndarray  # (H, 3) unit outward normals
+    hull_offsets_m: np.ndarray  # (H,)
 
     @property
     def n_pieces(self) -> int:
@@ -86,4 +90,13 @@ def prepare_object(mesh: ObjectMesh, profile: SimProfile, cache_dir: Path | None
         pieces_source=source,
         aabb_min_m=verts.min(axis=0),
         aabb_max_m=verts.max(axis=0),
+        **hull_halfspaces(verts),
     )
+
+
+def hull_halfspaces(verts: np.ndarray) -> dict[str, np.ndarray]:
+    """The convex hull's facets as unit normals and offsets (Qhull, via SciPy)."""
+    from scipy.spatial import ConvexHull
+
+    eq = ConvexHull(np.asarray(verts, np.float64)).equations
+    return {"hull_normals": np.ascontiguousarray(eq[:, :3]), "hull_offsets_m": np.ascontiguousarray(eq[:, 3])}
