@@ -51,6 +51,9 @@ from protocol import (
 log = logging.getLogger("trainer.pool")
 
 
+EXPIRY_CHECK_S = 0.05  # how often the queue is scanned for jobs past their deadline or without workers
+
+
 class PoolError(RuntimeError):
     """A job could not be simulated by the pool."""
 
@@ -146,6 +149,7 @@ class SimPool:
         self._closed = False
         self._started = time.monotonic()
         self._last_worker_seen = time.monotonic()
+        self._expiry_checked = float("-inf")
         self.counts = collections.Counter()  # submitted, done, failed, retries, batches
         self._done_times: collections.deque = collections.deque(maxlen=100_000)
         self.batch_timings: collections.deque[BatchTiming] = collections.deque(maxlen=100_000)
@@ -352,8 +356,13 @@ class SimPool:
     # ------------------------------------------------------------------ dispatch
 
     def _expire(self, now: float) -> list[tuple[Future, Exception]]:
-        """Jobs that waited too long without any worker, or past their deadline."""
+        """Jobs that waited too long without any worker, or past their deadline. The queue is scanned
+        only when something in it can expire (no worker, or job deadlines on) and at most every
+        EXPIRY_CHECK_S: a scan per dispatched batch made dispatching quadratic in the queue's length."""
         o = self.options
+        if (self._workers and o.job_deadline_s is None) or now - self._expiry_checked < EXPIRY_CHECK_S:
+            return []
+        self._expiry_checked = now
         out, keep = [], collections.deque()
         no_workers = not self._workers
         for j in self._pending:
