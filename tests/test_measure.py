@@ -51,11 +51,42 @@ def adversarial_points(obj, rng, n=400) -> np.ndarray:
     return np.concatenate([
         surface, surface - 1e-7 * fn, surface + 1e-7 * fn,  # on, just inside and just outside the surface
         surface - 1e-3 * fn,  # 1 mm inside: within the mug's thin wall and handle
+        edge_points(obj, rng, n // 4), hull_pts - 1e-4 * hull_pts / np.linalg.norm(hull_pts, axis=1, keepdims=True),
         on_box, hull_pts, np.array([lo, hi]),
     ])
 
 
-def test_culling_gives_the_pd_of_every_vertex(mug):
+def edge_points(obj, rng, n) -> np.ndarray:
+    """Points inside whose closest surface point is on an edge: 0.5 mm in from an edge's midpoint, along
+    its two faces' mean normal."""
+    f = obj.faces
+    fi = rng.integers(len(f), size=n)
+    k = rng.integers(3, size=n)
+    a, b = obj.verts[f[fi, k]], obj.verts[f[fi, (k + 1) % 3]]
+    edges = {tuple(sorted(e)): [] for e in zip(f[fi, k], f[fi, (k + 1) % 3])}
+    fn_all = np.cross(obj.verts[f[:, 1]] - obj.verts[f[:, 0]], obj.verts[f[:, 2]] - obj.verts[f[:, 0]])
+    fn_all /= np.linalg.norm(fn_all, axis=1, keepdims=True)
+    for j, tri in enumerate(f):
+        for e in ((tri[0], tri[1]), (tri[1], tri[2]), (tri[2], tri[0])):
+            key = tuple(sorted(e))
+            if key in edges:
+                edges[key].append(fn_all[j])
+    mean = np.array([np.mean(edges[tuple(sorted(e))], axis=0) for e in zip(f[fi, k], f[fi, (k + 1) % 3])])
+    mean /= np.linalg.norm(mean, axis=1, keepdims=True)
+    return (a + b) / 2 - 5e-4 * mean
+
+
+def test_culling_gives_the_pd_of_every_vertex(mug, monkeypatch):
+    import simworker.measure as measure
+
+    fallbacks = []  # points whose sign the cached tree leaves to libigl (closest point on an edge, ...)
+    real = igl.signed_distance
+
+    def counted(q, *a, **k):
+        fallbacks.append(len(q))
+        return real(q, *a, **k)
+
+    monkeypatch.setattr(measure.igl, "signed_distance", counted)
     rng = np.random.default_rng(0)
     lo, hi = mug.aabb_min_m, mug.aabb_max_m
     checked = inside = 0
@@ -68,10 +99,12 @@ def test_culling_gives_the_pd_of_every_vertex(mug):
             pts = rng.uniform(hi + 0.01, hi + 0.05, (300, 3))
         verts, rot, trans = posed(pts, rng)
         want = pd_of_every_vertex(verts, rot, trans, mug)
+        fallbacks.pop()  # the reference's own call
         assert penetration_depth_m(verts, rot, trans, mug) == want  # the same float, not a close one
         checked += 1
         inside += want > 0
     assert checked == 60 and inside >= 30  # the random and adversarial trials do penetrate
+    assert 0 < sum(fallbacks) < 60 * 300  # both paths ran: the cached tree's sign, and libigl's for a few
 
 
 def test_the_hull_holds_the_mesh(mug):
