@@ -124,6 +124,41 @@ def run_ours(batch, profile, procs: int):
     return results, time.perf_counter() - t0
 
 
+def mj_step_only(batch, sim, profile) -> float:
+    """Seconds per label of the profile's own scenes doing nothing but the 100 ``mj_step`` calls (the
+    scene built, compiled or posed, and the initial state set, outside the timing): the physics limit."""
+    import mujoco
+
+    from simworker.rigid import RigidHandScene
+    from simworker.run import ADHESION_ACTUATOR, object_qpos_slice
+    from simworker.scene import build_scene
+
+    jobs = batch.jobs(profile)
+    obj = sim.prepared_object(profile, batch.object.hash)
+    times = []
+    rigid = None
+    for job in jobs:
+        if profile.hand_geometry == "rigid":
+            if rigid is None:
+                rigid = RigidHandScene(profile, obj, sim._parts[job.hand_topology], batch.topology.rest_verts)
+            rigid.pose(job.hand_verts)
+            model, data = rigid.model, rigid.data
+            mujoco.mj_resetData(model, data)
+        else:
+            model = build_scene(profile, obj, sim.part_meshes(job), job.gravity_mps2).compile()
+            data = mujoco.MjData(model)
+        model.opt.gravity[:] = profile.gravity_mps2
+        qs = object_qpos_slice(model)
+        data.qpos[qs] = np.concatenate([job.obj_trans, rot_to_quat(job.obj_rot)])
+        data.ctrl[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, ADHESION_ACTUATOR)] = profile.adhesion_ctrl
+        mujoco.mj_forward(model, data)
+        t0 = time.perf_counter()
+        for _ in range(profile.n_steps):
+            mujoco.mj_step(model, data)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
 def _row(name, walls, n, timings, procs):
     """Print one variant: median labels/s over repeats, median per-label split over all labels."""
     med = {k: 1e3 * float(np.median([t[k] for t in timings])) for k in SPLIT}
@@ -185,6 +220,12 @@ def main() -> None:
             b = runs[(key, procs)]
             print(f"speed-up per core, {procs} proc(s), vs {what}: exact {runs[('deepsimho-v1', procs)] / b:.2f}x, "
                   f"fast {runs[('deepsimho-v1-fast', procs)] / b:.2f}x  (targets: 2x and 4x)")
+    limit = {p.name: mj_step_only(batch, sim, p) for p in (DEEPSIMHO_V1, DEEPSIMHO_V1_FAST)}
+    for p in (DEEPSIMHO_V1, DEEPSIMHO_V1_FAST):
+        rate = runs[(p.name, 1)]
+        print(f"{p.name}: {rate:.1f} labels/s per core, {100 * rate * limit[p.name]:.0f}% of its scenes' mj_step-only "
+              f"rate ({1 / limit[p.name]:.1f} labels/s: 100 mj_step calls, {1e3 * limit[p.name]:.2f} ms), "
+              f"{rate / runs[('base', 1)]:.2f}x the reference-style baseline (targets: 60% exact, 85% fast)")
     step_share = np.median([b[3]["step"] / sum(b[3].values()) for b in runs["base_out"]])
     print(f"physics floor: stepping is {100 * step_share:.0f}% of the cached baseline's per-label time, so any "
           f"pipeline that runs the same physics is at most {1 / step_share:.2f}x faster per core")
