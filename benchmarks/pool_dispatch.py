@@ -42,8 +42,9 @@ def result_template() -> dict:
     return r.to_wire()
 
 
-def instant_workers(endpoint: str, namespace: str, n: int, ready, stop) -> None:
-    """``n`` workers on one client session, answering every job batch at once."""
+def instant_workers(endpoint: str, namespace: str, n: int, ready, stop, advertise: dict | None = None) -> None:
+    """``n`` workers on one client session, answering every job batch at once; with ``advertise`` their
+    stats say so (e.g. ``{"backend": "warp", "max_batch": 64, "max_in_flight": 4}``: a GPU worker)."""
     keys = Keys(namespace)
     session = open_session("client", [endpoint], (), None, retry_s=30)
     template = result_template()
@@ -59,6 +60,14 @@ def instant_workers(endpoint: str, namespace: str, n: int, ready, stop) -> None:
                 q.reply(key, packb({"v": PROTOCOL_VERSION, "kind": "results", "results": results}))
 
         handles.append(session.declare_queryable(key, on_query))
+        if advertise:
+            stats_key = keys.worker_stats(wid)
+
+            def on_stats(q, stats_key=stats_key):
+                with q:
+                    q.reply(stats_key, json.dumps({"worker_id": wid, **advertise}))
+
+            handles.append(session.declare_queryable(stats_key, on_stats))
         handles.append(session.liveliness().declare_token(keys.worker_alive(wid)))
     ready.set()
     stop.wait()
@@ -77,7 +86,7 @@ def jobs_for(n: int) -> list[SimJob]:
 
 
 def measure(n_workers: int, jobs: list[SimJob], procs: int, batch_size: int, in_flight: int,
-            repeats: int) -> dict:
+            repeats: int, advertise: dict | None = None) -> dict:
     from trainer.pool import PoolOptions, SimPool
 
     endpoint, ns = free_loopback_endpoint(), f"dispatch-{os.getpid()}"
@@ -88,13 +97,18 @@ def measure(n_workers: int, jobs: list[SimJob], procs: int, batch_size: int, in_
     readies = [ctx.Event() for _ in split]
     pool = SimPool(PoolOptions(namespace=ns, listen=[endpoint], batch_size=batch_size,
                                max_in_flight_per_worker=in_flight))
-    workers = [ctx.Process(target=instant_workers, args=(endpoint, ns, k, r, stop)) for k, r in zip(split, readies)]
+    workers = [ctx.Process(target=instant_workers, args=(endpoint, ns, k, r, stop, advertise))
+               for k, r in zip(split, readies)]
     try:
         for w in workers:
             w.start()
         for r in readies:
             r.wait(60)
         pool.wait_for_workers(n_workers, 60)
+        if advertise:  # the pool reads a new worker's stats in the background: let it
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline and not all(w.max_batch for w in pool._workers.values()):
+                time.sleep(0.01)
         rates, cpu = [], []
         for _ in range(repeats + 1):  # the first round warms up (connections, queues): not counted
             t0, c0 = time.perf_counter(), time.process_time()
@@ -106,7 +120,8 @@ def measure(n_workers: int, jobs: list[SimJob], procs: int, batch_size: int, in_
             cpu.append(busy / len(jobs))
         return {"workers": n_workers, "jobs": len(jobs), "labels_per_s": statistics.median(rates[1:]),
                 "client_cpu_us_per_label": 1e6 * statistics.median(cpu[1:]),
-                "batches": pool.counts["batches"], "retries": pool.counts["retries"]}
+                "batches": pool.counts["batches"], "retries": pool.counts["retries"],
+                "largest_batch": max(t.n_jobs for t in pool.batch_timings)}
     finally:
         pool.close()
         stop.set()

@@ -99,6 +99,10 @@ class _Worker:
     in_flight: int = 0
     suspended_until: float = 0.0
     batches: int = 0
+    # What a worker that says it is not a CPU MuJoCo worker (a GPU worker: ``backend`` in its stats) asks
+    # for: larger batches, more in flight. None: the pool's own batch_size and max_in_flight_per_worker.
+    max_batch: int | None = None
+    max_in_flight: int | None = None
 
 
 @dataclass
@@ -304,11 +308,37 @@ class SimPool:
             return
         with self._cond:
             if sample.kind == self._zenoh.SampleKind.PUT:
-                self._workers.setdefault(wid, _Worker(wid))
+                if wid not in self._workers:
+                    self._workers[wid] = _Worker(wid)
+                    self._ask_capacity(wid)
                 self._last_worker_seen = time.monotonic()
             else:
                 self._workers.pop(wid, None)
             self._cond.notify_all()
+
+    def _ask_capacity(self, wid: str) -> None:
+        """Read a new worker's stats once, in the background: a worker whose ``backend`` is not
+        ``mujoco`` (one GPU simulating many worlds at once) is given the ``max_batch`` and
+        ``max_in_flight`` it names; a CPU worker keeps the pool's options."""
+        def on_reply(reply) -> None:
+            try:
+                d = json.loads(reply.ok.payload.to_bytes())
+                if d.get("backend", "mujoco") == "mujoco":
+                    return
+                batch, in_flight = int(d["max_batch"]), int(d["max_in_flight"])
+            except Exception:  # noqa: BLE001 - an error reply, an old worker, a malformed answer: defaults
+                return
+            with self._cond:
+                w = self._workers.get(wid)
+                if w is not None and batch > 0 and in_flight > 0:
+                    w.max_batch, w.max_in_flight = batch, in_flight
+                    self._cond.notify_all()
+
+        try:
+            self.session.get(self.keys.worker_stats(wid), self._zenoh.handlers.Callback(on_reply, lambda: None),
+                             timeout=10.0)
+        except Exception:  # noqa: BLE001 - the session may be closing
+            pass
 
     def _on_asset_query(self, query) -> None:
         with query:
@@ -380,16 +410,22 @@ class SimPool:
         self.counts["failed"] += len(out)
         return [(j.future, e) for j, e in out]
 
-    def _batch_len(self) -> int:
-        """Up to ``batch_size`` jobs, fewer when that leaves workers idle: spread what is pending over
-        every free slot of every worker, so a short queue still keeps the whole pool busy."""
-        slots = max(1, len(self._workers) * self.options.max_in_flight_per_worker)
-        return max(1, min(self.options.batch_size, len(self._pending), -(-len(self._pending) // slots)))
+    def _in_flight_cap(self, w: _Worker) -> int:
+        return w.max_in_flight or self.options.max_in_flight_per_worker
+
+    def _batch_len(self, worker: _Worker) -> int:
+        """Up to the worker's batch size (``batch_size``, or what a GPU worker asked for) jobs, fewer when
+        that leaves workers idle: spread what is pending over the free slots of every worker, weighted by
+        batch size, so a short queue still keeps the whole pool busy."""
+        o = self.options
+        capacity = sum((w.max_batch or o.batch_size) * self._in_flight_cap(w) for w in self._workers.values())
+        size = worker.max_batch or o.batch_size
+        share = -(-len(self._pending) * size // max(1, capacity))  # this worker's share of the queue, rounded up
+        return max(1, min(size, len(self._pending), share))
 
     def _pick_worker(self, now: float) -> _Worker | None:
-        cap = self.options.max_in_flight_per_worker
-        ready = [w for w in self._workers.values() if w.in_flight < cap and w.suspended_until <= now]
-        return min(ready, key=lambda w: (w.in_flight, w.batches, w.worker_id), default=None)
+        ready = [w for w in self._workers.values() if w.in_flight < self._in_flight_cap(w) and w.suspended_until <= now]
+        return min(ready, key=lambda w: (w.in_flight / self._in_flight_cap(w), w.batches, w.worker_id), default=None)
 
     def _dispatch_loop(self) -> None:
         while True:
@@ -404,7 +440,7 @@ class SimPool:
                         self._cond.wait(0.05)
                     batch = None
                 else:
-                    n = self._batch_len()
+                    n = self._batch_len(worker)
                     batch = [self._pending.popleft() for _ in range(n)]
                     worker.in_flight += 1
                     worker.batches += 1
