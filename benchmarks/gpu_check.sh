@@ -3,7 +3,8 @@
 #   1. a short Algorithm 1 run on CUDA (base, warm-up and joint stages) with 4 local workers, bf16 autocast;
 #   2. that checkpoint resumed on the CPU for a few more joint steps, and evaluated on the CPU;
 #   3. benchmarks/train_throughput.py on CUDA: images/s of the base stage, joint-stage steps/s, the
-#      waited-for-labels fraction and the worker cores needed, synthetic-cpu and DexYCB-shaped.
+#      waited-for-labels fraction and the worker cores needed, synthetic-cpu and DexYCB-shaped;
+#   4. benchmarks/warp_check.py on CUDA (installs the warp extra if it is missing).
 # Figures go to $OUT (default out/gpu_check): gpu_check.log, throughput.json, the runs' metrics.jsonl.
 #
 #   scripts/setup.sh trainer && benchmarks/gpu_check.sh
@@ -42,4 +43,10 @@ echo "== 3. throughput on CUDA"
   --base-steps 8 --joint-steps 6 --json "$OUT/throughput.json"
 "$PY" benchmarks/train_throughput.py --data "$OUT/synth" --device cuda --amp --local-workers 4 --num-workers 4 \
   --base-steps 8 --joint-steps 2 --shapes dexycb --json "$OUT/throughput_amp.json"
+echo "== 4. the MuJoCo Warp labelling backend on CUDA (agreement with deepsimho-v1, labels/s)"
+if "$PY" -c "import mujoco_warp" 2>/dev/null || "$PY" -m pip install -q -e ".[warp]"; then
+  "$PY" benchmarks/warp_check.py --device cuda:0
+else
+  echo "the warp extra could not be installed here: step 4 skipped"
+fi
 echo "gpu_check done in $(( $(date +%s) - start )) s"

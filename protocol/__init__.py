@@ -31,6 +31,7 @@ from .keys import DEFAULT_NAMESPACE, Keys
 from .profile import (
     DEEPSIMHO_V1,
     DEEPSIMHO_V1_FAST,
+    DEEPSIMHO_V1_WARP,
     DEFAULT_PROFILE_NAME,
     DecompositionParams,
     SimProfile,
@@ -42,7 +43,8 @@ __all__ = [
     "Decomposition",
     "DEFAULT_NAMESPACE", "JobProblem", "Keys", "asset_from_wire", "error_from_wire", "error_to_wire",
     "job_batch_to_wire", "jobs_from_wire", "result_batch_to_wire", "results_from_wire",
-    "ALLOWED_DTYPES", "CodecError", "DEEPSIMHO_V1", "DEEPSIMHO_V1_FAST", "DEFAULT_LIMITS",
+    "ALLOWED_DTYPES", "CodecError", "DEEPSIMHO_V1", "DEEPSIMHO_V1_FAST", "DEEPSIMHO_V1_WARP",
+    "DEFAULT_LIMITS",
     "DEFAULT_PROFILE_NAME", "DecompositionParams", "HandTopology", "Limits", "ObjectMesh",
     "PROTOCOL_VERSION", "ProtocolError", "STATUSES", "STATUS_DIVERGED", "STATUS_ERROR",
     "STATUS_INVALID", "STATUS_OK", "SimJob", "SimProfile", "SimResult", "get_profile", "packb",

@@ -21,6 +21,12 @@ HAND_GEOMETRY_EXACT = "exact"  # hull of each part's posed vertices, compiled pe
 HAND_GEOMETRY_RIGID = "rigid"  # parts compiled once from a reference pose, then moved rigidly
 HAND_GEOMETRY_MODES = (HAND_GEOMETRY_EXACT, HAND_GEOMETRY_RIGID)
 
+# The physics engines a profile can name. MuJoCo Warp (float32, its own collision code, many worlds
+# at once on a GPU) is not bit-identical to CPU MuJoCo, so its labels carry a profile of their own.
+ENGINE_MUJOCO = "mujoco"
+ENGINE_MUJOCO_WARP = "mujoco-warp"
+ENGINES = (ENGINE_MUJOCO, ENGINE_MUJOCO_WARP)
+
 
 @dataclass(frozen=True)
 class DecompositionParams:
@@ -72,10 +78,17 @@ class SimProfile:
     stable_threshold_m: float = 0.01
     hand_geometry: str = HAND_GEOMETRY_EXACT
     decomposition: DecompositionParams = field(default_factory=DecompositionParams)
+    # Left out of to_dict (so of the JSON and the hash) at its default, so that the profiles made
+    # before the field existed keep their hashes.
+    engine: str = ENGINE_MUJOCO
 
     def __post_init__(self) -> None:
         if self.hand_geometry not in HAND_GEOMETRY_MODES:
             raise ValueError(f"hand_geometry must be one of {HAND_GEOMETRY_MODES}, got {self.hand_geometry!r}")
+        if self.engine not in ENGINES:
+            raise ValueError(f"engine must be one of {ENGINES}, got {self.engine!r}")
+        if self.engine == ENGINE_MUJOCO_WARP and self.hand_geometry != HAND_GEOMETRY_RIGID:
+            raise ValueError("the mujoco-warp engine needs hand_geometry='rigid' (parallel worlds share one model)")
         if self.n_steps <= 0 or self.trajectory_every_steps <= 0:
             raise ValueError("n_steps and trajectory_every_steps must be positive")
         if self.n_steps % self.trajectory_every_steps:
@@ -100,7 +113,10 @@ class SimProfile:
         return g * self.timestep_s ** 2 * self.n_steps * (self.n_steps + 1) / 2
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        if d["engine"] == ENGINE_MUJOCO:
+            del d["engine"]
+        return d
 
     def to_json(self) -> str:
         """Canonical JSON: sorted keys, no whitespace; the input of :attr:`hash`."""
@@ -139,6 +155,13 @@ DEEPSIMHO_V1 = register_profile(SimProfile(name=DEFAULT_PROFILE_NAME, version=1)
 # configuration: much faster, exact when the parts move rigidly (see benchmarks/sim_throughput.py).
 DEEPSIMHO_V1_FAST = register_profile(
     SimProfile(name="deepsimho-v1-fast", version=1, hand_geometry=HAND_GEOMETRY_RIGID)
+)
+# deepsimho-v1-fast's recipe run by MuJoCo Warp: a batch of configurations of one (hand topology,
+# object) in parallel worlds of one model (simworker/warp_backend.py, `simworker serve --backend warp`).
+# Float32 and MJWarp's own collision code: close to deepsimho-v1, not bit-identical
+# (benchmarks/warp_check.py measures by how much).
+DEEPSIMHO_V1_WARP = register_profile(
+    SimProfile(name="deepsimho-v1-warp", version=1, hand_geometry=HAND_GEOMETRY_RIGID, engine=ENGINE_MUJOCO_WARP)
 )
 
 

@@ -18,6 +18,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 from protocol import SimProfile, SimResult
+from protocol.profile import ENGINE_MUJOCO_WARP
 
 from .configs import ConfigBatch
 from .engine import Simulator
@@ -59,9 +60,14 @@ def simulate_configs(
     chunk_size: int = 4,
     start_method: str | None = None,
     simulator: Simulator | None = None,
+    device: str | None = None,
 ) -> list[SimResult]:
     """One result per row, in row order. ``progress(n)`` is called as rows finish. ``simulator`` (one
-    made by :func:`make_simulator` for this batch) is reused in this process when given."""
+    made by :func:`make_simulator` for this batch) is reused in this process when given. A MuJoCo Warp
+    profile runs in this process, in batches of parallel worlds on the Warp ``device`` (``procs`` is
+    ignored; raises ``WarpUnavailable`` without the warp extra)."""
+    if profile.engine == ENGINE_MUJOCO_WARP:
+        return _simulate_warp(batch, profile, cache_dir, progress, simulator, device)
     sim = simulator or make_simulator(batch, cache_dir)
     try:
         sim.prepared_object(profile, batch.object.hash)  # decompose once, before any child starts
@@ -96,3 +102,21 @@ def simulate_configs(
             if progress:
                 progress(len(chunk))
     return results  # type: ignore[return-value]
+
+
+def _simulate_warp(batch: ConfigBatch, profile: SimProfile, cache_dir: Path | None,
+                   progress: Callable[[int], None] | None, simulator: Simulator | None,
+                   device: str | None) -> list[SimResult]:
+    from .warp_backend import WarpSimulator
+
+    sim = simulator if isinstance(simulator, WarpSimulator) else WarpSimulator(cache_dir, device=device)
+    sim.add_object(batch.object)
+    sim.add_hand_topology(batch.topology)
+    jobs = batch.jobs(profile)
+    results: list[SimResult] = []
+    for start in range(0, len(jobs), sim.max_worlds):
+        chunk = sim.simulate_batch(jobs[start:start + sim.max_worlds])
+        results += chunk
+        if progress:
+            progress(len(chunk))
+    return results

@@ -27,7 +27,7 @@ from protocol import (
     SimResult,
     get_profile,
 )
-from protocol.profile import HAND_GEOMETRY_RIGID
+from protocol.profile import ENGINE_MUJOCO, HAND_GEOMETRY_RIGID
 
 from .hand import HandParts, degenerate_part_problem, hand_parts
 from .measure import displacement_m, penetration_depth_m
@@ -165,6 +165,10 @@ class Simulator:
             profile = get_profile(job.profile)
         except KeyError as exc:
             res.error = str(exc.args[0])
+            return res
+        if profile.engine != ENGINE_MUJOCO:  # its labels come from another engine (simworker/warp_backend.py)
+            res.error = (f"profile {profile.name!r} runs on the {profile.engine} engine: this is a CPU MuJoCo "
+                         "simulator (use simworker serve --backend warp)")
             return res
         if profile.hash != job.profile_hash:
             res.error = (f"profile {profile.name!r} hash mismatch: job has {job.profile_hash}, "

@@ -99,19 +99,26 @@ class RigidHandScene:
         self.ref_geom_pos = self.model.geom_pos[self.geom_ids].copy()
         self.ref_geom_quat = self.model.geom_quat[self.geom_ids].copy()
 
-    def pose(self, hand_verts: np.ndarray) -> float:
-        """Move every part onto ``hand_verts``; return the largest vertex fit residual in metres."""
+    def part_poses(self, hand_verts: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        """Where the part geoms (``geom_ids``) go for ``hand_verts``, in the hand body's frame:
+        positions (K, 3), quaternions (K, 4), and the largest vertex fit residual in metres. Changes
+        nothing (the Warp backend places the parts of many configurations at once with it)."""
         posed = [hand_verts[idx] for idx in self.parts.vert_index]
         rots, ts = kabsch_many(self.ref_part_verts, posed)
         residual = max(float(np.abs(r @ rot.T + t - p).max())
                        for r, rot, t, p in zip(self.ref_part_verts, rots, ts, posed))
-        quat_r, quat = np.zeros(4), np.zeros(4)
-        geom_rot = {}
-        for k, g in enumerate(self.geom_ids):
-            self.model.geom_pos[g] = rots[k] @ self.ref_geom_pos[k] + ts[k]
+        pos, quats = np.empty((len(self.geom_ids), 3)), np.empty((len(self.geom_ids), 4))
+        quat_r = np.zeros(4)
+        for k in range(len(self.geom_ids)):
+            pos[k] = rots[k] @ self.ref_geom_pos[k] + ts[k]
             mujoco.mju_mat2Quat(quat_r, rots[k].ravel())
-            mujoco.mju_mulQuat(quat, quat_r, self.ref_geom_quat[k])
-            self.model.geom_quat[g] = quat
-            geom_rot[int(g)] = quat_to_mat(quat)
-        self.hand_bvh.refit(geom_rot)
+            mujoco.mju_mulQuat(quats[k], quat_r, self.ref_geom_quat[k])
+        return pos, quats, residual
+
+    def pose(self, hand_verts: np.ndarray) -> float:
+        """Move every part onto ``hand_verts``; return the largest vertex fit residual in metres."""
+        pos, quats, residual = self.part_poses(hand_verts)
+        self.model.geom_pos[self.geom_ids] = pos
+        self.model.geom_quat[self.geom_ids] = quats
+        self.hand_bvh.refit({int(g): quat_to_mat(q) for g, q in zip(self.geom_ids, quats)})
         return residual

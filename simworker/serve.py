@@ -10,6 +10,10 @@ With ``--procs N`` a supervisor process (which opens no Zenoh session) starts N 
 withdraws its liveliness token and its queryable so that no new work reaches it, finishes the batch
 it is simulating, answers the batches still queued with a retryable error (callers resend them at
 once elsewhere), and closes its session.
+
+With ``--backend warp`` the worker is one process holding a MuJoCo Warp device
+(:mod:`simworker.warp_backend`): it hands each request's jobs to the device as one batch of parallel
+worlds, and its stats ask pool clients for larger batches and more of them in flight.
 """
 
 from __future__ import annotations
@@ -49,6 +53,9 @@ class ServeOptions:
     connect_timeout_s: float = 120.0
     parent_pid: int | None = None  # stop when this process is gone (local mode)
     nice: int = 0  # added niceness: local workers yield the CPU to the trainer they serve
+    backend: str = "mujoco"  # or "warp": MuJoCo Warp profiles in parallel worlds (simworker.warp_backend)
+    device: str | None = None  # the Warp device (default: the first GPU, else the CPU)
+    max_worlds: int | None = None  # worlds per device batch (warp; default 256 on a GPU)
 
 
 def _setup_logging() -> None:
@@ -82,11 +89,30 @@ def _install_stop_handlers(stop: threading.Event) -> None:
     signal.signal(signal.SIGINT, handler)
 
 
+# Batches in flight a pool client may keep on a GPU worker: one simulating, the rest decoded and
+# queued, so that the device never waits for the network.
+WARP_MAX_IN_FLIGHT = 4
+
+
+def make_worker_simulator(opts: ServeOptions):
+    """The worker's simulator and its WorkerStats arguments; raises WarpUnavailable (a RuntimeError)
+    for ``--backend warp`` without MuJoCo Warp."""
+    if opts.backend == "warp":
+        from .warp_backend import WarpSimulator
+
+        sim = WarpSimulator(opts.cache_dir, device=opts.device, max_worlds=opts.max_worlds)
+        log.info("warp backend: %s, up to %d worlds per batch", sim.simulator, sim.max_worlds)
+        return sim, dict(simulator=sim.simulator, backend="warp", max_batch=sim.max_worlds,
+                         max_in_flight=WARP_MAX_IN_FLIGHT)
+    from .engine import SIMULATOR, Simulator
+
+    return Simulator(opts.cache_dir), dict(simulator=SIMULATOR)
+
+
 def worker_main(opts: ServeOptions, watch_parent: bool = False) -> int:
     """Run one worker until SIGTERM/SIGINT (or until its parent is gone). Returns the exit status."""
     import zenoh
 
-    from .engine import SIMULATOR, Simulator
     from .service import JobService
     from .stats import WorkerStats
     from .transport import ConnectError, open_session
@@ -101,6 +127,12 @@ def worker_main(opts: ServeOptions, watch_parent: bool = False) -> int:
     _install_stop_handlers(stop)
     parent = os.getppid() if watch_parent else opts.parent_pid
 
+    try:
+        simulator, stats_args = make_worker_simulator(opts)
+    except RuntimeError as exc:  # WarpUnavailable: the extra is missing or the device is not there
+        log.error("%s", exc)
+        print(f"simworker: error: {exc}", file=sys.stderr)
+        return 2
     keys = Keys(opts.namespace)
     wid = make_worker_id()
     try:
@@ -109,7 +141,7 @@ def worker_main(opts: ServeOptions, watch_parent: bool = False) -> int:
         log.error("%s", exc)
         print(f"simworker: error: {exc}", file=sys.stderr)
         return 2
-    stats = WorkerStats(wid, SIMULATOR)
+    stats = WorkerStats(wid, **stats_args)
 
     def fetch_asset(h: str) -> bytes | None:
         for reply in session.get(keys.asset(h), timeout=opts.asset_timeout_s):
@@ -117,7 +149,7 @@ def worker_main(opts: ServeOptions, watch_parent: bool = False) -> int:
                 return reply.ok.payload.to_bytes()
         return None
 
-    service = JobService(Simulator(opts.cache_dir), fetch_asset, stats)
+    service = JobService(simulator, fetch_asset, stats)
     jobs_key = keys.worker_jobs(wid)
     retry_later = packb(error_to_wire("worker is shutting down or overloaded; send it elsewhere", retry=True))
     inbox: queue.Queue = queue.Queue()

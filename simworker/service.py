@@ -21,14 +21,18 @@ from protocol import (
     Limits,
     ObjectMesh,
     ProtocolError,
+    SimJob,
     SimResult,
     asset_from_wire,
     error_to_wire,
+    get_profile,
     jobs_from_wire,
     packb,
     result_batch_to_wire,
     unpackb,
 )
+
+from protocol.profile import ENGINE_MUJOCO
 
 from .decompose import from_decomposition
 from .engine import SIMULATOR, Simulator
@@ -48,6 +52,7 @@ class JobService:
         self.stats = stats
         self.limits = limits
         self._missing: dict[str, float] = {}
+        self.simulator = getattr(simulator, "simulator", SIMULATOR)  # what the error results name
         if fetch_asset is not None and simulator.fetch_pieces is None:
             simulator.fetch_pieces = self._fetch_pieces
 
@@ -97,6 +102,18 @@ class JobService:
             self.sim.add_hand_topology(asset)
         return None
 
+    def _engine_problem(self, job: SimJob) -> str | None:
+        """Why this worker cannot run the job's profile's engine (a MuJoCo Warp profile on a CPU
+        worker), or None. Unknown profiles are left to the simulator, which names the known ones."""
+        try:
+            profile = get_profile(job.profile)
+        except KeyError:
+            return None
+        if profile.engine != ENGINE_MUJOCO and profile.engine not in getattr(self.sim, "engines", (ENGINE_MUJOCO,)):
+            return (f"profile {profile.name!r} needs a {profile.engine} worker (simworker serve --backend warp); "
+                    f"this worker runs {', '.join(getattr(self.sim, 'engines', (ENGINE_MUJOCO,)))}")
+        return None
+
     # ------------------------------------------------------------------ requests
 
     def handle(self, payload: bytes, arrived: float | None = None) -> tuple[bool, bytes]:
@@ -108,18 +125,27 @@ class JobService:
             self.stats.bad_messages += 1
             return False, packb(error_to_wire(str(exc)))
         t0 = time.monotonic()
-        results = []
+        results: list[SimResult | None] = []
+        runnable: list[tuple[int, SimJob]] = []
         for item in items:
             if isinstance(item, JobProblem):
                 results.append(SimResult(job_id=item.job_id, status=STATUS_ERROR, error=str(item.error),
-                                         simulator=SIMULATOR))
+                                         simulator=self.simulator))
                 continue
             problem = next(filter(None, (self._ensure_asset(h) for h in (item.hand_topology, item.object))), None)
+            problem = problem or self._engine_problem(item)
             if problem:
-                results.append(SimResult(job_id=item.job_id, status=STATUS_ERROR, error=problem,
-                                         profile=item.profile, profile_hash=item.profile_hash, simulator=SIMULATOR))
+                results.append(SimResult(job_id=item.job_id, status=STATUS_ERROR, error=problem, profile=item.profile,
+                                         profile_hash=item.profile_hash, simulator=self.simulator))
                 continue
-            results.append(self.sim.simulate(item))
+            results.append(None)
+            runnable.append((len(results) - 1, item))
+        # A batch-capable simulator (the Warp backend) gets the whole batch at once; the CPU one job by job.
+        simulate_batch = getattr(self.sim, "simulate_batch", None)
+        jobs = [job for _, job in runnable]
+        done = simulate_batch(jobs) if simulate_batch else [self.sim.simulate(job) for job in jobs]
+        for (i, _), r in zip(runnable, done):
+            results[i] = r
         self.stats.decompositions = dict(self.sim.decompositions)
         self.stats.record_batch(results, arrived, time.monotonic() - t0)
         timing = {"queued": t0 - arrived, "handle": time.monotonic() - t0}

@@ -7,7 +7,9 @@ Fields (all numbers; times in seconds): ``worker_id``, ``host``, ``pid``, ``simu
 its result, over the last 1000 jobs), ``sim_p50_s`` (simulation time per job), ``busy_fraction``
 (time simulating over uptime), ``asset_hits``/``asset_misses`` (asset lookups), ``asset_fetches``
 (assets fetched over Zenoh), ``decompositions`` (count per source: convex, cache, coacd),
-``queue_depth`` (requests waiting).
+``queue_depth`` (requests waiting), ``backend`` (``mujoco`` or ``warp``), ``max_batch`` and
+``max_in_flight`` (the batch size and batches in flight the worker is built for: 16 and 2 for a CPU
+worker, larger for a GPU worker).
 """
 
 from __future__ import annotations
@@ -22,9 +24,13 @@ import numpy as np
 
 
 class WorkerStats:
-    def __init__(self, worker_id: str, simulator: str, window_s: float = 60.0):
+    def __init__(self, worker_id: str, simulator: str, window_s: float = 60.0, backend: str = "mujoco",
+                 max_batch: int = 16, max_in_flight: int = 2):
         self.worker_id = worker_id
         self.simulator = simulator
+        # What the worker asks of a pool client: a GPU worker is one worker that takes larger batches
+        # and more of them in flight (defaults: the pool's own, trainer/pool.py).
+        self.backend, self.max_batch, self.max_in_flight = backend, max_batch, max_in_flight
         self.window_s = window_s
         self.started = time.monotonic()
         self.lock = threading.Lock()
@@ -69,6 +75,9 @@ class WorkerStats:
                 "host": socket.gethostname(),
                 "pid": os.getpid(),
                 "simulator": self.simulator,
+                "backend": self.backend,
+                "max_batch": self.max_batch,
+                "max_in_flight": self.max_in_flight,
                 "uptime_s": round(uptime, 3),
                 "jobs": self.jobs,
                 "batches": self.batches,
