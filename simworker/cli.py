@@ -5,12 +5,12 @@ from __future__ import annotations
 import argparse
 import collections
 import functools
-import os
 import sys
 import time
 from pathlib import Path
 
 from protocol import DEFAULT_PROFILE_NAME, get_profile, profile_names
+from protocol.profile import ENGINE_MUJOCO
 
 from . import __version__
 from .clihelp import HelpFormatter
@@ -44,10 +44,18 @@ def cmd_simulate(args) -> int:
     from .batch import make_simulator, simulate_configs
     from .objects import ObjectMeshError
     from .results import save_results
+    from .warp_backend import WarpUnavailable
 
     profile = _profile(args.profile)
     if args.procs < 1:
         raise CliError("--procs must be at least 1")
+    if profile.engine != ENGINE_MUJOCO:
+        from .warp_backend import load_warp
+
+        try:
+            load_warp()  # before anything is decomposed or simulated
+        except WarpUnavailable as exc:
+            raise CliError(f"--profile {profile.name}: {exc}") from None
     batch = _load(args.configs)
     sim = make_simulator(batch, args.cache_dir)
     t0 = time.perf_counter()
@@ -61,8 +69,11 @@ def cmd_simulate(args) -> int:
     t0 = time.perf_counter()
     tqdm.monitor_interval = 0  # no monitor thread: worker processes may be forked
     with tqdm(total=len(batch), unit="cfg", desc="simulate", disable=args.quiet or None, file=sys.stderr) as bar:
-        results = simulate_configs(batch, profile, procs=args.procs, cache_dir=args.cache_dir, progress=bar.update,
-                                   simulator=sim)
+        try:
+            results = simulate_configs(batch, profile, procs=args.procs, cache_dir=args.cache_dir,
+                                       progress=bar.update, simulator=sim, device=args.device)
+        except WarpUnavailable as exc:  # a warp profile without the warp extra
+            raise CliError(f"--profile {profile.name}: {exc}") from None
     wall = time.perf_counter() - t0
     save_results(args.out, results, profile)
     if not args.quiet:
@@ -128,14 +139,34 @@ def cmd_serve(args) -> int:
     except ValueError as exc:
         raise CliError(str(exc)) from None
     if args.procs < 0:
-        raise CliError("--procs must be at least 1 (or 0: one per core)")
-    procs = args.procs or (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+        raise CliError("--procs must be at least 1 (or 0: one per usable CPU)")
+    if args.procs == 0:
+        from .cpus import available_cpus
+
+        procs = available_cpus()  # the CPUs it may run on, within the container's CPU quota
+    else:
+        procs = args.procs
     if args.zenoh_config and not Path(args.zenoh_config).is_file():
         raise CliError(f"--zenoh-config {args.zenoh_config}: no such file")
+    if args.backend == "warp":
+        if args.procs != 1:
+            raise CliError("--backend warp runs one worker per device (it simulates a whole batch at once): "
+                           "leave --procs at 1")
+        if args.max_worlds is not None and args.max_worlds < 1:
+            raise CliError("--max-worlds must be at least 1")
+        from .warp_backend import WarpUnavailable, load_warp
+
+        try:
+            load_warp()  # a missing extra is a usage error, said before anything connects
+        except WarpUnavailable as exc:
+            raise CliError(str(exc)) from None
+    elif args.device is not None or args.max_worlds is not None:
+        raise CliError("--device and --max-worlds are options of --backend warp")
     return serve_main(ServeOptions(connect=args.connect or [], namespace=args.namespace,
                                    zenoh_config=args.zenoh_config, procs=procs, cache_dir=args.cache_dir,
                                    asset_timeout_s=args.asset_timeout, connect_timeout_s=args.connect_timeout,
-                                   parent_pid=args.parent_pid, nice=args.nice))
+                                   parent_pid=args.parent_pid, nice=args.nice, backend=args.backend,
+                                   device=args.device, max_worlds=args.max_worlds))
 
 
 def _mesh_of(path: str):
@@ -204,7 +235,7 @@ def cmd_ping(args) -> int:
 def cmd_profiles(args) -> int:
     for name in profile_names():
         p = get_profile(name)
-        print(f"{name}\t{p.hash}\thand_geometry={p.hand_geometry}\t{p.n_steps} x {p.timestep_s} s")
+        print(f"{name}\t{p.hash}\thand_geometry={p.hand_geometry}\t{p.n_steps} x {p.timestep_s} s\tengine={p.engine}")
     return 0
 
 
@@ -220,7 +251,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="RESULTS.npz", help="where the results go")
     p.add_argument("--profile", default=DEFAULT_PROFILE_NAME, metavar="NAME",
                    help=f"simulation profile, one of {', '.join(profile_names())} (default: %(default)s)")
-    p.add_argument("--procs", type=int, default=1, help="worker processes")
+    p.add_argument("--procs", type=int, default=1, help="worker processes (a mujoco-warp profile runs in one)")
+    p.add_argument("--device", default=None, help="Warp device for a mujoco-warp profile, e.g. cuda:0 or cpu "
+                                                  "(default: the first GPU, else the CPU)")
     p.add_argument("--cache-dir", type=Path, default=None, help=cache_help)
     p.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
     p.set_defaults(func=cmd_simulate)
@@ -237,7 +270,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("serve", help="serve simulation jobs over Zenoh")
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="Zenoh endpoint of a router (or the trainer), e.g. tcp/10.0.0.5:7447; repeatable")
-    p.add_argument("--procs", type=int, default=1, help="worker processes (0: one per core)")
+    p.add_argument("--procs", type=int, default=1,
+                   help="worker processes (0: one per CPU it may use, within the cgroup's CPU quota)")
     p.add_argument("--namespace", default="default", help="key namespace: deepsimho/<NS>/...")
     p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config (user/password, TLS, ...)")
     p.add_argument("--cache-dir", type=Path, default=None, help=cache_help)
@@ -245,6 +279,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect-timeout", type=float, default=120.0, metavar="S",
                    help="keep trying to reach the router for this long at start (s)")
     p.add_argument("--nice", type=int, default=0, help="lower the workers' CPU priority by this much (0-19)")
+    p.add_argument("--backend", choices=("mujoco", "warp"), default="mujoco",
+                   help="mujoco: CPU MuJoCo, one job at a time; warp: MuJoCo Warp, a batch of configurations in "
+                        "parallel worlds on a GPU, for the deepsimho-v1-warp profile (needs the warp extra: "
+                        "pip install 'deepsimho[warp]'; other profiles still run on the CPU)")
+    p.add_argument("--device", default=None, help="Warp device for --backend warp, e.g. cuda:1 or cpu "
+                                                  "(default: the first GPU, else the CPU)")
+    p.add_argument("--max-worlds", type=int, default=None, metavar="N",
+                   help="--backend warp: worlds per device batch (default: 256 on a GPU, 32 on the CPU)")
     p.add_argument("--parent-pid", type=int, default=None, help=argparse.SUPPRESS)
     p.set_defaults(func=cmd_serve)
 
