@@ -1,6 +1,7 @@
 # The whole system on one machine or a cluster head node:
-#   docker compose up --build                       # router, one worker container, the demo trainer
-#   docker compose up --build --scale simworker=4   # more worker containers (each one process per core)
+#   docker compose up --build --exit-code-from trainer    # router, one worker, the demo; stops when it ends
+#   docker compose up --build --scale simworker=4          # more worker containers (each one process per CPU)
+# Results (checkpoints, metrics.json, pictures) land in ./out/compose beside this file (/checkpoints inside).
 # Workers on other machines: see deploy/README.md. Secure variant (user/password, access control, TLS):
 #   docker compose -f docker-compose.yml -f deploy/compose.secure.yml up --build
 # A training run on the GPU besides (profile gpu; needs the NVIDIA container toolkit; the workers stay on CPUs):
@@ -16,7 +17,9 @@ services:
     volumes:
       - ./deploy/zenoh/router.json5:/etc/zenoh/router.json5:ro
     ports:
-      - "7447:7447"
+      # Reachable from this machine only. For workers on other machines (a cluster), publish it on every
+      # interface instead: "7447:7447" (then use the secure override, deploy/compose.secure.yml).
+      - "127.0.0.1:7447:7447"
     restart: unless-stopped
 
   simworker:
@@ -51,7 +54,7 @@ services:
       MUJOCO_GL: egl
     volumes:
       - data:/data
-      - checkpoints:/checkpoints
+      - ./out/compose:/checkpoints  # a bind mount: the results beside this file
       - labels:/labels
       - decompositions:/cache
     depends_on:
@@ -73,7 +76,7 @@ services:
       MUJOCO_GL: egl
     volumes:
       - data:/data
-      - checkpoints:/checkpoints
+      - ./out/compose:/checkpoints  # a bind mount: the results beside this file
       - labels:/labels
       - decompositions:/cache
     depends_on:
@@ -89,6 +92,5 @@ services:
 
 volumes:
   data:
-  checkpoints:
   labels:
   decompositions:

@@ -2,7 +2,11 @@
 as a local process with the same arguments (no Docker engine runs here: the router is a Python Zenoh
 router session loaded from the same config file, hosts and container paths are mapped to local ones)."""
 
+import fnmatch
+import importlib
+import json
 import os
+import re
 import shlex
 import shutil
 import subprocess
@@ -34,16 +38,127 @@ def test_compose_files_validate(files):
     exe = shutil.which("docker-compose")
     if exe is None:
         pytest.skip("docker-compose is not installed (.ci/run installs Debian's package)")
-    args = [exe] + [a for f in files for a in ("-f", str(f))] + ["config", "--quiet"]
-    p = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=60)
+    base = [exe] + [a for f in files for a in ("-f", str(f))]
+    p = subprocess.run(base + ["config", "--profiles"], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert p.returncode == 0, p.stderr
+    profiles = p.stdout.split()
+    assert "gpu" in profiles
+    for profile in [None, *profiles]:  # every file with every profile
+        args = base + (["--profile", profile] if profile else []) + ["config", "--quiet"]
+        p = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert p.returncode == 0, (profile, p.stderr)
     svc = services(*files)
     assert set(svc) == {"router", "simworker", "trainer", "trainer-gpu"}
     assert svc["router"]["image"].startswith("eclipse/zenoh:1.")  # pinned
     for name in ("simworker", "trainer", "trainer-gpu"):
         assert ":" in svc[name]["image"] and not svc[name]["image"].endswith(":latest")
-    worker = (ROOT / "deploy" / "worker.Dockerfile").read_text()
-    assert "pip install ." in worker and "[trainer]" not in worker  # the worker image has no torch
+    # the router is reachable from this machine only unless the line is changed (deploy/README.md)
+    assert svc["router"]["ports"] == ["127.0.0.1:7447:7447"]
+    # the results land beside the compose file: /checkpoints is a bind mount of ./out/compose
+    for name in ("trainer", "trainer-gpu"):
+        assert "./out/compose:/checkpoints" in yaml.safe_load(COMPOSE.read_text())["services"][name]["volumes"]
+    assert "out/compose/" in (ROOT / "deploy" / "README.md").read_text()
+    assert "docker compose up --build --exit-code-from trainer" in (ROOT / "deploy" / "README.md").read_text()
+
+
+def dockerfile(path: Path) -> list[tuple[str, str]]:
+    """A Dockerfile's instructions as (INSTRUCTION, arguments), continuation lines joined."""
+    out = []
+    for line in re.sub(r"\\\n", " ", path.read_text()).splitlines():
+        line = line.strip()
+        if line and not line.startswith("#"):
+            instr, _, rest = line.partition(" ")
+            out.append((instr.upper(), rest.strip()))
+    return out
+
+
+DOCKERFILES = sorted((ROOT / "deploy").glob("*Dockerfile*"))
+
+
+def _argv(instr_args: str) -> list[str]:
+    """The program and arguments of an exec-form CMD; through ``sh -c "exec ..."`` with each
+    ``${VAR:-default}`` at its default."""
+    argv = json.loads(instr_args)
+    if argv[:2] == ["sh", "-c"]:
+        script = re.sub(r"\$\{\w+:-([^}]*)\}", r"\1", argv[2])
+        argv = shlex.split(script)
+        if argv[0] == "exec":
+            argv = argv[1:]
+    return argv
+
+
+@pytest.mark.parametrize("path", DOCKERFILES, ids=lambda p: p.name)
+def test_the_images_default_commands_name_what_the_image_has(path):
+    """CMD/ENTRYPOINT run a console script of pyproject.toml (whose module and function exist) or a file
+    the image copies from the repository, with arguments its parser accepts; every COPY source exists and
+    is in the build context (not in .dockerignore)."""
+    from simworker.cli import build_parser as worker_parser
+    from trainer.cli import build_parser as trainer_parser
+
+    meta = pytest.importorskip("tomllib").loads((ROOT / "pyproject.toml").read_text())  # Python 3.11+
+    scripts = meta["project"]["scripts"]
+    parsers = {"trainer": trainer_parser, "simworker": worker_parser}
+    assert set(parsers) == set(scripts)
+    steps = dockerfile(path)
+    copied = []
+    for instr, args in steps:
+        if instr == "COPY":
+            *sources, _ = args.split()
+            copied += sources
+    ignored = [ln.strip().rstrip("/") for ln in (ROOT / ".dockerignore").read_text().splitlines()
+               if ln.strip() and not ln.startswith("#")]
+    for src in copied:
+        assert (ROOT / src).exists(), f"{path.name}: COPY {src}: no such file"
+        assert not any(fnmatch.fnmatch(src, pat) or src.startswith(pat + "/") for pat in ignored), src
+    commands = [(instr, args) for instr, args in steps if instr in ("CMD", "ENTRYPOINT")]
+    assert [instr for instr, _ in commands] == ["CMD"]
+    argv = _argv(commands[0][1])
+    if argv[0] in scripts:
+        module, func = scripts[argv[0]].split(":")
+        assert hasattr(importlib.import_module(module), func)
+        parsers[argv[0]]().parse_args(argv[1:])  # exits (a failure here) on an option it does not know
+    else:
+        in_image = any(argv[0] == src or argv[0].startswith(src.rstrip("/") + "/") for src in copied)
+        assert in_image and (ROOT / argv[0]).is_file(), f"{path.name}: CMD runs {argv[0]}, not in the image"
+    if path.name == "trainer.Dockerfile":  # by default the image runs the demo, as the compose file does
+        assert json.loads(commands[0][1]) == yaml.safe_load(COMPOSE.read_text())["services"]["trainer"]["command"]
+
+
+@pytest.mark.parametrize("path", DOCKERFILES, ids=lambda p: p.name)
+def test_dependencies_install_before_the_source_is_copied(path):
+    """A code edit invalidates only the layers after the source's COPY: the dependencies (from
+    pyproject.toml alone) are installed before it, and the package after it with --no-deps."""
+    steps = dockerfile(path)
+    first_source = min(i for i, (instr, args) in enumerate(steps) if instr == "COPY" and args.split()[0] in
+                       ("protocol", "simworker", "trainer", "trainer/__init__.py"))
+    deps = [i for i, (instr, args) in enumerate(steps) if instr == "RUN" and "pip install -r" in args]
+    assert len(deps) == 1 and deps[0] < first_source
+    assert all(args.split()[0] in ("pyproject.toml", "deploy/requirements.py")
+               for instr, args in steps[:deps[0]] if instr == "COPY")
+    package = [i for i, (instr, args) in enumerate(steps) if instr == "RUN" and "pip install --no-deps" in args]
+    assert len(package) == 1 and package[0] > first_source
+    assert not [args for instr, args in steps if instr == "RUN" and re.search(r'pip install (\.|"\.)', args)]
+
+
+def test_the_requirements_are_pyproject_s():
+    meta = pytest.importorskip("tomllib").loads((ROOT / "pyproject.toml").read_text())  # Python 3.11+
+    script = [sys.executable, str(ROOT / "deploy" / "requirements.py")]
+    worker = subprocess.run(script, capture_output=True, text=True, check=True).stdout.splitlines()
+    assert worker == meta["build-system"]["requires"] + meta["project"]["dependencies"]
+    assert not [r for r in worker if r.startswith(("torch", "torchvision"))]  # the worker image has no torch
+    trainer = subprocess.run(script + ["trainer"], capture_output=True, text=True, check=True)
+    trainer = trainer.stdout.splitlines()
+    assert trainer == worker + meta["project"]["optional-dependencies"]["trainer"]
+    assert "requirements.py trainer" in (ROOT / "deploy" / "trainer.Dockerfile").read_text()
+    assert "requirements.py >" in (ROOT / "deploy" / "worker.Dockerfile").read_text()  # no extra: no torch
+    bad = subprocess.run(script + ["nope"], capture_output=True, text=True)
+    assert bad.returncode != 0 and "no extra 'nope'" in bad.stderr
+
+
+def test_the_build_context_leaves_out_local_state():
+    ignored = {ln.strip() for ln in (ROOT / ".dockerignore").read_text().splitlines()}
+    assert {".venv/", "out/", ".git/", "**/__pycache__/", "**/*.pyc", "deploy/certs/",
+            "deploy/credentials.txt"} <= ignored
 
 
 def _gpu_devices(service: dict) -> list[dict]:
