@@ -24,6 +24,7 @@ import torch
 from protocol import SimProfile, get_profile
 
 from .batches import Batch, Batcher, ObjectTable
+from .checkpoint_io import load_checkpoint_file
 from .config import REAL_DATA_KINDS, ConfigError, PoolSection, TrainConfig, checkpoint_config
 from .data import open_dataset
 from .loader import BatchStream
@@ -273,5 +274,7 @@ def load_trained(path: str | Path, device: str | torch.device = "cpu") -> Traine
 
 
 def read_checkpoint(path: str | Path) -> dict:
-    """A checkpoint's contents on the CPU (tensors saved on any device are mapped there)."""
-    return torch.load(path, weights_only=False, map_location="cpu")
+    """A checkpoint's contents on the CPU (tensors saved on any device are mapped there), read with
+    ``weights_only=True``: a file that needs more raises an UnsafeCheckpointError (a ConfigError) naming
+    it, unless DEEPSIMHO_UNSAFE_CHECKPOINTS=1 allows it (:mod:`trainer.checkpoint_io`)."""
+    return load_checkpoint_file(path, map_location="cpu")

@@ -38,6 +38,7 @@ from protocol import STATUS_OK, SimJob, SimProfile
 from .algorithm import (Pending, TrainState, deepsim_update, group_labels, perturb, simulated_features, stability_mask,
                         step_generator)
 from .batches import ObjectTable
+from .checkpoint_io import load_checkpoint_file
 from .geometry import matrix_to_rot6d
 from .hand.lbs import axis_angle_to_matrix
 from .losses import mean_distance, symmetric_corner_error
@@ -299,7 +300,8 @@ class _Sections:
 @dataclass(eq=False)
 class RefineRun:
     """A refiner's run: the attributes algorithm.deepsim_update needs (``cfg``, ``features``,
-    ``deepsim``, ``opt_sim``, ``replay``, ``profile``) and the refiner's own."""
+    ``deepsim``, ``opt_sim``, ``replay``, ``profile``, ``device``) and the refiner's own. The refinement
+    benchmark runs on the CPU (its networks are small; the simulation is its cost)."""
 
     rc: RefineConfig
     hand: object
@@ -318,6 +320,7 @@ class RefineRun:
     cfg: _Sections = None
     grad_norms: list = field(default_factory=list)  # per-sample 6-D stability gradient norms (Figure 4b)
     probe_sd: list = field(default_factory=list)  # (step, simulated SD of the predictions, cm) (Figure 4a)
+    device: torch.device = torch.device("cpu")
 
     def __post_init__(self):
         self.cfg = _Sections(self.rc)
@@ -666,7 +669,7 @@ def warm_up_states(setup: Setup, rcs: list[RefineConfig], cache_dir: Path | None
     out = {}
     for rc in rcs:
         if cache(rc) is not None and cache(rc).is_file():
-            d = torch.load(cache(rc), weights_only=False)
+            d = load_checkpoint_file(cache(rc))  # weights_only=True
             out[rc.variant] = (d["state"], d["ae_curve"])
     todo_rcs = [rc for rc in rcs if rc.variant not in out]
     if not todo_rcs:

@@ -90,7 +90,11 @@ def train(cfg: TrainConfig, resume: bool = True, log_fn=None, until: int | None 
     path = run.out / CHECKPOINT
     resumed = resume and path.is_file()
     if resumed:
-        state = load_checkpoint(run, path, say)
+        try:
+            state = load_checkpoint(run, path, say)
+        except BaseException:  # e.g. a checkpoint refused by weights_only=True: nothing left running
+            run.close()
+            raise
         say(f"resumed from {path} at step {state.step}")
     else:
         state = TrainState()
