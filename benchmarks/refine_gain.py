@@ -61,6 +61,30 @@ VARIANT_NAMES = {"mlp_s": "MLP+S", "mlp_t": "MLP+T", "mlp_rt": "MLP+RT", "lstm_t
 KEYS = ("MJE_cm", "SMCE_cm", "CP_pct", "PD_cm", "SD_cm", "SR_pct", "AE_mm")
 
 
+def noise_multiple_only(args, setup, base_rc, out: Path, say) -> None:
+    """The main pair (first seed) at ``--noise-x`` times the calibrated noise: its own warm-up, both arms,
+    the table and McNemar's test, to ``refine_gain_x3.json`` (in ``--out`` and ``--docs``)."""
+    t0 = time.perf_counter()
+    big = setup.scaled(args.noise_x)
+    rows = {"noisy input": rf.evaluate_arm(big, None, "noisy-x")}
+    warm = rf.warm_up_states(big, [base_rc], out, say)["mlp_s"][0]
+    for name, arm in ((BASELINE, "none"), (MAIN, "deepsim")):
+        r = rf.run_arm(big, replace(base_rc, arm=arm, seed=args.seeds[0]), warm, say)
+        rows[name] = rf.evaluate_arm(big, r, f"x{args.noise_x:g}-{name}")
+    st = rf.mcnemar(rows[BASELINE]["stable"], rows[MAIN]["stable"])
+    st["sr_diff_95"] = rf.bootstrap_sr_diff(rows[BASELINE]["stable"], rows[MAIN]["stable"])
+    print(f"\nat {args.noise_x:g}x the noise (seed {args.seeds[0]}):")
+    print(rf.format_rows(rows))
+    print(f"McNemar p = {st['p_value']:.3g} (gained {st['gained']}, lost {st['lost']}), SR difference 95% "
+          f"[{st['sr_diff_95'][0]:+.2f}, {st['sr_diff_95'][1]:+.2f}]; {time.perf_counter() - t0:.0f} s")
+    report = {"noise_x": args.noise_x, "seed": args.seeds[0], "wall_s": time.perf_counter() - t0,
+              "arms": {k: {kk: v.get(kk) for kk in (*KEYS, "n", "failed")} for k, v in rows.items()},
+              "mcnemar": st}
+    for d in [out] + ([Path(args.docs)] if args.docs else []):
+        d.mkdir(parents=True, exist_ok=True)
+        (d / "refine_gain_x3.json").write_text(json.dumps(report, indent=1, default=float) + "\n")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="out/refine")
@@ -79,6 +103,8 @@ def main() -> None:
     ap.add_argument("--tto-num", type=int, default=64, help="held-out inputs for the test-time optimisation")
     ap.add_argument("--skip", nargs="*", default=[], choices=("variants", "fd", "tto", "x3"))
     ap.add_argument("--local-workers", type=int, default=2)
+    ap.add_argument("--x3-only", action="store_true",
+                    help="only the main pair at --noise-x times the noise (first seed); writes refine_gain_x3.json")
     args = ap.parse_args()
     if args.quick:
         args.train_num, args.test_num, args.seeds = 24, 24, [0]
@@ -106,6 +132,8 @@ def main() -> None:
         report["calibration"] = {**cal, "noise": setup.noise.to_dict(), "n_test": len(setup.test),
                                  "n_train": len(setup.train),
                                  "train_stable_pct": 100 * float(setup.train.gt_stable.mean())}
+        if args.x3_only:
+            return noise_multiple_only(args, setup, base_rc, out, say)
         rows = {"noisy input": rf.evaluate_arm(setup, None, "noisy")}
         say(rf.format_rows({"noisy input": rows["noisy input"]}))
 

@@ -151,8 +151,8 @@ def test_unusable_file_exits_2_with_one_line_and_writes_nothing(tmp_path, change
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("simworker: error: ") and message in lines[0], p.stderr
     assert out.read_bytes() == b"previous results"
-    assert [x.name for x in tmp_path.iterdir()] == sorted([x.name for x in tmp_path.iterdir()]) and not list(
-        tmp_path.glob(".r.npz*"))
+    # nothing written beside them either: no results, no temporary file left behind (any order of listing)
+    assert {x.name for x in tmp_path.iterdir()} == {"c.npz", "r.npz"}
 
 
 def test_not_an_npz_and_a_missing_file_exit_2(tmp_path):

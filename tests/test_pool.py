@@ -310,7 +310,13 @@ def test_shipped_library_decompositions_reach_workers_with_empty_caches(endpoint
     batch = ConfigBatch(hand.topology(), mug.as_asset(), verts, np.eye(3)[None], np.zeros((1, 3)))
     ours, theirs = tmp_path / "client-cache", tmp_path / "worker-cache"
     r, stats = label_with_a_new_worker(endpoint, namespace, workers, batch, ours, theirs)
-    assert r.status == "ok" and r.displacement_m > 0.1  # free fall: 0.5 g t^2 = 0.196 m in 0.2 s
+    # Free fall for the whole run: the profile's sd_cap_m, |g| dt^2 n (n + 1) / 2 = 0.19796 m (semi-implicit
+    # Euler from rest). Nothing touches the mug and gravity applies no torque, so its origin falls with its
+    # centre of mass; the worker steps in float64, so what is left is rounding (4e-16 m measured). 1 um
+    # still fails a wrong step count (one step: 4 mm), timestep or gravity, or any contact with the hand.
+    assert r.status == "ok" and not r.contact
+    assert r.displacement_m == pytest.approx(DEEPSIMHO_V1.sd_cap_m, abs=1e-6), r.displacement_m - DEEPSIMHO_V1.sd_cap_m
+    assert DEEPSIMHO_V1.sd_cap_m == pytest.approx(0.19796, abs=1e-9)
     assert stats["decompositions"] == {"network": 1}
     got = cached_pieces(key, theirs)
     assert len(got) == len(shipped) and all(np.array_equal(a[0], b[0]) for a, b in zip(got, shipped))

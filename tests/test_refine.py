@@ -55,7 +55,9 @@ def test_calibration_lands_on_the_targets_without_simulation(hand):
     assert cal["MJE_cm"] == pytest.approx(1.12, abs=0.01) and cal["SMCE_cm"] == pytest.approx(1.7, abs=0.01)
     mje, smce = rf.errors_cm(hand, table, noise.apply(gt, torch.Generator().manual_seed(5)), gt)
     assert (mje, smce) == pytest.approx((cal["MJE_cm"], cal["SMCE_cm"]))
-    assert rf.errors_cm(hand, table, gt, gt) == (0.0, 0.0)
+    # no noise, no error: up to float32 rounding of R c + t against R (S c) + t with S the identity
+    # (a few nm; how many depends on the CPU's matrix-product kernels)
+    assert rf.errors_cm(hand, table, gt, gt) == pytest.approx((0.0, 0.0), abs=1e-5)
 
 
 def test_an_untrained_refiner_returns_its_input(hand):

@@ -26,12 +26,16 @@ def pool():
         yield p
 
 
-def tiny_config(root, out, *over):
-    return load_config("synthetic-cpu", [
+def tiny_overrides(root, out, *over) -> list[str]:
+    return [
         f"data.root={root}", f"out_dir={out}", "data.test_split=test", "train.batch_size=4", "model.image_size=64",
         "model.deconv_channels=32", "model.ik_steps=60", "deepsim.sdf_resolution=24", f"pool.label_cache={out}/labels.sqlite",
         "train.log_every=1", "train.checkpoint_every=0", "train.base_steps=0", "train.warmup_steps=0",
-        "train.joint_steps=2", "train.stability_gate_ae_mm=0", *over])
+        "train.joint_steps=2", "train.stability_gate_ae_mm=0", *over]
+
+
+def tiny_config(root, out, *over):
+    return load_config("synthetic-cpu", tiny_overrides(root, out, *over))
 
 
 def test_two_iterations_of_algorithm_1_end_to_end(tiny_synth, tmp_path, pool):
@@ -45,7 +49,10 @@ def test_two_iterations_of_algorithm_1_end_to_end(tiny_synth, tmp_path, pool):
     for r in rows:
         for k in ("loss", "hand", "o2", "ordinal", "uvd", "deepsim_loss", "stability_pred_sd"):
             assert np.isfinite(r[k]), (k, r)
-        assert 0.0 <= r["mask_fraction"] <= 1.0 and 0.0 <= r["waited_fraction"] <= 1.0
+        assert r["mask_fraction"] * 4 in (0, 1, 2, 3, 4)  # a share of the batch's 4 samples
+        assert 0.0 <= r["waited_fraction"] <= 1.0
+    # the stability loss reached the base network (the gate is off): some sample passed the mask
+    assert any(r["mask_fraction"] > 0 and np.isfinite(r.get("stab_grad_norm", np.nan)) for r in rows)
     after = tr.run.deepsim.state_dict()
     assert any(not torch.equal(before[k], after[k]) for k in before)
     assert len(tr.run.labels.cache) > 0  # ground truth and predictions were labelled and cached
@@ -105,7 +112,9 @@ def test_the_gate_pauses_the_stability_loss_while_deepsim_is_wrong(tiny_synth, t
         if paused:
             assert all("stab_grad_norm" not in r for r in rows)
         else:
-            assert all("stab_grad_norm" in r for r in rows if r["mask_fraction"] > 0)
+            # the stability loss ran wherever a sample passed the mask, and some did (it checked something)
+            assert all(("stab_grad_norm" in r) == (r["mask_fraction"] > 0) for r in rows)
+            assert any(r["mask_fraction"] > 0 for r in rows)
     with pytest.raises(ConfigError, match="train.stability_grad_to: 'hand' is not one of hand_and_object, object"):
         tiny_config(root, tmp_path / "bad", "train.stability_grad_to=hand")
     with pytest.raises(ConfigError, match="train.stability_grad: 'finite-difference' is not one of deepsim, "
@@ -115,7 +124,8 @@ def test_the_gate_pauses_the_stability_loss_while_deepsim_is_wrong(tiny_synth, t
                  pool=pool)  # the paper's path (the synthetic CPU default is object)
     rows = [r for r in both.state.history if "loss" in r]
     assert len(rows) == 2 and all(np.isfinite(r["loss"]) for r in rows)
-    assert all(np.isfinite(r["stab_grad_norm"]) for r in rows if "stab_grad_norm" in r)
+    grads = [r["stab_grad_norm"] for r in rows if "stab_grad_norm" in r]
+    assert grads and all(np.isfinite(g) for g in grads)  # the stability gradient ran, through hand and object
 
 
 def test_the_object_only_stability_gradient_holds_the_hand(tiny_synth, tmp_path):
@@ -176,6 +186,7 @@ def test_the_baseline_has_no_deepsim_and_the_ablation_logs_gradient_norms(tiny_s
                resume=False, pool=pool)
     rows = [r for r in fd.state.history if "stab_grad_norm" in r]
     assert rows and all(np.isfinite(r["stab_grad_norm"]) or r["mask_fraction"] == 0 for r in rows)
+    assert any(r["mask_fraction"] > 0 and np.isfinite(r["stab_grad_norm"]) for r in rows)  # a gradient was taken
 
 
 def test_evaluate_prints_the_papers_table(tiny_synth, tmp_path, pool):

@@ -163,6 +163,9 @@ def algorithm_1(run: Run, state: TrainState, until: int, on_row: Callable[[dict]
         while state.pending:  # finish the batches still in flight
             p = state.pending.popleft()
             row = {"step": p.step, "stage": p.stage, "drained": True, **learn_from_labels(run, state, p)}
+            now = time.perf_counter()
+            state.clock["wall_s"] += now - tick  # the wait for these labels is part of the run's time too
+            tick = now
             close_row(run, state, row)
             state.history.append(row)
             on_row(row)
