@@ -31,7 +31,7 @@ trained with and without DeepSim (trainer/refine.py), the paper's Table 1 column
 
 Training labels use ``--train-profile`` (deepsimho-v1-fast by default: the same physics with rigid hand
 parts, 98.5% the same stable side as deepsimho-v1, twice as fast); every figure of the table is simulated
-with deepsimho-v1. Writes ``refine_gain.json``, ``refine_gain.md`` and ``refine_gain_fig4.png`` to ``--out``
+with deepsimho-v1. Writes ``refine_gain.json``, ``refine_gain_table.md`` and ``refine_gain_fig4.png`` to ``--out``
 and, with ``--docs DIR``, to DIR.
 """
 
@@ -298,7 +298,7 @@ def targets(table: dict, seeds, pooled) -> dict:
     b, d = table[key(BASELINE)], table[key(MAIN)]
     checks = {
         "SR up by >= 4.3 points": d["SR_pct"] - b["SR_pct"] >= 4.3,
-        "paired p < 0.05": pooled["p_value"] < 0.05,
+        "paired p < 0.05, SR up": pooled["p_value"] < 0.05 and pooled["gained"] > pooled["lost"],
         "SD down by >= 0.3 cm": b["SD_cm"] - d["SD_cm"] >= 0.3,
         "CP not lower": d["CP_pct"] >= b["CP_pct"],
         "MJE at most 5% worse": d["MJE_cm"] <= 1.05 * b["MJE_cm"],

@@ -186,6 +186,14 @@ class Noise:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
+def probe_sd_cm(results, profile: SimProfile) -> float:
+    """Figure 4a's point: the mean simulated SD (cm) of a batch of predictions, each SD capped at the
+    profile's free fall as the metrics count a failed one (an object thrown out of a deep penetration
+    can fly metres in 0.2 s and would otherwise hide every other batch's value)."""
+    sd = [min(x.displacement_m, profile.sd_cap_m) for x in results if x.status == STATUS_OK]
+    return 100 * float(np.mean(sd)) if sd else float("nan")
+
+
 def errors_cm(hand, table: ObjectTable, pred: Config, gt: Config) -> tuple[float, float]:
     """(MJE, SMCE) in cm of ``pred`` against ``gt`` (MJE: joints after aligning the roots; SMCE: the
     bounding-box corners minimised over the object's symmetries)."""
@@ -516,8 +524,7 @@ def joint(r: RefineRun, start: int, steps: int, on_row=None) -> list[dict]:
                     pred = refine(r, noisy, batch.inputs)
                 res = simulate_configs(r.labels, pred, r.table.assets(), r.topology, r.profile, f"probe{rc.seed}-{step}",
                                        hand=r.hand)
-                r.probe_sd.append((step, 100 * float(np.nanmean([x.displacement_m if x.status == STATUS_OK else np.nan
-                                                                 for x in res]))))
+                r.probe_sd.append((step, probe_sd_cm(res, r.profile)))
         else:
             pipeline.append(request(r, step, "joint", batch))
             row = {"step": step}
@@ -525,8 +532,7 @@ def joint(r: RefineRun, start: int, steps: int, on_row=None) -> list[dict]:
                 p = pipeline.popleft()
                 p.wait(state.clock)
                 row.update(deepsim_update(r, state, p) if rc.arm == "deepsim" else {})
-                sd = [x.displacement_m for x in p.results[:len(p.batch)] if x.status == STATUS_OK]
-                r.probe_sd.append((p.step, 100 * float(np.mean(sd)) if sd else float("nan")))
+                r.probe_sd.append((p.step, probe_sd_cm(p.results[:len(p.batch)], r.profile)))
                 row.update(refiner_update(r, p.batch, p))
         history.append(row)
         if on_row:
