@@ -148,6 +148,25 @@ class Simulator:
 
     # ---------------------------------------------------------------- jobs
 
+    def checked_object(self, job: SimJob, profile: SimProfile, res: SimResult) -> PreparedObject | None:
+        """The job's prepared object, or None with ``res`` saying why the job cannot run: an unknown
+        asset (``error``), values that cannot be simulated or an object mesh that cannot be prepared
+        (``invalid``)."""
+        missing = self.missing_assets(job)
+        if missing:
+            res.error = f"unknown asset(s): {', '.join(missing)}"
+            return None
+        res.status = STATUS_INVALID
+        problem = self.job_problem(job)
+        if problem:
+            res.error = problem
+            return None
+        try:
+            return self.prepared_object(profile, job.object)
+        except ObjectMeshError as exc:
+            res.error = str(exc)
+            return None
+
     def simulate(self, job: SimJob) -> SimResult:
         res = SimResult(job_id=job.job_id, status=STATUS_ERROR, profile=job.profile,
                         profile_hash=job.profile_hash, simulator=SIMULATOR)
@@ -174,23 +193,11 @@ class Simulator:
             res.error = (f"profile {profile.name!r} hash mismatch: job has {job.profile_hash}, "
                          f"this worker has {profile.hash}")
             return res
-        missing = self.missing_assets(job)
-        if missing:
-            res.error = f"unknown asset(s): {', '.join(missing)}"
+        obj = self.checked_object(job, profile, res)
+        if obj is None:
             return res
         topology = self.topologies[job.hand_topology]
         parts = self._parts[job.hand_topology]
-
-        res.status = STATUS_INVALID
-        problem = self.job_problem(job)
-        if problem:
-            res.error = problem
-            return res
-        try:
-            obj = self.prepared_object(profile, job.object)
-        except ObjectMeshError as exc:
-            res.error = str(exc)
-            return res
 
         t1 = time.perf_counter()
         if profile.hand_geometry == HAND_GEOMETRY_RIGID:

@@ -45,13 +45,13 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from protocol import STATUS_DIVERGED, STATUS_ERROR, STATUS_INVALID, STATUS_OK, SimJob, SimProfile, SimResult
+from protocol import STATUS_DIVERGED, STATUS_ERROR, STATUS_OK, SimJob, SimProfile, SimResult
 from protocol import get_profile
 from protocol.profile import ENGINE_MUJOCO, ENGINE_MUJOCO_WARP
 
 from .engine import Simulator, _LRU
 from .measure import displacement_m, penetration_depth_m
-from .objects import ObjectMeshError, PreparedObject
+from .objects import PreparedObject
 from .rigid import RigidHandScene
 from .run import object_qpos_slice, quat_to_rot, rot_to_quat
 from .scene import ADHESION_ACTUATOR, HAND_BODY
@@ -308,22 +308,11 @@ class WarpSimulator(Simulator):
             res.error = (f"profile {profile.name!r} hash mismatch: job has {job.profile_hash}, "
                          f"this worker has {profile.hash}")
             return None
-        missing = self.missing_assets(job)
-        if missing:
-            res.error = f"unknown asset(s): {', '.join(missing)}"
-            return None
         if job.gradient:
             res.error = "the warp backend computes no gradients (job.gradient): use a CPU profile"
             return None
-        res.status = STATUS_INVALID
-        problem = self.job_problem(job)
-        if problem:
-            res.error = problem
-            return None
-        try:
-            obj = self.prepared_object(profile, job.object)
-        except ObjectMeshError as exc:
-            res.error = str(exc)
+        obj = self.checked_object(job, profile, res)
+        if obj is None:
             return None
         if self.topologies[job.hand_topology].rest_verts is None:
             res.status, res.error = STATUS_ERROR, "the rigid-part profile needs a hand topology with rest_verts"
