@@ -185,7 +185,9 @@ class Simulator:
         except KeyError as exc:
             res.error = str(exc.args[0])
             return res
-        if profile.engine != ENGINE_MUJOCO:  # its labels come from another engine (simworker/warp_backend.py)
+        # The one check of a profile's engine: this is CPU MuJoCo; the Warp simulator hands only its
+        # other profiles' jobs here, and a CPU worker answers a warp-profile job with this error.
+        if profile.engine != ENGINE_MUJOCO:
             res.error = (f"profile {profile.name!r} runs on the {profile.engine} engine: this is a CPU MuJoCo "
                          "simulator (use simworker serve --backend warp)")
             return res

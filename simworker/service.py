@@ -25,14 +25,11 @@ from protocol import (
     SimResult,
     asset_from_wire,
     error_to_wire,
-    get_profile,
     jobs_from_wire,
     packb,
     result_batch_to_wire,
     unpackb,
 )
-
-from protocol.profile import ENGINE_MUJOCO
 
 from .decompose import from_decomposition
 from .engine import SIMULATOR, Simulator
@@ -102,18 +99,6 @@ class JobService:
             self.sim.add_hand_topology(asset)
         return None
 
-    def _engine_problem(self, job: SimJob) -> str | None:
-        """Why this worker cannot run the job's profile's engine (a MuJoCo Warp profile on a CPU
-        worker), or None. Unknown profiles are left to the simulator, which names the known ones."""
-        try:
-            profile = get_profile(job.profile)
-        except KeyError:
-            return None
-        if profile.engine != ENGINE_MUJOCO and profile.engine not in getattr(self.sim, "engines", (ENGINE_MUJOCO,)):
-            return (f"profile {profile.name!r} needs a {profile.engine} worker (simworker serve --backend warp); "
-                    f"this worker runs {', '.join(getattr(self.sim, 'engines', (ENGINE_MUJOCO,)))}")
-        return None
-
     # ------------------------------------------------------------------ requests
 
     def handle(self, payload: bytes, arrived: float | None = None) -> tuple[bool, bytes]:
@@ -133,7 +118,6 @@ class JobService:
                                          simulator=self.simulator))
                 continue
             problem = next(filter(None, (self._ensure_asset(h) for h in (item.hand_topology, item.object))), None)
-            problem = problem or self._engine_problem(item)
             if problem:
                 results.append(SimResult(job_id=item.job_id, status=STATUS_ERROR, error=problem, profile=item.profile,
                                          profile_hash=item.profile_hash, simulator=self.simulator))

@@ -47,7 +47,7 @@ import numpy as np
 
 from protocol import STATUS_DIVERGED, STATUS_ERROR, STATUS_OK, SimJob, SimProfile, SimResult
 from protocol import get_profile
-from protocol.profile import ENGINE_MUJOCO, ENGINE_MUJOCO_WARP
+from protocol.profile import ENGINE_MUJOCO_WARP
 
 from .engine import Simulator, _LRU
 from .measure import displacement_m, penetration_depth_m
@@ -238,7 +238,6 @@ class WarpSimulator(Simulator):
     as ``Simulator.simulate``; jobs are grouped by (hand topology, object, profile), each group
     simulated as one or more batches of at most ``max_worlds`` worlds."""
 
-    engines = (ENGINE_MUJOCO, ENGINE_MUJOCO_WARP)  # what JobService lets through to this simulator
 
     def __init__(self, cache_dir=None, max_objects: int = 64, fetch_pieces=None, device: str | None = None,
                  max_worlds: int | None = None, nconmax: int = DEFAULT_NCONMAX, njmax: int = DEFAULT_NJMAX,
