@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from protocol import DEEPSIMHO_V1, HandTopology, ObjectMesh, SimJob, SimProfile
+from protocol import DEEPSIMHO_V1, HandTopology, ObjectMesh, SimJob, SimProfile, SimResult
 from simworker.configs import ConfigBatch
 
 G = 9.8
@@ -76,3 +76,17 @@ def write_ycb_obj(path, verts, faces, seams: bool = False) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n")
+
+
+def fake_job(i: int, profile_hash: str = "ab" * 8) -> SimJob:
+    """A job that is never simulated (fake asset hashes), different for every ``i``: for the label cache."""
+    v = np.random.default_rng(i).normal(size=(8, 3))
+    return SimJob(job_id=f"j{i}", hand_verts=v, hand_topology="1" * 16, object="2" * 16, obj_rot=np.eye(3),
+                  obj_trans=np.zeros(3), profile="deepsimho-v1", profile_hash=profile_hash)
+
+
+def fake_result(job: SimJob, i: int, simulator: str, status: str = "ok") -> SimResult:
+    """A result for ``fake_job(i)`` whose SD is ``i`` metres, so a row read back names its job."""
+    return SimResult(job_id=job.job_id, status=status, displacement_m=float(i), stable=i % 2 == 0,
+                     trajectory=np.full((5, 3), float(i)), profile=job.profile, profile_hash=job.profile_hash,
+                     simulator=simulator)

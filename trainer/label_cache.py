@@ -1,9 +1,19 @@
 """A persistent cache of simulation labels, so that each configuration is simulated once.
 
 Ground-truth configurations come back every epoch; their labels never change for a given simulation
-profile, so they are answered from here. The key is a hash of everything the label depends on: the
-job's arrays, its asset hashes and the profile hash (never the job id). SQLite by default: one file,
-safe across processes, readable with any SQLite tool.
+profile and simulator, so they are answered from here. What a label depends on, and so what the cache
+checks before it answers:
+
+- the job's arrays and its asset hashes, and the profile's name and hash (``job_key``; never the job id);
+- the simulator that produced it (``SimResult.simulator``, e.g. ``"mujoco 4.0.1"``): a row is answered
+  only to a cache opened for the same simulator, so a MuJoCo upgrade never reuses old labels. A result
+  from another simulator (a worker of another version) is passed on and not stored (``refused``).
+
+Only ``ok`` results are stored: an error may be transient. SQLite in WAL mode: one file, readable with any
+SQLite tool; a writer killed mid-write leaves the committed rows intact (the write-ahead log is replayed on
+the next open); several processes (two trainers) may share one file: writes wait for each other
+(``busy_timeout``), and the hit and miss counters are kept in the file, updated atomically
+(``counters()``), besides this process's own ``hits``/``misses``.
 """
 
 from __future__ import annotations
@@ -17,6 +27,11 @@ from pathlib import Path
 import numpy as np
 
 from protocol import STATUS_OK, SimJob, SimResult, packb, unpackb
+
+# Rows of the first schema (a table ``labels`` without the simulator) are never read: they may come
+# from another MuJoCo version. They stay in the file, untouched.
+TABLE = "labels_v2"
+BUSY_TIMEOUT_MS = 60_000  # how long a writer waits for another process's transaction
 
 
 def job_key(job: SimJob) -> str:
@@ -34,45 +49,102 @@ def job_key(job: SimJob) -> str:
     return h.hexdigest()
 
 
-class LabelCache:
-    """``get``/``put`` results by job; only ``ok`` results are kept (errors may be transient)."""
+def default_simulator() -> str:
+    """The simulator string of this installation's CPU workers (what their results name)."""
+    from simworker.engine import SIMULATOR
 
-    def __init__(self, path: str | Path):
+    return SIMULATOR
+
+
+class LabelCache:
+    """``get``/``put`` results by job, for one simulator (default: this installation's MuJoCo)."""
+
+    def __init__(self, path: str | Path, simulator: str | None = None):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.simulator = simulator or default_simulator()
         self._lock = threading.Lock()
-        self._db = sqlite3.connect(str(self.path), check_same_thread=False, isolation_level=None)
+        self._db = sqlite3.connect(str(self.path), check_same_thread=False, isolation_level=None,
+                                   timeout=BUSY_TIMEOUT_MS / 1000)
+        self._db.execute(f"PRAGMA busy_timeout={BUSY_TIMEOUT_MS}")
         self._db.execute("PRAGMA journal_mode=WAL")
-        self._db.execute("CREATE TABLE IF NOT EXISTS labels (key TEXT PRIMARY KEY, profile_hash TEXT, result BLOB)")
-        self.hits = 0
+        # NORMAL in WAL mode: a killed process loses nothing committed; only a power cut may lose the
+        # last transactions, never the file's consistency.
+        self._db.execute("PRAGMA synchronous=NORMAL")
+        self._db.execute(f"CREATE TABLE IF NOT EXISTS {TABLE} (key TEXT NOT NULL, simulator TEXT NOT NULL, "
+                         "profile_hash TEXT NOT NULL, result BLOB NOT NULL, PRIMARY KEY (key, simulator))")
+        self._db.execute("CREATE TABLE IF NOT EXISTS counters (name TEXT PRIMARY KEY, value INTEGER NOT NULL)")
+        self.hits = 0  # this process's lookups
         self.misses = 0
+        self.refused = 0  # results not stored: another simulator than this cache's
 
     def get(self, job: SimJob) -> SimResult | None:
-        with self._lock:
-            row = self._db.execute("SELECT result FROM labels WHERE key = ?", (job_key(job),)).fetchone()
-        if row is None:
-            self.misses += 1
-            return None
-        self.hits += 1
-        r = SimResult.from_wire(unpackb(row[0]))
-        r.job_id = job.job_id
-        return r
+        return self.get_many([job])[0]
 
-    def put(self, job: SimJob, result: SimResult) -> None:
-        if result.status != STATUS_OK:
-            return
+    def get_many(self, jobs: list[SimJob]) -> list[SimResult | None]:
+        """The cached result of each job, or None; one transaction, counted in the shared counters."""
+        keys = [job_key(j) for j in jobs]
+        found: dict[str, bytes] = {}
+        with self._lock:
+            for i in range(0, len(keys), 500):  # below SQLite's limit on bound parameters
+                chunk = keys[i:i + 500]
+                rows = self._db.execute(f"SELECT key, result FROM {TABLE} WHERE simulator = ? AND key IN "
+                                        f"({','.join('?' * len(chunk))})", (self.simulator, *chunk)).fetchall()
+                found.update(rows)
+            hits = sum(k in found for k in keys)
+            self._count(hits, len(keys) - hits)
+        self.hits += hits
+        self.misses += len(keys) - hits
+        out: list[SimResult | None] = []
+        for job, k in zip(jobs, keys):
+            if k not in found:
+                out.append(None)
+                continue
+            r = SimResult.from_wire(unpackb(found[k]))
+            r.job_id = job.job_id
+            out.append(r)
+        return out
+
+    def put(self, job: SimJob, result: SimResult) -> bool:
+        """Store an ``ok`` result of this cache's simulator; says whether it was stored."""
+        if result.status != STATUS_OK or result.profile_hash != job.profile_hash:
+            return False
+        if result.simulator != self.simulator:
+            self.refused += 1
+            return False
         wire = result.to_wire()
         wire["timing_s"] = {}
         with self._lock:
-            self._db.execute("INSERT OR REPLACE INTO labels VALUES (?, ?, ?)",
-                             (job_key(job), job.profile_hash, packb(wire)))
+            self._db.execute(f"INSERT OR REPLACE INTO {TABLE} VALUES (?, ?, ?, ?)",
+                             (job_key(job), self.simulator, job.profile_hash, packb(wire)))
+        return True
+
+    def _count(self, hits: int, misses: int) -> None:
+        self._db.execute("BEGIN IMMEDIATE")
+        try:
+            for name, n in (("hits", hits), ("misses", misses)):
+                if n:
+                    self._db.execute("INSERT INTO counters VALUES (?, ?) ON CONFLICT(name) DO UPDATE SET "
+                                     "value = value + excluded.value", (name, n))
+            self._db.execute("COMMIT")
+        except BaseException:
+            self._db.execute("ROLLBACK")
+            raise
+
+    def counters(self) -> dict[str, int]:
+        """The hits and misses of every process that used this file."""
+        with self._lock:
+            rows = dict(self._db.execute("SELECT name, value FROM counters").fetchall())
+        return {"hits": int(rows.get("hits", 0)), "misses": int(rows.get("misses", 0))}
 
     def __len__(self) -> int:
         with self._lock:
-            return self._db.execute("SELECT COUNT(*) FROM labels").fetchone()[0]
+            return self._db.execute(f"SELECT COUNT(*) FROM {TABLE} WHERE simulator = ?",
+                                    (self.simulator,)).fetchone()[0]
 
     def close(self) -> None:
-        self._db.close()
+        with self._lock:
+            self._db.close()
 
 
 class CachedLabeller:
@@ -88,16 +160,15 @@ class CachedLabeller:
 
     def submit_many(self, jobs: list[SimJob]) -> list[Future]:
         out: list[Future | None] = [None] * len(jobs)
-        todo = []
-        for i, job in enumerate(jobs):
-            # Gradient jobs need their finite-difference gradient, which the cache does not keep.
-            hit = self.cache.get(job) if self.cache is not None and not job.gradient else None
+        # Gradient jobs need their finite-difference gradient, which the cache does not keep.
+        looked = [i for i, job in enumerate(jobs) if self.cache is not None and not job.gradient]
+        hits = self.cache.get_many([jobs[i] for i in looked]) if looked else []
+        for i, hit in zip(looked, hits):
             if hit is not None:
                 f: Future = Future()
                 f.set_result(hit)
                 out[i] = f
-            else:
-                todo.append(i)
+        todo = [i for i in range(len(jobs)) if out[i] is None]
         for i, fut in zip(todo, self.pool.submit_many([jobs[i] for i in todo])):
             if self.cache is not None:
                 fut.add_done_callback(lambda f, job=jobs[i]: f.exception() is None and self.cache.put(job, f.result()))
