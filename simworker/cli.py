@@ -232,6 +232,37 @@ def cmd_ping(args) -> int:
     return 0 if answers else 1
 
 
+def cmd_router(args) -> int:
+    """A Zenoh router in this process, until SIGTERM/SIGINT: what ``eclipse/zenoh`` runs in compose, for
+    machines without Docker and for the tests. ``--config`` is a router JSON5 config (deploy/zenoh/*.json5);
+    ``--listen`` endpoints replace its listen endpoints and ``--connect`` ones join another router (a mesh)."""
+    import signal
+    import threading
+
+    import zenoh
+
+    from .transport import make_config
+
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    if not (args.config or args.listen):
+        raise CliError("give --listen ENDPOINT or --config FILE: a router must listen somewhere")
+    try:
+        config = make_config("router", args.connect or (), args.listen or (), args.config)
+        session = zenoh.open(config)
+    except (zenoh.ZError, ValueError) as exc:
+        raise CliError(f"cannot start the router: {str(exc).split(' at ')[0]}") from None
+    where = ", ".join(args.listen or []) or f"the endpoints of {args.config}"
+    print(f"router listening on {where}" + (f", joined to {', '.join(args.connect)}" if args.connect else ""),
+          flush=True)
+    try:
+        stop.wait()
+    finally:
+        session.close()
+    return 0
+
+
 def cmd_profiles(args) -> int:
     for name in profile_names():
         p = get_profile(name)
@@ -297,6 +328,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--this-host", action="store_true", help="only workers running on this host count")
     p.add_argument("--timeout", type=float, default=5.0, metavar="S", help="how long to wait for answers (s)")
     p.set_defaults(func=cmd_ping)
+
+    p = sub.add_parser("router", help="run a Zenoh router in this process (what compose's router service runs)")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help="where workers and trainers connect, e.g. tcp/127.0.0.1:7447; repeatable")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="another router to join (a router mesh); repeatable")
+    p.add_argument("--config", metavar="FILE", help="a Zenoh router JSON5 config (credentials, access control, TLS)")
+    p.set_defaults(func=cmd_router)
 
     p = sub.add_parser("decompose", help="decompose object meshes with CoACD into the cache, ahead of time")
     p.add_argument("meshes", nargs="+", metavar="MESH", help="mesh files (OBJ, STL, PLY, ...) or CONFIGS.npz files")

@@ -4,6 +4,12 @@
 with user/password or TLS settings); ``--connect``/``--listen`` endpoints and the mode are applied on
 top of it. Without a config file and with explicit endpoints, multicast scouting is switched off so a
 process only talks to the endpoints it was given.
+
+Zenoh's shared-memory transport is switched off in every session opened here, config file or not.
+With it on (Zenoh 1.10's default), every new client session on the same host as a worker (each
+``trainer label`` run, each trainer restart) left about 16 MiB behind in that worker and in the router,
+for good: about 1 GB per DexYCB epoch of short jobs (docs/operations.md has the measurement). Our
+messages are msgpack bytes, never SHM buffers, so nothing is lost by it.
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ def make_config(mode: str, connect=(), listen=(), config_file: str | None = None
         config.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if not config_file and (connect or listen):
         config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("transport/shared_memory/enabled", "false")
     return config
 
 

@@ -59,6 +59,55 @@ class WorkerProcess:
         return self.log_path.read_text()
 
 
+class RouterProcess:
+    """``simworker router`` as an operator starts it (a Zenoh router in its own process), on ``endpoint``;
+    ``connect`` joins it to other routers (a mesh). ``start`` again after ``kill``: a restarted router."""
+
+    def __init__(self, endpoint: str, log_dir: Path, *, connect=(), config: Path | None = None):
+        self.endpoint, self.connect, self.config = endpoint, list(connect), config
+        self.log_path = Path(log_dir) / f"router-{secrets.token_hex(3)}.log"
+        self.proc: subprocess.Popen | None = None
+        self.start()
+
+    def start(self) -> None:
+        cmd = [sys.executable, "-m", "simworker", "router", "--listen", self.endpoint]
+        for ep in self.connect:
+            cmd += ["--connect", ep]
+        if self.config:
+            cmd += ["--config", str(self.config)]
+        with open(self.log_path, "a") as log:
+            self.proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+        wait_until(lambda: "router listening" in self.log_path.read_text() or self.proc.poll() is not None, 30,
+                   "the router to listen")
+        assert self.proc.poll() is None, self.log_path.read_text()
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def kill(self) -> None:
+        """SIGKILL: the router gets no chance to say goodbye to anyone."""
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait()
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.kill()
+
+
+def rss_mib(pid: int) -> float:
+    """A process's resident memory (VmRSS), MiB."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    raise ValueError(f"no VmRSS for process {pid}")
+
+
 def wait_until(predicate, timeout_s: float, what: str, poll_s: float = 0.005):
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -87,4 +136,4 @@ def cube_workload(n: int, seed: int = 0):
     return batch_of(rows, f, lab, cube_object(), trans=trans)
 
 
-__all__ = ["WorkerProcess", "cube_workload", "free_loopback_endpoint", "unique_namespace", "wait_until"]
+__all__ = ["RouterProcess", "WorkerProcess", "rss_mib", "cube_workload", "free_loopback_endpoint", "unique_namespace", "wait_until"]
