@@ -241,7 +241,7 @@ def cmd_router(args) -> int:
 
     import zenoh
 
-    from .transport import make_config
+    from .transport import ConnectError, make_config
 
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -251,7 +251,7 @@ def cmd_router(args) -> int:
     try:
         config = make_config("router", args.connect or (), args.listen or (), args.config)
         session = zenoh.open(config)
-    except (zenoh.ZError, ValueError) as exc:
+    except (zenoh.ZError, ValueError, ConnectError) as exc:
         raise CliError(f"cannot start the router: {str(exc).split(' at ')[0]}") from None
     where = ", ".join(args.listen or []) or f"the endpoints of {args.config}"
     print(f"router listening on {where}" + (f", joined to {', '.join(args.connect)}" if args.connect else ""),

@@ -5,6 +5,10 @@ with user/password or TLS settings); ``--connect``/``--listen`` endpoints and th
 top of it. Without a config file and with explicit endpoints, multicast scouting is switched off so a
 process only talks to the endpoints it was given.
 
+Credentials never live in a config file of the repository: with ``DEEPSIMHO_ZENOH_USER`` (worker,
+trainer or observer: the roles of deploy/zenoh/router-secure.json5) and ``DEEPSIMHO_ZENOH_PASSWORD_FILE``
+(a file holding the password, e.g. a compose or Kubernetes secret) set, the session logs in with them.
+
 Zenoh's shared-memory transport is switched off in every session opened here, config file or not.
 With it on (Zenoh 1.10's default), every new client session on the same host as a worker (each
 ``trainer label`` run, each trainer restart) left about 16 MiB behind in that worker and in the router,
@@ -16,12 +20,17 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import socket
 import time
 
 import zenoh
 
 log = logging.getLogger("simworker.transport")
+
+
+USER_ENV = "DEEPSIMHO_ZENOH_USER"
+PASSWORD_FILE_ENV = "DEEPSIMHO_ZENOH_PASSWORD_FILE"
 
 
 class ConnectError(RuntimeError):
@@ -38,7 +47,29 @@ def make_config(mode: str, connect=(), listen=(), config_file: str | None = None
     if not config_file and (connect or listen):
         config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("transport/shared_memory/enabled", "false")
+    user, password = credentials_from_env()
+    if user:
+        config.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
+        config.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
     return config
+
+
+def credentials_from_env(env=None) -> tuple[str | None, str | None]:
+    """(user, password) from DEEPSIMHO_ZENOH_USER and the file DEEPSIMHO_ZENOH_PASSWORD_FILE names, or
+    (None, None). Raises ConnectError naming what is missing or unreadable."""
+    env = os.environ if env is None else env
+    user, path = env.get(USER_ENV), env.get(PASSWORD_FILE_ENV)
+    if not user and not path:
+        return None, None
+    if not user or not path:
+        raise ConnectError(f"set both {USER_ENV} and {PASSWORD_FILE_ENV}, or neither")
+    try:
+        password = open(path, encoding="utf-8").read().strip()
+    except OSError as exc:
+        raise ConnectError(f"{PASSWORD_FILE_ENV}={path}: cannot read the password: {exc.strerror}") from None
+    if not password:
+        raise ConnectError(f"{PASSWORD_FILE_ENV}={path}: the file is empty")
+    return user, password
 
 
 def open_session(mode: str, connect=(), listen=(), config_file: str | None = None,

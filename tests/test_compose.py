@@ -158,7 +158,7 @@ def test_the_requirements_are_pyproject_s():
 def test_the_build_context_leaves_out_local_state():
     ignored = {ln.strip() for ln in (ROOT / ".dockerignore").read_text().splitlines()}
     assert {".venv/", "out/", ".git/", "**/__pycache__/", "**/*.pyc", "deploy/certs/",
-            "deploy/credentials.txt"} <= ignored
+            "deploy/credentials.txt", "deploy/secrets/"} <= ignored
 
 
 def _gpu_devices(service: dict) -> list[dict]:
@@ -233,7 +233,12 @@ def localise(cmd: list[str], mapping: dict[str, str]) -> list[str]:
 def run_services(svc: dict, endpoint: str, mapping: dict[str, str], tmp_path: Path):
     # The decomposition cache is the test session's (the compose volume shared by worker and trainer):
     # CoACD runs once per object in the session, not once per test.
-    env = dict(os.environ, DEEPSIMHO_DEMO_SCALE="0.02", DEEPSIMHO_LOG_LEVEL="WARNING")
+    base_env = dict(os.environ, DEEPSIMHO_DEMO_SCALE="0.02", DEEPSIMHO_LOG_LEVEL="WARNING")
+
+    def env_of(name):  # the service's environment (its user and password file), made local
+        return {**base_env, **{k: localise([str(v)], mapping)[0] for k, v in svc[name].get("environment", {}).items()}}
+
+    env = env_of("simworker")
     worker = subprocess.Popen([sys.executable, "-m", *localise(svc["simworker"]["command"], mapping)], env=env)
     try:
         health = localise(svc["simworker"]["healthcheck"]["test"][1:], mapping)
@@ -244,7 +249,7 @@ def run_services(svc: dict, endpoint: str, mapping: dict[str, str], tmp_path: Pa
         assert p.returncode == 0, p.stdout + p.stderr
         assert "workers answering on this host" in p.stdout
         demo = subprocess.run([sys.executable, "-m", *localise(svc["trainer"]["command"], mapping)],
-                              capture_output=True, text=True, env=env, timeout=500)
+                              capture_output=True, text=True, env=env_of("trainer"), timeout=500)
         assert demo.returncode == 0, demo.stderr[-3000:]
         assert "SR (%)" in demo.stdout
         assert "with DeepSim (MLP+S)" in demo.stdout and "McNemar p = " in demo.stdout  # the refinement's two arms
@@ -280,18 +285,19 @@ def test_secure_services_run_as_local_processes(tmp_path, volumes):
     svc = services(COMPOSE, SECURE)
     certs = tmp_path / "certs"
     subprocess.run([str(ROOT / "deploy" / "make-certs.sh"), str(certs), "localhost"], check=True, capture_output=True)
-    creds = tmp_path / "credentials.txt"
-    creds.write_text((ROOT / "deploy" / "zenoh" / "credentials.example.txt").read_text())
+    secrets = tmp_path / "secrets"  # what DEEPSIMHO_SECRETS names: the passwords of each role
+    subprocess.run([str(ROOT / "deploy" / "make-secrets.sh"), str(secrets)], check=True, capture_output=True)
     port = free_loopback_endpoint().rsplit(":", 1)[1]
     ep = f"tls/localhost:{port}"
     router = router_session(ROOT / "deploy" / "zenoh" / "router-tls.json5", ep,
-                            {"/etc/zenoh/credentials.txt": str(creds), "/etc/zenoh/certs/": f"{certs}/"})
+                            {"/run/secrets/zenoh-credentials.txt": str(secrets / "zenoh-credentials.txt"),
+                             "/etc/zenoh/certs/": f"{certs}/"})
     client = tmp_path / "client-tls.json5"
     client.write_text((ROOT / "deploy" / "zenoh" / "client-tls.json5").read_text()
                       .replace("/etc/zenoh/certs/ca.pem", str(certs / "ca.pem")))
     try:
         mapping = {"tls/router:7447": ep, "/etc/zenoh/client-tls.json5": str(client), **volumes,
-                   "/labels": str(tmp_path / "labels")}
+                   "/labels": str(tmp_path / "labels"), "/run/secrets/": f"{secrets}/"}
         run_services(svc, ep, mapping, tmp_path)
     finally:
         router.close()

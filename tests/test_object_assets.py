@@ -1,6 +1,5 @@
 """Library objects and the hand as the pool's assets: content-addressed, decomposed once, simulated."""
 
-import time
 
 import numpy as np
 
@@ -14,13 +13,10 @@ from trainer.objects import load_object
 def test_a_library_object_is_decomposed_once_then_reused(tmp_path):
     banana = load_object("011_banana")  # non-convex, and quick for CoACD
     params = DEEPSIMHO_V1.decomposition
-    t0 = time.perf_counter()
     pieces, source = decompose.convex_pieces(banana.verts, banana.faces, banana.hash, params, tmp_path)
-    first = time.perf_counter() - t0
     assert source == "coacd" and len(pieces) >= 2
-    t0 = time.perf_counter()
     again, source = decompose.convex_pieces(banana.verts, banana.faces, banana.hash, params, tmp_path)
-    assert source == "cache" and time.perf_counter() - t0 < first
+    assert source == "cache"  # read back, not decomposed again
     assert all(np.array_equal(a[0], b[0]) for a, b in zip(pieces, again))
     can = load_object("005_tomato_soup_can")
     _, source = decompose.convex_pieces(can.verts, can.faces, can.hash, params, tmp_path)

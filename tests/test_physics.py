@@ -70,8 +70,46 @@ def test_no_adhesion_means_the_squeeze_alone_decides():
 
     register_profile(prof)
     r = simulate(v, f, lab, cube_object(), profile=prof)
-    # Without adhesion the single pad only exerts friction from the tiny overlap: it slides down.
-    assert r.displacement_m > 0.1
+    # Without adhesion the single pad only exerts friction from the tiny overlap: it slides down, slower
+    # than a free fall by the friction (nothing falls faster), and far more than the 1 cm of "stable".
+    fall = free_fall_m(DEEPSIMHO_V1.n_steps, DEEPSIMHO_V1.timestep_s)
+    assert 0.5 * fall < r.displacement_m <= fall * (1 + 1e-6) and not r.stable
+
+
+def _palm_under_cube(overlap_m=0.0005, half_m=0.005):
+    """A flat plate under the cube (gravity is +y, the camera frame's down), overlapping its face."""
+    v, f = box([0.0, CUBE_HALF_M + half_m - overlap_m, 0.0], [0.05, half_m, 0.05])
+    return hand_from_parts([(v, f)])
+
+
+def test_a_cube_resting_on_a_palm_stays_without_adhesion():
+    """The plate carries the cube: it settles by about the overlap, far under the 1 cm of "stable". (PD is 0:
+    no plate vertex is inside the cube, only its face is.)"""
+    verts, faces, lab = _palm_under_cube()
+    prof = dataclasses.replace(DEEPSIMHO_V1, name="test-no-adhesion", adhesion_ctrl=0.0)
+    from protocol.profile import register_profile
+
+    register_profile(prof)
+    r = simulate(verts, faces, lab, cube_object(), profile=prof)
+    assert r.status == "ok" and r.contact and r.stable
+    assert r.displacement_m < 0.001 and r.penetration_m == 0.0
+
+
+def test_adhesion_pulls_a_cube_resting_on_a_palm_into_it():
+    """deepsimho-v1's adhesion (1000 N toward the hand for the whole run, as the reference code sets it)
+    is balanced between the pads of a grasp, but a one-sided support has nothing to balance it: the soft
+    contact gives way and the cube sinks into the palm, so a cube resting on an open palm is labelled
+    unstable (docs/facts.md). Known without the code: it moves along +y (into the plate), not away, and
+    ends held inside the plate's slab, not fallen through it."""
+    half = 0.005
+    verts, faces, lab = _palm_under_cube(half_m=half)
+    r = simulate(verts, faces, lab, cube_object())
+    assert r.status == "ok" and r.contact and not r.stable
+    move = r.final_trans - np.zeros(3)
+    assert move[1] > 0.01 and abs(move[0]) < 1e-6 and abs(move[2]) < 1e-6
+    top, bottom = CUBE_HALF_M - 0.0005, CUBE_HALF_M - 0.0005 + 2 * half
+    assert top <= r.final_trans[1] <= bottom  # the cube's centre is in the palm
+    assert np.abs(np.diff(r.trajectory[-3:, 1])).max() < 0.002  # and held there, not still falling
 
 
 def test_two_centimetre_gap_gives_no_contact():

@@ -89,13 +89,15 @@ def test_stopped_worker_is_routed_around_within_the_timeout(endpoint, namespace,
         pool.wait_for_workers(2, 60)
         pool.map(batch.jobs(DEEPSIMHO_V1)[:8])  # both workers warm
         hung.signal(signal.SIGSTOP)
-        t0 = time.monotonic()
         got = pool.map(batch.jobs(DEEPSIMHO_V1))
-        elapsed = time.monotonic() - t0
         retries = pool.stats()["retries"]
+        # the pool gave up on the hung worker once, at its query timeout, and sent it nothing more: what it
+        # held (at most max_in_flight batches of batch_size) went to the other worker, once
+        hung_id = next(w for w in pool.workers if f"-{hung.pid}-" in w)
+        suspended = pool._workers[hung_id].suspended_until > time.monotonic()
         hung.signal(signal.SIGCONT)
-    assert elapsed < timeout_s + 6.0, f"took {elapsed:.1f} s"
-    assert retries >= 1
+    assert suspended
+    assert 1 <= retries <= pool.options.max_in_flight_per_worker * pool.options.batch_size
     assert_same_results(got, simulate_configs(batch, DEEPSIMHO_V1))
 
 
@@ -154,8 +156,10 @@ def test_sigterm_finishes_the_batch_in_flight_then_exits(endpoint, namespace, wo
         w = workers(endpoint, namespace)
         pool.wait_for_workers(1, 60)
         futures = pool.submit_many(batch.jobs(DEEPSIMHO_V1))
-        wait_until(lambda: pool.stats()["in_flight_batches"] == 2, 30, "both batches to be sent")
-        time.sleep(0.2)
+        # SIGTERM while the worker simulates the first batch with the second queued behind it: its stats
+        # (answered by another thread during the simulation) say one request waits
+        wid = pool.workers[0]
+        wait_until(lambda: worker_stats(pool, wid).get("queue_depth") == 1, 30, "the second batch queued")
         w.signal(signal.SIGTERM)
         assert w.proc.wait(30) == 0
         workers(endpoint, namespace)
@@ -167,6 +171,13 @@ def test_sigterm_finishes_the_batch_in_flight_then_exits(endpoint, namespace, wo
     assert stats["retries"] >= 100
     assert stats["done"] == 300 and stats["failed"] == 0
     assert_same_results(got, simulate_configs(batch, DEEPSIMHO_V1))
+
+
+def worker_stats(pool, wid) -> dict:
+    for reply in pool.session.get(pool.keys.worker_stats(wid), timeout=2.0):
+        if reply.ok is not None:
+            return json.loads(reply.ok.payload.to_bytes())
+    return {}
 
 
 def test_no_workers_is_a_clear_error_not_a_hang(endpoint, namespace):

@@ -116,7 +116,7 @@ def test_intersection_helper_finds_overlaps_and_only_overlaps():
 
 
 def test_model_arrays_and_the_build_cache(built):
-    hand, build_s = built
+    hand, _ = built
     assert isinstance(hand, HandModel) and hand.name == "procedural" and hand.side == "right"
     n = hand.n_verts
     assert 700 <= n <= 1600
@@ -124,9 +124,10 @@ def test_model_arrays_and_the_build_cache(built):
     assert hand.shapedirs.shape == (n, 3, len(SHAPE_NAMES)) == (n, 3, 10) and hand.j_regressor.shape == (16, n)
     assert hand.parents == MANO_PARENTS and hand.posedirs is None
     assert hand.joint_limits.shape == (15, 3, 2) and hand.tip_vertices.shape == (5,)
-    t0 = time.perf_counter()
+    before = procedural._build_arrays.cache_info()
     again = procedural_hand()
-    assert time.perf_counter() - t0 < 0.1 * build_s  # cached: built once per process (about 2 s here)
+    after = procedural._build_arrays.cache_info()
+    assert (after.hits, after.misses) == (before.hits + 1, before.misses)  # cached: built once per process
     assert torch.equal(again.v_template, hand.v_template) and torch.equal(again.faces, hand.faces)
     again.v_template += 1.0  # models never share buffers with the cache
     assert not torch.equal(procedural_hand().v_template, again.v_template)

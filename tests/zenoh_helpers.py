@@ -26,12 +26,13 @@ def unique_namespace() -> str:
 class WorkerProcess:
     """``simworker serve`` as a user starts it, in its own process."""
 
-    def __init__(self, endpoint: str, namespace: str, log_dir: Path, *extra: str, procs: int = 1):
+    def __init__(self, endpoint: str, namespace: str, log_dir: Path, *extra: str, procs: int = 1,
+                 env: dict | None = None):
         self.log_path = Path(log_dir) / f"worker-{secrets.token_hex(3)}.log"
         self._log = open(self.log_path, "w")
         cmd = [sys.executable, "-m", "simworker", "serve", "--connect", endpoint, "--namespace", namespace,
                "--procs", str(procs), *extra]
-        env = dict(os.environ, DEEPSIMHO_LOG_LEVEL="INFO")
+        env = dict(os.environ, DEEPSIMHO_LOG_LEVEL="INFO", **(env or {}))
         self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, env=env)
 
     @property
