@@ -70,6 +70,10 @@ class PoolOptions:
     zenoh_config: str | None = None
     local_workers: int = 0
     batch_size: int = 16  # at most; fewer when the queue is short (see _batch_len)
+    # at least this many jobs per batch while the queue has them: at the end of a burst, spreading the
+    # last jobs one per idle worker cost a Zenoh query each (half of a 128-worker pool's batches held 1-3
+    # jobs); a GPU worker's floor scales with its batch size
+    min_batch: int = 4
     max_in_flight_per_worker: int = 2
     query_timeout_s: float = 300.0  # long enough for a first CoACD decomposition on the worker
     no_worker_timeout_s: float = 60.0
@@ -413,15 +417,19 @@ class SimPool:
     def _in_flight_cap(self, w: _Worker) -> int:
         return w.max_in_flight or self.options.max_in_flight_per_worker
 
-    def _batch_len(self, worker: _Worker) -> int:
+    def _batch_len(self, worker: _Worker, now: float) -> int:
         """Up to the worker's batch size (``batch_size``, or what a GPU worker asked for) jobs, fewer when
-        that leaves workers idle: spread what is pending over the free slots of every worker, weighted by
-        batch size, so a short queue still keeps the whole pool busy."""
+        that would leave free workers idle: spread what is pending over the free slots (batches not yet in
+        flight, weighted by batch size), so a short queue still keeps the whole pool busy. Free slots, not
+        all of them: with most of the pool busy, the queue waits for few slots and goes in full batches
+        (counting busy slots too cut a 128-worker pool's batches to 9 jobs on average)."""
         o = self.options
-        capacity = sum((w.max_batch or o.batch_size) * self._in_flight_cap(w) for w in self._workers.values())
+        free = sum((w.max_batch or o.batch_size) * (self._in_flight_cap(w) - w.in_flight)
+                   for w in self._workers.values() if w.suspended_until <= now)
         size = worker.max_batch or o.batch_size
-        share = -(-len(self._pending) * size // max(1, capacity))  # this worker's share of the queue, rounded up
-        return max(1, min(size, len(self._pending), share))
+        share = -(-len(self._pending) * size // max(1, free))  # this worker's share of the queue, rounded up
+        floor = max(1, min(size, o.min_batch * size // o.batch_size))
+        return max(1, min(size, len(self._pending), max(floor, share)))
 
     def _pick_worker(self, now: float) -> _Worker | None:
         ready = [w for w in self._workers.values() if w.in_flight < self._in_flight_cap(w) and w.suspended_until <= now]
@@ -440,7 +448,7 @@ class SimPool:
                         self._cond.wait(0.05)
                     batch = None
                 else:
-                    n = self._batch_len(worker)
+                    n = self._batch_len(worker, now)
                     batch = [self._pending.popleft() for _ in range(n)]
                     worker.in_flight += 1
                     worker.batches += 1
