@@ -47,7 +47,8 @@ def instant_workers(endpoint: str, namespace: str, n: int, ready, stop, advertis
     stats say so (e.g. ``{"backend": "warp", "max_batch": 64, "max_in_flight": 4}``: a GPU worker)."""
     keys = Keys(namespace)
     session = open_session("client", [endpoint], (), None, retry_s=30)
-    template = result_template()
+    # the simulator field says which kind of worker answered (tests/test_pool_dispatch.py routes by it)
+    template = {**result_template(), "simulator": f"instant {(advertise or {}).get('backend', 'mujoco')}"}
     handles = []
     for i in range(n):
         wid = f"instant-{os.getpid()}-{i}"

@@ -41,8 +41,10 @@ def _policy(pending: int, workers: list[tuple[int, int | None]], batch_size=16, 
 
     pool = SimPool.__new__(SimPool)
     pool.options = PoolOptions(batch_size=batch_size, max_in_flight_per_worker=in_flight, min_batch=min_batch)
-    pool._workers = {f"w{i}": _Worker(f"w{i}", in_flight=n, max_batch=mb) for i, (n, mb) in enumerate(workers)}
+    pool._workers = {f"w{i}": _Worker(f"w{i}", in_flight=n, max_batch=mb, backend="warp" if mb else "mujoco")
+                     for i, (n, mb) in enumerate(workers)}
     pool._pending = collections.deque(range(pending))
+    pool._pending_gpu = collections.deque()
     return pool._batch_len(pool._workers["w0"], now=0.0)
 
 
@@ -56,3 +58,43 @@ def test_the_batch_policy_fills_batches_when_the_pool_is_busy_and_spreads_a_shor
     assert _policy(200, [(0, None)] + [(2, None)] * 127) == 16
     # a GPU worker that asked for 128-job batches gets a floor scaled with it
     assert _policy(40, [(0, 128), (0, None)], min_batch=4) == 32
+
+
+def test_warp_profile_jobs_go_to_gpu_workers_only():
+    """A pool of a CPU worker and a GPU worker (as their stats say): jobs of the deepsimho-v1-warp profile
+    reach the GPU worker alone (a CPU worker would answer them with an error), the others either."""
+    import multiprocessing
+    import os
+
+    import pool_dispatch
+
+    from protocol import DEEPSIMHO_V1_WARP, SimJob
+    from simworker.transport import free_loopback_endpoint
+    from trainer.pool import PoolOptions, SimPool
+
+    ep, ns = free_loopback_endpoint(), f"route-{os.getpid()}"
+    ctx = multiprocessing.get_context("spawn")
+    stop, readies = ctx.Event(), [ctx.Event(), ctx.Event()]
+    kinds = [{"backend": "mujoco", "max_batch": 16, "max_in_flight": 2},
+             {"backend": "warp", "max_batch": 8, "max_in_flight": 2}]
+    procs = [ctx.Process(target=pool_dispatch.instant_workers, args=(ep, ns, 1, r, stop, k)) for r, k in zip(readies, kinds)]
+    cpu_jobs = pool_dispatch.jobs_for(200)
+    warp_jobs = [SimJob(**{**j.__dict__, "job_id": f"w{i}", "profile": DEEPSIMHO_V1_WARP.name,
+                           "profile_hash": DEEPSIMHO_V1_WARP.hash}) for i, j in enumerate(pool_dispatch.jobs_for(200))]
+    with SimPool(PoolOptions(namespace=ns, listen=[ep])) as pool:
+        for p in procs:
+            p.start()
+        try:
+            for r in readies:
+                assert r.wait(60)
+            pool.wait_for_workers(2, 60)
+            mixed = [j for pair in zip(cpu_jobs, warp_jobs) for j in pair]
+            got = pool.map(mixed)
+        finally:
+            stop.set()
+            for p in procs:
+                p.join(30)
+    by = {r.job_id: r.simulator for r in got}
+    assert {by[j.job_id] for j in warp_jobs} == {"instant warp"}
+    assert {by[j.job_id] for j in cpu_jobs} <= {"instant warp", "instant mujoco"}
+    assert "instant mujoco" in {by[j.job_id] for j in cpu_jobs}  # the CPU worker was used for its jobs

@@ -43,10 +43,12 @@ from protocol import (
     SimJob,
     SimResult,
     error_from_wire,
+    get_profile,
     packb,
     results_from_wire,
     unpackb,
 )
+from protocol.profile import ENGINE_MUJOCO_WARP
 
 log = logging.getLogger("trainer.pool")
 
@@ -86,6 +88,14 @@ class PoolOptions:
     local_worker_nice: int = 5
 
 
+def _needs_gpu(profile_name: str) -> bool:
+    """Whether a profile runs on the MuJoCo Warp engine (an unknown name: no, a worker answers it)."""
+    try:
+        return get_profile(profile_name).engine == ENGINE_MUJOCO_WARP
+    except (KeyError, ValueError):
+        return False
+
+
 @dataclass(eq=False)
 class _Job:
     wire_id: str
@@ -95,6 +105,7 @@ class _Job:
     enqueued: float
     attempts: int = 0
     last_error: str = ""
+    gpu: bool = False  # a profile of the MuJoCo Warp engine: only a GPU worker (backend warp) runs it
 
 
 @dataclass(eq=False)
@@ -107,6 +118,7 @@ class _Worker:
     # for: larger batches, more in flight. None: the pool's own batch_size and max_in_flight_per_worker.
     max_batch: int | None = None
     max_in_flight: int | None = None
+    backend: str = "mujoco"  # from its stats; until they arrive it counts as a CPU worker
 
 
 @dataclass
@@ -150,7 +162,10 @@ class SimPool:
         self.session = session
 
         self._cond = threading.Condition()
+        # Two queues: jobs any worker runs, and jobs of a MuJoCo Warp profile, which only a GPU worker runs
+        # (a CPU worker would answer them with an error). A GPU worker serves the second queue first.
         self._pending: collections.deque[_Job] = collections.deque()
+        self._pending_gpu: collections.deque[_Job] = collections.deque()
         self._workers: dict[str, _Worker] = {}
         self._assets: dict[str, bytes] = {}
         self._seq = itertools.count()
@@ -202,7 +217,8 @@ class SimPool:
                 wire["job_id"] = wire_id
                 fut: Future = Future()
                 fut.set_running_or_notify_cancel()
-                self._pending.append(_Job(wire_id, job, wire, fut, now))
+                gpu = _needs_gpu(job.profile)
+                (self._pending_gpu if gpu else self._pending).append(_Job(wire_id, job, wire, fut, now, gpu=gpu))
                 out.append(fut)
             self.counts["submitted"] += len(jobs)
             self._cond.notify_all()
@@ -238,7 +254,7 @@ class SimPool:
                 "client_id": self.client_id,
                 "uptime_s": round(now - self._started, 3),
                 "workers": len(self._workers),
-                "queue_depth": len(self._pending),
+                "queue_depth": len(self._pending) + len(self._pending_gpu),
                 "in_flight_batches": sum(w.in_flight for w in self._workers.values()),
                 "submitted": self.counts["submitted"],
                 "done": self.counts["done"],
@@ -253,8 +269,9 @@ class SimPool:
             if self._closed:
                 return
             self._closed = True
-            pending = list(self._pending)
+            pending = list(self._pending) + list(self._pending_gpu)
             self._pending.clear()
+            self._pending_gpu.clear()
             self._cond.notify_all()
         for j in pending:
             if not j.future.done():
@@ -335,7 +352,7 @@ class SimPool:
             with self._cond:
                 w = self._workers.get(wid)
                 if w is not None and batch > 0 and in_flight > 0:
-                    w.max_batch, w.max_in_flight = batch, in_flight
+                    w.max_batch, w.max_in_flight, w.backend = batch, in_flight, str(d["backend"])
                     self._cond.notify_all()
 
         try:
@@ -394,45 +411,62 @@ class SimPool:
         only when something in it can expire (no worker, or job deadlines on) and at most every
         EXPIRY_CHECK_S: a scan per dispatched batch made dispatching quadratic in the queue's length."""
         o = self.options
-        if (self._workers and o.job_deadline_s is None) or now - self._expiry_checked < EXPIRY_CHECK_S:
+        gpu_less = self._pending_gpu and not any(w.backend != "mujoco" for w in self._workers.values())
+        if (self._workers and not gpu_less and o.job_deadline_s is None) or now - self._expiry_checked < EXPIRY_CHECK_S:
             return []
         self._expiry_checked = now
-        out, keep = [], collections.deque()
-        no_workers = not self._workers
-        for j in self._pending:
-            waited_without = now - max(j.enqueued, self._last_worker_seen)
-            if no_workers and waited_without > o.no_worker_timeout_s:
-                out.append((j, NoWorkersError(
-                    f"no simulation worker on {self.keys.prefix} for {o.no_worker_timeout_s:g} s; start one with "
-                    f"`simworker serve --connect <endpoint> --namespace {self.keys.namespace}`")))
-            elif o.job_deadline_s is not None and now - j.enqueued > o.job_deadline_s:
-                out.append((j, PoolError(f"job {j.job.job_id}: no result within {o.job_deadline_s:g} s"
-                                         + (f" (last problem: {j.last_error})" if j.last_error else ""))))
+        out = []
+        for gpu in (False, True):
+            queue, keep = (self._pending_gpu if gpu else self._pending), collections.deque()
+            able = [w for w in self._workers.values() if not gpu or w.backend != "mujoco"]
+            what = "GPU simulation worker (simworker serve --backend warp)" if gpu else "simulation worker"
+            for j in queue:
+                waited_without = now - max(j.enqueued, self._last_worker_seen)
+                if not able and waited_without > o.no_worker_timeout_s:
+                    out.append((j, NoWorkersError(
+                        f"no {what} on {self.keys.prefix} for {o.no_worker_timeout_s:g} s; start one with "
+                        f"`simworker serve --connect <endpoint> --namespace {self.keys.namespace}"
+                        f"{' --backend warp' if gpu else ''}`")))
+                elif o.job_deadline_s is not None and now - j.enqueued > o.job_deadline_s:
+                    out.append((j, PoolError(f"job {j.job.job_id}: no result within {o.job_deadline_s:g} s"
+                                             + (f" (last problem: {j.last_error})" if j.last_error else ""))))
+                else:
+                    keep.append(j)
+            if gpu:
+                self._pending_gpu = keep
             else:
-                keep.append(j)
-        self._pending = keep
+                self._pending = keep
         self.counts["failed"] += len(out)
         return [(j.future, e) for j, e in out]
 
     def _in_flight_cap(self, w: _Worker) -> int:
         return w.max_in_flight or self.options.max_in_flight_per_worker
 
-    def _batch_len(self, worker: _Worker, now: float) -> int:
+    def _batch_len(self, worker: _Worker, now: float, queue: collections.deque | None = None) -> int:
         """Up to the worker's batch size (``batch_size``, or what a GPU worker asked for) jobs, fewer when
         that would leave free workers idle: spread what is pending over the free slots (batches not yet in
         flight, weighted by batch size), so a short queue still keeps the whole pool busy. Free slots, not
         all of them: with most of the pool busy, the queue waits for few slots and goes in full batches
         (counting busy slots too cut a 128-worker pool's batches to 9 jobs on average)."""
         o = self.options
+        queue = self._pending if queue is None else queue
+        gpu_queue = queue is self._pending_gpu
         free = sum((w.max_batch or o.batch_size) * (self._in_flight_cap(w) - w.in_flight)
-                   for w in self._workers.values() if w.suspended_until <= now)
+                   for w in self._workers.values() if w.suspended_until <= now and (not gpu_queue or w.backend != "mujoco"))
         size = worker.max_batch or o.batch_size
-        share = -(-len(self._pending) * size // max(1, free))  # this worker's share of the queue, rounded up
+        share = -(-len(queue) * size // max(1, free))  # this worker's share of the queue, rounded up
         floor = max(1, min(size, o.min_batch * size // o.batch_size))
-        return max(1, min(size, len(self._pending), max(floor, share)))
+        return max(1, min(size, len(queue), max(floor, share)))
+
+    def _queue_of(self, w: _Worker) -> collections.deque | None:
+        """The queue this worker takes its next batch from: a GPU worker the Warp jobs first."""
+        if w.backend != "mujoco" and self._pending_gpu:
+            return self._pending_gpu
+        return self._pending or None
 
     def _pick_worker(self, now: float) -> _Worker | None:
-        ready = [w for w in self._workers.values() if w.in_flight < self._in_flight_cap(w) and w.suspended_until <= now]
+        ready = [w for w in self._workers.values() if w.in_flight < self._in_flight_cap(w) and w.suspended_until <= now
+                 and self._queue_of(w) is not None]
         return min(ready, key=lambda w: (w.in_flight / self._in_flight_cap(w), w.batches, w.worker_id), default=None)
 
     def _dispatch_loop(self) -> None:
@@ -441,15 +475,17 @@ class SimPool:
                 if self._closed:
                     return
                 now = time.monotonic()
-                expired = self._expire(now) if self._pending else []
-                worker = self._pick_worker(now) if self._pending else None
+                queued = self._pending or self._pending_gpu
+                expired = self._expire(now) if queued else []
+                worker = self._pick_worker(now) if queued else None
                 if worker is None:
                     if not expired:
                         self._cond.wait(0.05)
                     batch = None
                 else:
-                    n = self._batch_len(worker, now)
-                    batch = [self._pending.popleft() for _ in range(n)]
+                    queue = self._queue_of(worker)
+                    n = self._batch_len(worker, now, queue)
+                    batch = [queue.popleft() for _ in range(n)]
                     worker.in_flight += 1
                     worker.batches += 1
                     self.counts["batches"] += 1
@@ -538,7 +574,9 @@ class SimPool:
                     requeue.append(j)
             if requeue:
                 self.counts["retries"] += len(requeue)
-                self._pending.extendleft(reversed(requeue))
+                for gpu in (False, True):
+                    again = [j for j in requeue if j.gpu == gpu]
+                    (self._pending_gpu if gpu else self._pending).extendleft(reversed(again))
             self._cond.notify_all()
         for fut, value, ok in settle:
             if ok:
