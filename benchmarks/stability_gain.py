@@ -199,13 +199,12 @@ def base_steps_done(path: Path, cfg) -> int:
     """Steps of the base network checkpointed at ``path`` (0 if none). Exits if a setting the base stage
     depends on (BASE_STAGE_KEYS) differs from ``cfg``'s: continuing it would not give the base network
     asked for. Settings of the later stages may differ (the refinements are what the runs compare)."""
-    import torch
-
+    from trainer.checkpoint_io import load_checkpoint_file
     from trainer.config import checkpoint_config
 
     if not path.is_file():
         return 0
-    d = torch.load(path, weights_only=False, map_location="cpu")
+    d = load_checkpoint_file(path, map_location="cpu")
     have, want = checkpoint_config(d).to_dict(), cfg.to_dict()
     keys = [(sec, k) for sec in ("data", "model") for k in want[sec]] + [("train", k) for k in BASE_STAGE_KEYS]
     diff = [f"{sec}.{k}" for sec, k in keys if have[sec][k] != want[sec][k]]
@@ -216,13 +215,12 @@ def base_steps_done(path: Path, cfg) -> int:
 
 def finished_run(path: Path, cfg) -> dict | None:
     """The checkpoint's contents if it finished training with exactly ``cfg``, else None."""
-    import torch
-
+    from trainer.checkpoint_io import load_checkpoint_file
     from trainer.config import checkpoint_config
 
     if not path.is_file():
         return None
-    d = torch.load(path, weights_only=False, map_location="cpu")
+    d = load_checkpoint_file(path, map_location="cpu")
     t = cfg.train
     same = checkpoint_config(d).to_dict() == cfg.to_dict()
     return d if same and d["step"] == t.base_steps + t.warmup_steps + t.joint_steps else None
