@@ -178,7 +178,7 @@ def main(argv=None) -> dict:
                         counts["labels"] += 1
                 counts["retries"] += pool.stats()["retries"]
             print(f"{(time.monotonic() - sampler.t0) / 60:5.1f} min: " + ", ".join(f"{k} {v}" for k, v in counts.items())
-                  + f"; worker RSS " + " ".join(f"{rss_mib(p) or 0:.0f}" for p in children(supervisor.pid)) + " MiB",
+                  + "; worker RSS " + " ".join(f"{rss_mib(p) or 0:.0f}" for p in children(supervisor.pid)) + " MiB",
                   flush=True)
     finally:
         sampler.stop.set()
@@ -195,7 +195,7 @@ def main(argv=None) -> dict:
     wall = time.monotonic() - sampler.t0
     procs = {name: slope_per_10k(s, args.warm_up_s) for name, s in sampler.samples.items()}
     print(f"\n{wall / 60:.1f} min, {args.procs} workers: {counts['labels']} labels ({counts['labels'] / wall:.1f}/s), "
-          f"{counts['retries']} retried batches, {counts['errors']} errors, {counts['lost']} lost, {counts['wrong']} "
+          f"{counts['retries']} retried jobs, {counts['errors']} errors, {counts['lost']} lost, {counts['wrong']} "
           f"wrong, {counts['clients']} client sessions, {counts['kills']} workers killed")
     print(f"{'process':<16}{'life (s)':>10}{'jobs':>9}{'RSS first':>11}{'last':>8}{'max':>8}{'MiB/10k jobs':>14}")
     fitted = []
