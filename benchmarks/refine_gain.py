@@ -443,8 +443,14 @@ def figure4(runs, main, base, seed, path: Path) -> dict:
     norms = {}
     for label, key in (("FD", "with FD gradient"), ("DeepSim (MLP+S)", main)):
         if (key, seed) in runs and runs[key, seed][0].grad_norms:
-            g = np.log10(np.clip(np.asarray(runs[key, seed][0].grad_norms), 1e-8, None))
-            norms[label] = {"median_log10": float(np.median(g)), "n": len(g)}
+            raw = np.asarray(runs[key, seed][0].grad_norms, dtype=np.float64)
+            with np.errstate(divide="ignore", over="ignore"):
+                g = np.log10(np.clip(raw, 1e-8, None))
+            finite = np.isfinite(g)
+            norms[label] = {"median_log10": float(np.median(g[finite])) if finite.any() else None,
+                            "p95_log10": float(np.percentile(g[finite], 95)) if finite.any() else None,
+                            "n": len(g), "not_finite": int((~finite).sum())}
+            g = g[finite]
             axes[1].hist(g, bins=40, histtype="step", lw=1.5, label=label, density=True)
     axes[1].set_xlabel("log10 |dSD/d(object pose)| per sample")
     axes[1].set_title("(b) gradient norms")

@@ -290,6 +290,11 @@ class RefineConfig:
     perturb_rot_deg: float = 180.0
     lookahead: int = 1
     grad_clip: float = 1.0
+    # FD arm: each sample's finite-difference gradient is clipped to this norm (SD metres per metre or per
+    # radian) before it drives the refiner. Chained over 100 contact steps it explodes: unclipped, norms
+    # beyond float32's range turned the refiner's weights to NaN at the first joint step (every held-out
+    # prediction then failed). The raw norms are what Figure 4b plots.
+    fd_grad_cap: float = 10.0
     sdf_resolution: int = 48
     probe_every: int = 10  # "none" arm: simulate its training predictions every this many steps (Figure 4a)
     grad_norm_every: int = 5  # DeepSim arms: record the per-sample gradient norms every this many steps (Figure 4b)
@@ -439,15 +444,19 @@ def refiner_update(r: RefineRun, batch: _RefineBatch, labelled: Pending | None) 
         n = len(batch)
         sim_sd, gt_ok = group_labels(labelled.results, n)
         if rc.arm == "finite_difference":
-            g = torch.tensor(np.stack([x.grad_obj if x.grad_obj is not None else np.full(6, np.nan)
-                                       for x in labelled.results[:n]]), dtype=torch.float32)
-            mask = gt_ok & torch.isfinite(g).all(dim=1)
+            raw = np.stack([x.grad_obj if x.grad_obj is not None else np.full(6, np.nan)
+                            for x in labelled.results[:n]])  # float64: FD norms overflow float32
+            norm = np.linalg.norm(raw, axis=1)
+            mask = gt_ok & torch.from_numpy(np.isfinite(norm))
+            scale = np.where(np.isfinite(norm), np.minimum(1.0, rc.fd_grad_cap / np.maximum(norm, 1e-300)), 0.0)
+            g = torch.tensor(np.nan_to_num(raw * scale[:, None], nan=0.0, posinf=0.0, neginf=0.0), dtype=torch.float32)
+            row["fd_clipped"] = int((mask.numpy() & (norm > rc.fd_grad_cap)).sum())
             if mask.any():
                 m = pred.obj_rot.detach().transpose(1, 2) @ pred.obj_rot  # identity; its tangent: the local rotation
                 omega = 0.5 * torch.stack([m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]], 1)
                 surrogate = (g[:, :3] * pred.obj_trans).sum(1) + (g[:, 3:] * omega).sum(1)
                 loss = loss + rc.lambda_s * surrogate[mask].mean()
-                r.grad_norms += g[mask].norm(dim=1).tolist()
+                r.grad_norms += norm[mask.numpy()].tolist()  # the raw norms (Figure 4b)
             row["mask_fraction"] = float(mask.float().mean())
         else:
             verts, root, _ = posed(r, pred)
