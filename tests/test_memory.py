@@ -2,12 +2,18 @@
 client). With Zenoh's shared-memory transport on, every new client session left about 16 MiB in the
 worker and in the router for good (docs/operations.md); simworker/transport.py turns it off."""
 
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from protocol import DEEPSIMHO_V1
 from trainer.pool import PoolOptions, SimPool
-from zenoh_helpers import RouterProcess, WorkerProcess, cube_workload, free_loopback_endpoint, rss_mib, unique_namespace
+from zenoh_helpers import RouterProcess, WorkerProcess, cube_workload, free_loopback_endpoint, unique_namespace
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from soak import rss_mib  # noqa: E402  (the soak benchmark's reading of VmRSS)
 
 pytestmark = pytest.mark.timeout(300)
 CLIENTS, JOBS_PER_CLIENT, WARM_UP = 30, 100, 10

@@ -101,14 +101,6 @@ class RouterProcess:
                 self.kill()
 
 
-def rss_mib(pid: int) -> float:
-    """A process's resident memory (VmRSS), MiB."""
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    raise ValueError(f"no VmRSS for process {pid}")
-
-
 def wait_until(predicate, timeout_s: float, what: str, poll_s: float = 0.005):
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -137,4 +129,4 @@ def cube_workload(n: int, seed: int = 0):
     return batch_of(rows, f, lab, cube_object(), trans=trans)
 
 
-__all__ = ["RouterProcess", "WorkerProcess", "rss_mib", "cube_workload", "free_loopback_endpoint", "unique_namespace", "wait_until"]
+__all__ = ["RouterProcess", "WorkerProcess", "cube_workload", "free_loopback_endpoint", "unique_namespace", "wait_until"]

@@ -92,7 +92,7 @@ def _needs_gpu(profile_name: str) -> bool:
     """Whether a profile runs on the MuJoCo Warp engine (an unknown name: no, a worker answers it)."""
     try:
         return get_profile(profile_name).engine == ENGINE_MUJOCO_WARP
-    except (KeyError, ValueError):
+    except KeyError:
         return False
 
 
@@ -119,6 +119,11 @@ class _Worker:
     max_batch: int | None = None
     max_in_flight: int | None = None
     backend: str = "mujoco"  # from its stats; until they arrive it counts as a CPU worker
+
+    @property
+    def gpu(self) -> bool:
+        """A GPU worker: the only kind that runs a MuJoCo Warp profile's jobs."""
+        return self.backend != "mujoco"
 
 
 @dataclass
@@ -218,7 +223,7 @@ class SimPool:
                 fut: Future = Future()
                 fut.set_running_or_notify_cancel()
                 gpu = _needs_gpu(job.profile)
-                (self._pending_gpu if gpu else self._pending).append(_Job(wire_id, job, wire, fut, now, gpu=gpu))
+                self._queue(gpu).append(_Job(wire_id, job, wire, fut, now, gpu=gpu))
                 out.append(fut)
             self.counts["submitted"] += len(jobs)
             self._cond.notify_all()
@@ -411,14 +416,14 @@ class SimPool:
         only when something in it can expire (no worker, or job deadlines on) and at most every
         EXPIRY_CHECK_S: a scan per dispatched batch made dispatching quadratic in the queue's length."""
         o = self.options
-        gpu_less = self._pending_gpu and not any(w.backend != "mujoco" for w in self._workers.values())
+        gpu_less = self._pending_gpu and not any(w.gpu for w in self._workers.values())
         if (self._workers and not gpu_less and o.job_deadline_s is None) or now - self._expiry_checked < EXPIRY_CHECK_S:
             return []
         self._expiry_checked = now
         out = []
         for gpu in (False, True):
-            queue, keep = (self._pending_gpu if gpu else self._pending), collections.deque()
-            able = [w for w in self._workers.values() if not gpu or w.backend != "mujoco"]
+            queue, keep = self._queue(gpu), []
+            able = [w for w in self._workers.values() if w.gpu or not gpu]
             what = "GPU simulation worker (simworker serve --backend warp)" if gpu else "simulation worker"
             for j in queue:
                 waited_without = now - max(j.enqueued, self._last_worker_seen)
@@ -432,37 +437,38 @@ class SimPool:
                                              + (f" (last problem: {j.last_error})" if j.last_error else ""))))
                 else:
                     keep.append(j)
-            if gpu:
-                self._pending_gpu = keep
-            else:
-                self._pending = keep
+            queue.clear()
+            queue.extend(keep)
         self.counts["failed"] += len(out)
         return [(j.future, e) for j, e in out]
 
     def _in_flight_cap(self, w: _Worker) -> int:
         return w.max_in_flight or self.options.max_in_flight_per_worker
 
-    def _batch_len(self, worker: _Worker, now: float, queue: collections.deque | None = None) -> int:
+    def _queue(self, gpu: bool) -> collections.deque:
+        return self._pending_gpu if gpu else self._pending
+
+    def _batch_len(self, worker: _Worker, now: float, gpu: bool = False) -> int:
         """Up to the worker's batch size (``batch_size``, or what a GPU worker asked for) jobs, fewer when
         that would leave free workers idle: spread what is pending over the free slots (batches not yet in
         flight, weighted by batch size), so a short queue still keeps the whole pool busy. Free slots, not
         all of them: with most of the pool busy, the queue waits for few slots and goes in full batches
         (counting busy slots too cut a 128-worker pool's batches to 9 jobs on average)."""
         o = self.options
-        queue = self._pending if queue is None else queue
-        gpu_queue = queue is self._pending_gpu
+        queue = self._queue(gpu)
         free = sum((w.max_batch or o.batch_size) * (self._in_flight_cap(w) - w.in_flight)
-                   for w in self._workers.values() if w.suspended_until <= now and (not gpu_queue or w.backend != "mujoco"))
+                   for w in self._workers.values() if w.suspended_until <= now and (w.gpu or not gpu))
         size = worker.max_batch or o.batch_size
         share = -(-len(queue) * size // max(1, free))  # this worker's share of the queue, rounded up
         floor = max(1, min(size, o.min_batch * size // o.batch_size))
         return max(1, min(size, len(queue), max(floor, share)))
 
-    def _queue_of(self, w: _Worker) -> collections.deque | None:
-        """The queue this worker takes its next batch from: a GPU worker the Warp jobs first."""
-        if w.backend != "mujoco" and self._pending_gpu:
-            return self._pending_gpu
-        return self._pending or None
+    def _queue_of(self, w: _Worker) -> bool | None:
+        """Which queue this worker takes its next batch from (True: the Warp jobs, which a GPU worker
+        serves first), or None when neither has a job for it."""
+        if w.gpu and self._pending_gpu:
+            return True
+        return False if self._pending else None
 
     def _pick_worker(self, now: float) -> _Worker | None:
         ready = [w for w in self._workers.values() if w.in_flight < self._in_flight_cap(w) and w.suspended_until <= now
@@ -483,8 +489,9 @@ class SimPool:
                         self._cond.wait(0.05)
                     batch = None
                 else:
-                    queue = self._queue_of(worker)
-                    n = self._batch_len(worker, now, queue)
+                    gpu = self._queue_of(worker)
+                    n = self._batch_len(worker, now, gpu)
+                    queue = self._queue(gpu)
                     batch = [queue.popleft() for _ in range(n)]
                     worker.in_flight += 1
                     worker.batches += 1
@@ -575,8 +582,7 @@ class SimPool:
             if requeue:
                 self.counts["retries"] += len(requeue)
                 for gpu in (False, True):
-                    again = [j for j in requeue if j.gpu == gpu]
-                    (self._pending_gpu if gpu else self._pending).extendleft(reversed(again))
+                    self._queue(gpu).extendleft(reversed([j for j in requeue if j.gpu == gpu]))
             self._cond.notify_all()
         for fut, value, ok in settle:
             if ok:

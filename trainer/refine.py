@@ -447,9 +447,11 @@ def refiner_update(r: RefineRun, batch: _RefineBatch, labelled: Pending | None) 
             raw = np.stack([x.grad_obj if x.grad_obj is not None else np.full(6, np.nan)
                             for x in labelled.results[:n]])  # float64: FD norms overflow float32
             norm = np.linalg.norm(raw, axis=1)
-            mask = gt_ok & torch.from_numpy(np.isfinite(norm))
-            scale = np.where(np.isfinite(norm), np.minimum(1.0, rc.fd_grad_cap / np.maximum(norm, 1e-300)), 0.0)
-            g = torch.tensor(np.nan_to_num(raw * scale[:, None], nan=0.0, posinf=0.0, neginf=0.0), dtype=torch.float32)
+            finite = np.isfinite(norm)
+            mask = gt_ok & torch.from_numpy(finite)
+            scale = np.minimum(1.0, rc.fd_grad_cap / np.maximum(norm, 1e-300))
+            with np.errstate(invalid="ignore"):  # inf * 0 in the rows np.where drops
+                g = torch.tensor(np.where(finite[:, None], raw * scale[:, None], 0.0), dtype=torch.float32)
             row["fd_clipped"] = int((mask.numpy() & (norm > rc.fd_grad_cap)).sum())
             if mask.any():
                 m = pred.obj_rot.detach().transpose(1, 2) @ pred.obj_rot  # identity; its tangent: the local rotation
