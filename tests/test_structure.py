@@ -163,8 +163,9 @@ def test_the_config_literals_are_the_registries():
     from trainer.config import DataConfig, DeepSimConfig
     from trainer.data import DATASETS
     from trainer.models.deepsim import VARIANTS
+    from trainer.models.surrogate import NEAR_FIELD_VARIANTS
 
-    assert set(typing.get_args(typing.get_type_hints(DeepSimConfig)["variant"])) == set(VARIANTS)
+    assert set(typing.get_args(typing.get_type_hints(DeepSimConfig)["variant"])) == set(VARIANTS) | set(NEAR_FIELD_VARIANTS)
     assert set(typing.get_args(typing.get_type_hints(DataConfig)["kind"])) == set(DATASETS)
 
 

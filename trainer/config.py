@@ -75,7 +75,11 @@ class ModelConfig:
 
 @dataclass
 class DeepSimConfig:
-    variant: Literal["mlp_s", "mlp_t", "mlp_rt", "lstm_t"] = "mlp_s"  # models.deepsim.VARIANTS (a test keeps them equal)
+    # models.deepsim.VARIANTS (the paper's) and models.surrogate.NEAR_FIELD_VARIANTS (a test keeps them equal)
+    variant: Literal["mlp_s", "mlp_t", "mlp_rt", "lstm_t", "point", "summary"] = "mlp_s"
+    # A DeepSim trained elsewhere (a bank-trained surrogate of benchmarks/deepsim_learning.py, or a trainer
+    # checkpoint) to start from: its weights, not its optimiser. The variant must match.
+    init_checkpoint: str | None = None
     hidden: list[int] = field(default_factory=lambda: [1024, 1024, 1024, 512, 256, 128])
     lr: float = 1e-4
     sdf_resolution: int = 48

@@ -29,7 +29,8 @@ from .config import REAL_DATA_KINDS, ConfigError, PoolSection, TrainConfig, chec
 from .data import open_dataset
 from .loader import BatchStream
 from .models.base import BaseNet
-from .models.deepsim import DeepSimBase, DeepSimFeatures, ObjectGeometry, ReplayBuffer, feature_dim, make_deepsim
+from .models import surrogate
+from .models.deepsim import DeepSimBase, DeepSimFeatures, ObjectGeometry, ReplayBuffer
 
 log = logging.getLogger("trainer.factory")
 
@@ -68,7 +69,7 @@ def build_base_net(cfg: TrainConfig, hand, depth_radius_m: float, imagenet: bool
 
 
 def build_deepsim(cfg: TrainConfig, hand) -> DeepSimBase:
-    return make_deepsim(cfg.deepsim.variant, feature_dim(hand.n_verts), cfg.deepsim.hidden)
+    return surrogate.build_deepsim(cfg.deepsim.variant, hand.n_verts, cfg.deepsim.hidden)
 
 
 @dataclass(eq=False)
@@ -177,10 +178,12 @@ def build_run(cfg: TrainConfig) -> Run:
     if init:
         load_net_weights(net, init["net"], f"model.init_checkpoint {cfg.model.init_checkpoint}")
     deepsim = build_deepsim(cfg, hand)
+    if cfg.deepsim.init_checkpoint:
+        surrogate.load_deepsim_weights(deepsim, cfg.deepsim.init_checkpoint, cfg.deepsim.variant)
     net.to(device)  # the hand model is the network's module: its buffers move with it
     deepsim.to(device)
     table.to(device)
-    features = DeepSimFeatures(table.geometry, hand.faces, hand.n_verts)
+    features = surrogate.deepsim_features(cfg.deepsim.variant, table.geometry, hand.faces, hand.n_verts)
     stream = BatchStream(batcher, device, cfg.data.num_workers, end=t.base_steps + t.warmup_steps + t.joint_steps)
     return Run(cfg=cfg, out=out, samples=samples, hand=hand, table=table, features=features, net=net,
                deepsim=deepsim, opt_base=torch.optim.Adam(net.parameters(), lr=t.lr),
@@ -251,7 +254,7 @@ class TrainedNets:
     def features(self, table: ObjectTable) -> DeepSimFeatures:
         """DeepSim's features for ``table``'s objects, on the networks' device."""
         geometry = [ObjectGeometry(g.name, g.points.to(self.device), g.sdf.to(self.device)) for g in table.geometry]
-        return DeepSimFeatures(geometry, self.hand.faces, self.hand.n_verts)
+        return surrogate.deepsim_features(self.cfg.deepsim.variant, geometry, self.hand.faces, self.hand.n_verts)
 
 
 def load_trained(path: str | Path, device: str | torch.device = "cpu") -> TrainedNets:

@@ -42,7 +42,8 @@ from .checkpoint_io import load_checkpoint_file
 from .geometry import matrix_to_rot6d
 from .hand.lbs import axis_angle_to_matrix
 from .losses import mean_distance, symmetric_corner_error
-from .models.deepsim import DeepSimFeatures, ReplayBuffer, feature_dim, make_deepsim
+from .models import surrogate
+from .models.deepsim import DeepSimFeatures, ReplayBuffer
 
 # ------------------------------------------------------------------------------------------ grasps
 
@@ -295,6 +296,7 @@ class RefineConfig:
     # beyond float32's range turned the refiner's weights to NaN at the first joint step (every held-out
     # prediction then failed). The raw norms are what Figure 4b plots.
     fd_grad_cap: float = 10.0
+    init_checkpoint: str | None = None  # DeepSim's starting weights (a bank-trained surrogate), else random
     sdf_resolution: int = 48
     probe_every: int = 10  # "none" arm: simulate its training predictions every this many steps (Figure 4a)
     grad_norm_every: int = 5  # DeepSim arms: record the per-sample gradient norms every this many steps (Figure 4b)
@@ -331,6 +333,7 @@ class RefineRun:
     topology: object
     labels: object
     cfg: _Sections = None
+    refiner_features: DeepSimFeatures = None  # the paper's layout: the refiner reads its distances
     grad_norms: list = field(default_factory=list)  # per-sample 6-D stability gradient norms (Figure 4b)
     probe_sd: list = field(default_factory=list)  # (step, simulated SD of the predictions, cm) (Figure 4a)
     device: torch.device = torch.device("cpu")
@@ -342,15 +345,19 @@ class RefineRun:
 def build_refine_run(rc: RefineConfig, hand, table: ObjectTable, grasps: GraspSet, noise: Noise, labels,
                      profile: SimProfile) -> RefineRun:
     torch.manual_seed(rc.seed)
-    features = DeepSimFeatures(table.geometry, hand.faces, hand.n_verts)
+    refiner_features = DeepSimFeatures(table.geometry, hand.faces, hand.n_verts)
+    features = surrogate.deepsim_features(rc.variant, table.geometry, hand.faces, hand.n_verts)
     n_dist = hand.n_verts + len(table.geometry[0].points)
     refiner = Refiner(16, hand.n_shape, len(table.names), n_dist)
-    deepsim = make_deepsim(rc.variant, feature_dim(hand.n_verts, len(table.geometry[0].points)), rc.deepsim_hidden)
+    deepsim = surrogate.build_deepsim(rc.variant, hand.n_verts, rc.deepsim_hidden, len(table.geometry[0].points))
+    if rc.init_checkpoint:
+        surrogate.load_deepsim_weights(deepsim, rc.init_checkpoint, rc.variant)
     fused = {"fused": True} if not torch.cuda.is_available() else {}  # the CPU's fused Adam: ~10% of a step less
     return RefineRun(rc, hand, table, grasps, noise, features, deepsim,
                      torch.optim.Adam(deepsim.parameters(), lr=rc.deepsim_lr, **fused),
                      ReplayBuffer(rc.replay_capacity) if rc.replay_capacity > 0 else None, refiner,
-                     torch.optim.Adam(refiner.parameters(), lr=rc.lr, **fused), profile, hand.topology(), labels)
+                     torch.optim.Adam(refiner.parameters(), lr=rc.lr, **fused), profile, hand.topology(), labels,
+                     refiner_features=refiner_features)
 
 
 def posed(r: RefineRun, c: Config):
@@ -362,7 +369,7 @@ def posed(r: RefineRun, c: Config):
 def distances(r: RefineRun, c: Config, verts: torch.Tensor, root: torch.Tensor) -> torch.Tensor:
     """DeepSim's near-field signed distances (hand -> object, object -> hand) of a configuration."""
     n = r.hand.n_verts + len(r.table.geometry[0].points)
-    return r.features(verts, root, c.obj_rot, c.obj_trans, c.obj_index)[:, -n:]
+    return r.refiner_features(verts, root, c.obj_rot, c.obj_trans, c.obj_index)[:, -n:]
 
 
 def refiner_inputs(r: RefineRun, noisy: Config) -> tuple[torch.Tensor, torch.Tensor]:

@@ -1,0 +1,279 @@
+"""A label bank: many labelled hand-object configurations around many distinct grasps, made once through
+the label service and kept on disk, to train and measure a DeepSim surrogate offline.
+
+Every training grasp of the synthetic generator (procedural hand, default objects) contributes the
+label groups DeepSim meets in training (``GROUPS``):
+
+- ``gt``: the ground truth itself;
+- ``noisy``: the grasp with the refinement benchmark's noise at its calibrated level (the test
+  distribution);
+- ``noisy_wide``: the same noise at a random multiple, log-uniform in ``WIDE_NOISE_RANGE`` (coverage on
+  both sides of the calibrated level);
+- ``perturbed``: the reference's easy group: the object moved by N(0, 5 cm) per axis and turned by a
+  uniformly random rotation (mostly a free fall).
+
+The bank is written in chunks of ``grasps_per_chunk`` grasps, each a function of (seed, chunk) alone, so
+a run that is stopped resumes at the first missing chunk (and the label cache answers the labels of a
+chunk that was cut short). While the workers simulate one chunk, the next one's grasps are synthesised.
+
+A chunk file holds the configurations (per-joint rotations, shape, hand translation, object pose and
+index; float32, camera frame, metres), the group and grasp id of every row, and the labels (SD, stable,
+contact, PD, final object pose, status). Frames: the OpenCV camera frame, gravity +y.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from protocol import STATUS_OK, SimJob, SimProfile
+
+from .algorithm import perturb, step_generator
+from .hand.lbs import axis_angle_to_matrix
+
+GROUPS = ("gt", "noisy", "noisy_wide", "perturbed")
+WIDE_NOISE_RANGE = (0.5, 2.0)
+PERTURB_TRANS_STD_M = 0.05  # the reference's perturbed group
+PERTURB_ROT_DEG = 180.0
+
+
+@dataclass(frozen=True)
+class BankSpec:
+    """Labels per grasp in each group, and the chunking."""
+
+    noisy: int = 30
+    noisy_wide: int = 10
+    perturbed: int = 9
+    grasps_per_chunk: int = 250
+
+    @property
+    def per_grasp(self) -> int:
+        return 1 + self.noisy + self.noisy_wide + self.perturbed
+
+
+@dataclass
+class BankRows:
+    """Rows of the bank (one chunk or all): configurations, provenance and labels."""
+
+    rot: np.ndarray  # (N, 16, 3, 3) per-joint rotations, joint 0 the global one
+    betas: np.ndarray  # (N, n_shape)
+    trans: np.ndarray  # (N, 3)
+    obj_rot: np.ndarray  # (N, 3, 3)
+    obj_trans: np.ndarray  # (N, 3)
+    obj_index: np.ndarray  # (N,) into the bank's object names
+    group: np.ndarray  # (N,) index into GROUPS
+    grasp: np.ndarray  # (N,) the grasp's index in the generator
+    noise_scale: np.ndarray  # (N,) the noise multiple (0 for gt and perturbed)
+    ok: np.ndarray  # (N,) the simulation succeeded
+    sd_m: np.ndarray  # (N,) SD, NaN where not ok
+    stable: np.ndarray
+    contact: np.ndarray
+    penetration_m: np.ndarray
+    final_trans: np.ndarray  # (N, 3)
+    final_rot: np.ndarray  # (N, 3, 3)
+
+    def __len__(self) -> int:
+        return len(self.rot)
+
+    def config(self, idx=None):
+        """The rows ``idx`` as a refinement :class:`~trainer.refine.Config` of tensors."""
+        from .refine import Config
+
+        idx = slice(None) if idx is None else idx
+        t = lambda a: torch.as_tensor(a[idx])  # noqa: E731
+        return Config(t(self.rot), t(self.betas), t(self.trans), t(self.obj_rot), t(self.obj_trans),
+                      t(self.obj_index).long())
+
+    def subset(self, idx) -> "BankRows":
+        return BankRows(*(getattr(self, f.name)[idx] for f in fields(self)))
+
+    @classmethod
+    def concat(cls, parts: list["BankRows"]) -> "BankRows":
+        return cls(*(np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(cls)))
+
+    def save(self, path: Path) -> None:
+        from simworker.results import write_npz_atomic
+
+        write_npz_atomic(path, {f.name: getattr(self, f.name) for f in fields(self)})
+
+    @classmethod
+    def load(cls, path: Path) -> "BankRows":
+        with np.load(path, allow_pickle=False) as d:
+            return cls(*(d[f.name] for f in fields(cls)))
+
+
+def grasp_arrays(gen, indices, names: list[str]) -> dict[str, np.ndarray]:
+    """Ground-truth grasps ``indices`` of a SynthGenerator as arrays (camera frame)."""
+    scenes = [gen.scene(int(i)) for i in indices]
+    return {"pose": np.stack([s.pose for s in scenes]), "betas": np.stack([s.betas for s in scenes]),
+            "trans": np.stack([s.trans for s in scenes]),
+            "obj_index": np.array([names.index(s.obj.name) for s in scenes]),
+            "obj_rot": np.stack([s.obj_rot for s in scenes]), "obj_trans": np.stack([s.obj_trans for s in scenes]),
+            "grasp": np.asarray(indices)}
+
+
+def chunk_configs(hand, g: dict[str, np.ndarray], spec: BankSpec, noise, seed: int, chunk: int):
+    """Every row of one chunk: (Config, group, grasp, noise_scale), drawn from (seed, chunk) alone."""
+    from .refine import Config
+
+    n = len(g["pose"])
+    t = lambda a: torch.tensor(a, dtype=torch.float32)  # noqa: E731
+    gt = Config(axis_angle_to_matrix(hand.axis_angle(t(g["pose"]))), t(g["betas"]), t(g["trans"]), t(g["obj_rot"]),
+                t(g["obj_trans"]), torch.tensor(g["obj_index"]))
+
+    def rep(k: int) -> Config:
+        idx = torch.arange(n).repeat_interleave(k)
+        return Config(gt.rot[idx], gt.betas[idx], gt.trans[idx], gt.obj_rot[idx], gt.obj_trans[idx], gt.obj_index[idx])
+
+    parts, group, grasp, scale = [gt], [np.zeros(n, int)], [g["grasp"]], [np.zeros(n)]
+    if spec.noisy:
+        parts.append(noise.apply(rep(spec.noisy), step_generator(seed, chunk, 1)))
+        group.append(np.full(n * spec.noisy, 1))
+        grasp.append(np.repeat(g["grasp"], spec.noisy))
+        scale.append(np.ones(n * spec.noisy))
+    if spec.noisy_wide:
+        m = n * spec.noisy_wide
+        lo, hi = np.log(WIDE_NOISE_RANGE[0]), np.log(WIDE_NOISE_RANGE[1])
+        k = np.exp(np.random.default_rng([seed, chunk, 2]).uniform(lo, hi, m))
+        base = rep(spec.noisy_wide)
+        unit = noise.apply(base, step_generator(seed, chunk, 3))  # the calibrated noise, then scaled per row
+        parts.append(_scale_noise(base, unit, torch.tensor(k, dtype=torch.float32)))
+        group.append(np.full(m, 2))
+        grasp.append(np.repeat(g["grasp"], spec.noisy_wide))
+        scale.append(k)
+    if spec.perturbed:
+        base = rep(spec.perturbed)
+        prot, ptrans = perturb(base.obj_rot, base.obj_trans, PERTURB_TRANS_STD_M, PERTURB_ROT_DEG,
+                               step_generator(seed, chunk, 4))
+        parts.append(Config(base.rot, base.betas, base.trans, prot, ptrans, base.obj_index))
+        group.append(np.full(n * spec.perturbed, 3))
+        grasp.append(np.repeat(g["grasp"], spec.perturbed))
+        scale.append(np.zeros(n * spec.perturbed))
+    cfg = Config(*(torch.cat([getattr(p, k) for p in parts]) for k in
+                   ("rot", "betas", "trans", "obj_rot", "obj_trans", "obj_index")))
+    return cfg, np.concatenate(group), np.concatenate(grasp), np.concatenate(scale)
+
+
+def _scale_noise(base, noisy, k: torch.Tensor):
+    """``base`` moved ``k`` times as far as ``noisy`` is from it, per row: the rotation noise scaled on
+    its axis-angle, the translations linearly (the noise is Gaussian in these coordinates)."""
+    from scipy.spatial.transform import Rotation
+
+    from .refine import Config
+
+    def log(m: torch.Tensor) -> torch.Tensor:
+        return torch.tensor(Rotation.from_matrix(m.double().numpy()).as_rotvec(), dtype=m.dtype)
+
+    def rot(r0, r1, left: bool):
+        d = r1 @ r0.transpose(-1, -2) if left else r0.transpose(-1, -2) @ r1
+        shape = d.shape
+        d = axis_angle_to_matrix(log(d.reshape(-1, 3, 3)).reshape(*shape[:-2], 3)
+                                 * k.reshape(-1, *([1] * (len(shape) - 2))))
+        return d @ r0 if left else r0 @ d
+
+    hand_rot = torch.cat([rot(base.rot[:, :1], noisy.rot[:, :1], True), rot(base.rot[:, 1:], noisy.rot[:, 1:], False)], 1)
+    return Config(hand_rot, base.betas, base.trans + k[:, None] * (noisy.trans - base.trans),
+                  rot(base.obj_rot, noisy.obj_rot, True), base.obj_trans + k[:, None] * (noisy.obj_trans - base.obj_trans),
+                  base.obj_index)
+
+
+def submit_configs(labels, hand, cfg, objects: list, topology, profile: SimProfile, tag: str) -> list:
+    """Futures of the simulator's results for every configuration of ``cfg``, in order."""
+    with torch.no_grad():
+        verts = hand(cfg.rot, cfg.betas, cfg.trans).verts
+    labels.add_assets(topology, *objects)
+    jobs = [SimJob.of(f"{tag}-{i}", hand_verts=verts[i].double().numpy(), hand=topology,
+                      obj=objects[int(cfg.obj_index[i])].hash, obj_rot=cfg.obj_rot[i].double().numpy(),
+                      obj_trans=cfg.obj_trans[i].double().numpy(), profile=profile) for i in range(len(cfg))]
+    return labels.submit_many(jobs)
+
+
+def rows_of(cfg, group, grasp, scale, results) -> BankRows:
+    ok = np.array([r.status == STATUS_OK for r in results])
+    nan3 = np.full(3, np.nan)
+    return BankRows(cfg.rot.numpy(), cfg.betas.numpy(), cfg.trans.numpy(), cfg.obj_rot.numpy(), cfg.obj_trans.numpy(),
+                    cfg.obj_index.numpy(), group.astype(np.int8), grasp.astype(np.int32), scale.astype(np.float32), ok,
+                    np.array([r.displacement_m if k else np.nan for r, k in zip(results, ok)]),
+                    np.array([bool(r.stable) and k for r, k in zip(results, ok)]),
+                    np.array([bool(r.contact) and k for r, k in zip(results, ok)]),
+                    np.array([r.penetration_m if k else np.nan for r, k in zip(results, ok)]),
+                    np.stack([np.asarray(r.final_trans, float) if k else nan3 for r, k in zip(results, ok)]),
+                    np.stack([np.asarray(r.final_rot, float) if k else np.full((3, 3), np.nan)
+                              for r, k in zip(results, ok)]))
+
+
+def chunk_path(out: Path, seed: int, spec: BankSpec, chunk: int) -> Path:
+    return out / f"bank-seed{seed}-g{spec.grasps_per_chunk}-{spec.per_grasp}pg" / f"chunk-{chunk:05d}.npz"
+
+
+def build_bank(out: Path, labels, hand, table, noise, profile: SimProfile, num_grasps: int, seed: int = 0,
+               spec: BankSpec = BankSpec(), say=print, hand_args: tuple = ("procedural",)) -> list[Path]:
+    """Make every missing chunk of a bank of ``num_grasps`` training grasps (generator seed ``seed``) of
+    the hand ``hand`` (which ``load_hand(*hand_args)`` loads); returns the chunk files in order. The next chunk's grasps are synthesised while the workers simulate."""
+    n_chunks = -(-num_grasps // spec.grasps_per_chunk)
+    paths = [chunk_path(out, seed, spec, c) for c in range(n_chunks)]
+    todo = [c for c, p in enumerate(paths) if not p.is_file()]
+    if not todo:
+        return paths
+    paths[0].parent.mkdir(parents=True, exist_ok=True)
+    objects, topology = table.assets(), hand.topology()
+    t0, done_labels, pending = time.perf_counter(), 0, None
+
+    def finish(p):
+        nonlocal done_labels
+        c, cfg, group, grasp, scale, futures = p
+        rows = rows_of(cfg, group, grasp, scale, [f.result() for f in futures])
+        rows.save(paths[c])
+        done_labels += len(rows)
+        el = time.perf_counter() - t0
+        say(f"  bank chunk {c + 1}/{n_chunks}: {len(rows)} labels, {int((~rows.ok).sum())} failed; "
+            f"{done_labels} labels in {el:.0f} s ({done_labels / el:.0f}/s)")
+
+    def grasp_range(c):
+        lo = c * spec.grasps_per_chunk
+        return range(lo, min(num_grasps, lo + spec.grasps_per_chunk))
+
+    # Grasp synthesis holds the GIL most of the time: in this process it would starve the pool's dispatch
+    # thread (the workers idled at a fifth of a core). One spawned process makes the next chunk's grasps.
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as ex:
+        next_grasps = ex.submit(_grasps_job, hand_args, table.names, seed, grasp_range(todo[0]))
+        for k, c in enumerate(todo):
+            g = next_grasps.result()
+            if k + 1 < len(todo):
+                next_grasps = ex.submit(_grasps_job, hand_args, table.names, seed, grasp_range(todo[k + 1]))
+            cfg, group, grasp, scale = chunk_configs(hand, g, spec, noise, seed, c)
+            futures = submit_configs(labels, hand, cfg, objects, topology, profile, f"bank{seed}-{c}")
+            if pending is not None:
+                finish(pending)
+            pending = (c, cfg, group, grasp, scale, futures)
+        finish(pending)
+    return paths
+
+
+_GENERATORS: dict = {}
+
+
+def _grasps_job(hand_args: tuple, names: list[str], seed: int, indices) -> dict[str, np.ndarray]:
+    """grasp_arrays in a helper process, its generator kept between calls. The hand is loaded there from
+    ``load_hand(*hand_args)``: pickling the model itself would move its tensors to shared memory, under
+    the numpy views the caller holds (its topology's arrays)."""
+    from .data.synth import SynthGenerator
+    from .hand import load_hand
+
+    torch.set_num_threads(1)
+    key = (hand_args, tuple(names), seed)
+    if key not in _GENERATORS:
+        _GENERATORS[key] = SynthGenerator(load_hand(*hand_args), names, seed, image_size=64)
+    return grasp_arrays(_GENERATORS[key], indices, names)
+
+
+def load_bank(paths: list[Path]) -> BankRows:
+    return BankRows.concat([BankRows.load(p) for p in paths])
