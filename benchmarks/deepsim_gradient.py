@@ -26,6 +26,7 @@ from protocol import get_profile  # noqa: E402
 from trainer import evaluate as ev  # noqa: E402
 from trainer.factory import load_samples, load_trained, object_table  # noqa: E402
 from trainer.pool import PoolOptions, SimPool  # noqa: E402
+from trainer.surrogate_fit import gradient_moves  # noqa: E402
 
 
 def main() -> None:
@@ -51,13 +52,9 @@ def main() -> None:
     grad, grad_v = torch.autograd.grad(sd_hat.sum(), [trans, verts])
     grad_v = grad_v.double().numpy()
     unit_v = grad_v / np.linalg.norm(grad_v, axis=2).max(axis=1)[:, None, None].clip(min=1e-12)
-    unit = torch.nn.functional.normalize(grad, dim=1).double().numpy()
-    rnd = np.random.default_rng(args.seed).normal(size=unit.shape)
-    rnd /= np.linalg.norm(rnd, axis=1, keepdims=True)
     step = args.step_mm / 1000
-    moves = {"as predicted": {}, "object descent": {"obj_trans": pred["obj_trans"] - step * unit},
-             "object ascent": {"obj_trans": pred["obj_trans"] + step * unit},
-             "object random": {"obj_trans": pred["obj_trans"] + step * rnd},
+    obj = gradient_moves(pred["obj_trans"], grad.double().numpy(), step, args.seed)  # shared with deepsim_learning.py
+    moves = {"as predicted": {}, **{f"object {k}": {"obj_trans": v} for k, v in obj.items()},
              "hand descent": {"hand_verts": pred["hand_verts"] - step * unit_v},
              "hand ascent": {"hand_verts": pred["hand_verts"] + step * unit_v}}
     profile = get_profile(cfg.pool.profile)

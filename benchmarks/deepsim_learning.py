@@ -152,6 +152,7 @@ def data_stage(args, out: Path, labels) -> dict:
     return report
 
 
+PAPER_MAX_LABELS = 100_000  # the paper's MLP reads 8,408 values a row: its features are kept for this many rows
 VALIDATION_SEED = 500  # the validation grasps' generator seed: neither the bank's (0) nor the held-out's (1000)
 
 
@@ -187,6 +188,41 @@ def cached_features(path: Path, rows, hand, features, say) -> torch.Tensor:
     torch.save(f, path)
     say(f"  features {path.name}: {tuple(f.shape)} in {time.perf_counter() - t0:.0f} s")
     return f
+
+
+def gradient_check(name: str, path: Path, hand, table, rows, labels, profile, step_m: float, quick: bool) -> dict:
+    """Move each input's object ``step_m`` down a fitted surrogate's gradient of SD (with respect to the
+    object's position), up it and in a random direction; simulate each; the fraction whose SD drops."""
+    from trainer import surrogate_fit as sf
+    from trainer.models.surrogate import build_deepsim, deepsim_features
+
+    d = torch.load(path, weights_only=True)
+    variant = d["variant"]
+    model = build_deepsim(variant, hand.n_verts, [64, 64, 64, 32, 16, 8] if quick else
+                          [1024, 1024, 1024, 512, 256, 128])
+    model.load_state_dict(d["deepsim"])
+    model.eval()
+    features = deepsim_features(variant, table.geometry, hand.faces, hand.n_verts)
+    cfg = rows.config()
+    with torch.no_grad():
+        out = hand(cfg.rot, cfg.betas, cfg.trans)
+    trans = cfg.obj_trans.clone().requires_grad_(True)
+    model.requires_grad_(False)
+    sd_hat = model.predict_sd(features(out.verts, out.joints[:, 0], cfg.obj_rot, trans, cfg.obj_index))
+    (grad,) = torch.autograd.grad(sd_hat.sum(), [trans])
+    moves = sf.gradient_moves(cfg.obj_trans.double().numpy(), grad.double().numpy(), step_m)
+    sims = {}
+    for move, t in moves.items():
+        moved = rf.Config(cfg.rot, cfg.betas, cfg.trans, cfg.obj_rot, torch.tensor(t, dtype=torch.float32), cfg.obj_index)
+        sims[move] = label_rows(labels, hand, table, moved, profile, f"grad-{name}-{move}").sd_m
+    res = sf.summarise_moves(rows.sd_m, sims)
+    res["grad_norm_median"] = float(grad.norm(dim=1).median())
+    res["zero_grad_pct"] = 100 * float((grad.norm(dim=1) == 0).float().mean())
+    say(f"  gradient check of {name} ({len(rows)} held-out inputs, {1e3 * step_m:g} mm): SD lower after the descent "
+        f"step {res['descent']['lower_pct']:.1f}%, the ascent {res['ascent']['lower_pct']:.1f}%, a random step "
+        f"{res['random']['lower_pct']:.1f}%; SR {res['descent']['SR_pct']:.1f}% / {res['ascent']['SR_pct']:.1f}% / "
+        f"{res['random']['SR_pct']:.1f}% (as given {100 * float(np.nanmean(rows.sd_m < 0.01)):.1f}%)")
+    return res
 
 
 def fit_stage(args, out: Path, labels, report_path: Path) -> dict:
@@ -255,7 +291,12 @@ def fit_stage(args, out: Path, labels, report_path: Path) -> dict:
             idx = np.arange(min(n_rows or len(bank), len(bank)))
         if variant == "mlp_s":
             paper = DeepSimFeatures(table.geometry, hand.faces, hand.n_verts)
-            f_tr = cached_features(fdir / f"paper-first{len(idx)}.pt", bank.subset(idx), hand, paper, say)
+            # the paper's 4V + 4P features, once for the first PAPER_MAX_LABELS rows (1.7 GB in float16)
+            n_paper = min(len(bank), 200 if args.quick else PAPER_MAX_LABELS)
+            if idx.max() >= n_paper or grasps is not None:
+                raise ValueError(f"the paper's MLP is fitted on the first {n_paper} rows only")
+            f_tr = cached_features(fdir / f"paper-first{n_paper}.pt", bank.subset(np.arange(n_paper)), hand, paper,
+                                   say)[:len(idx)]
             f_ho = cached_features(fdir / "paper-heldout.pt", heldout, hand, paper, say)
             f_val = cached_features(fdir / "paper-validation.pt", val, hand, paper, say)[torch.from_numpy(val_ok)]
             model = make_deepsim("mlp_s", feature_dim(hand.n_verts, len(table.geometry[0].points)),
@@ -266,7 +307,7 @@ def fit_stage(args, out: Path, labels, report_path: Path) -> dict:
             model = make_surrogate(variant, near.n_points, near.k_hand, **kw)
             lr = 1e-3
         n = len(idx)
-        steps = steps or (20 if args.quick else int(np.clip(8 * n / 512, 800, 4000)))
+        steps = steps or (10 if args.quick else int(np.clip(8 * n / 512, 800, 4000)))
         say(f"  fit {name}: {variant} on {n} labels of {len(np.unique(bank.grasp[idx]))} grasps, {steps} steps")
         res = sf.fit(model, f_tr, bank_sd[torch.from_numpy(idx)], steps, lr=lr, val=(f_val, val_sd),
                      eval_every=max(10, steps // 8), say=say)
@@ -286,29 +327,120 @@ def fit_stage(args, out: Path, labels, report_path: Path) -> dict:
         torch.save({"variant": variant, "options": kw, "deepsim": model.state_dict()}, fdir.parent / f"model-{name}.pt")
         return r
 
-    sizes = [s for s in ((200, 600) if args.quick else (10_000, 30_000, 100_000, 300_000, 500_000)) if s <= len(bank)]
-    if len(bank) > (sizes[-1] if sizes else 0) * 1.05:
+    sizes = [s for s in ((200, 400) if args.quick else (10_000, 30_000, 100_000, 300_000, 500_000)) if s <= len(bank)]
+    if len(paths) == n_chunks and len(bank) > (sizes[-1] if sizes else 0) * 1.05:  # the whole bank, once complete
         sizes.append(len(bank))
     for n in sizes:
         run_fit(f"point-{n}", "point", n)
         run_fit(f"summary-{n}", "summary", n)
-    for n in [s for s in sizes if s <= (600 if args.quick else 100_000)]:
-        run_fit(f"mlp_s-{n}", "mlp_s", n, steps=(20 if args.quick else int(np.clip(4 * n / 512, 400, 1200))))
+    for n in [s for s in sizes if s <= (200 if args.quick else PAPER_MAX_LABELS)]:
+        run_fit(f"mlp_s-{n}", "mlp_s", n, steps=(10 if args.quick else int(np.clip(4 * n / 512, 400, 1200))))
     # the ablation, at 100k labels: one choice off at a time
-    ab_n = 600 if args.quick else 100_000
+    ab_n = 400 if args.quick else 100_000
     if len(bank) >= ab_n:
         run_fit(f"point-{ab_n}-no-augment", "point", ab_n, augment=False)
         run_fit(f"point-{ab_n}-sd-head", "point", ab_n, heads="sd")
         run_fit(f"summary-{ab_n}-no-augment", "summary", ab_n, augment=False)
         run_fit(f"summary-{ab_n}-sd-head", "summary", ab_n, heads="sd")
     # distinct grasps at a fixed label count
-    fix_n = 300 if args.quick else 50_000
-    for g in ((6, 12, 16) if args.quick else (1000, 3000, 10000)):
+    fix_n = 200 if args.quick else 50_000
+    for g in ((8, 16) if args.quick else (1000, 3000, 10000)):
         if bank.grasp.max() + 1 >= g:
             run_fit(f"point-{fix_n}-g{g}", "point", fix_n, grasps=g)
     report["fits"] = fits
+    # does the gradient point the right way? the best near-field fit and the paper's, at their largest size
+    grads = json.loads((out / "gradient.json").read_text()) if (out / "gradient.json").is_file() else {}
+    for family in ("point", "summary", "mlp_s"):
+        done = [k for k, v in fits.items() if v["variant"] == family and not v["options"] and "-g" not in k]
+        if not done or (len(paths) < n_chunks and family != "mlp_s"):
+            continue
+        name = max(done, key=lambda k: fits[k]["labels"])
+        if name in grads:
+            continue
+        grads[name] = gradient_check(name, fdir.parent / f"model-{name}.pt", hand, table, heldout.subset(
+            np.arange(n_first)), labels, train_profile, 0.002, args.quick)
+        (out / "gradient.json").write_text(json.dumps(grads, indent=1))
+    report["gradient"] = grads
     report["fit_stage_s"] = time.perf_counter() - t_start
     return report
+
+
+NAMES = {"point": "near-field PointNet", "summary": "contact-summary MLP", "mlp_s": "paper's MLP+S"}
+
+
+def curve(fits: dict, variant: str) -> list[tuple[int, dict]]:
+    """(labels, fit) of a variant's learning curve against labels: plain options, the bank as it grows."""
+    return sorted((v["labels"], v) for k, v in fits.items() if v["variant"] == variant and not v["options"]
+                  and "-g" not in k)
+
+
+def plot(fit: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fits, const = fit["fits"], fit["constant"]
+    floor = fit.get("floor", {}).get("object", {}).get("floor_mm")
+    fig, ax = plt.subplots(1, 3, figsize=(16, 4.6))
+    for variant, colour in (("point", "C0"), ("summary", "C1"), ("mlp_s", "C2")):
+        c = curve(fits, variant)
+        if not c:
+            continue
+        x = [n for n, _ in c]
+        ax[0].plot(x, [v["heldout"]["AE_mm"] for _, v in c], "o-", color=colour, label=NAMES[variant])
+        ax[0].plot(x, [v["train_AE_mm"] for _, v in c], ":", color=colour, lw=1)
+        ax[1].plot(x, [v["heldout"]["balanced_acc_pct"] for _, v in c], "o-", color=colour, label=NAMES[variant])
+        ax[1].plot(x, [100 * v["heldout"]["auc"] for _, v in c], "s--", color=colour, lw=1)
+    ax[0].axhline(const["AE_mm"], color="k", ls="--", lw=1, label=f"one constant ({const['AE_mm']:.1f} mm)")
+    ax[0].axhline(const["AE_mm"] / 2, color="grey", ls="-.", lw=1, label="target: half the constant")
+    if floor:
+        ax[0].axhline(floor, color="r", ls="--", lw=1, label=f"jitter floor ({floor:.2f} mm)")
+        ax[0].axhline(4 * floor, color="r", ls=":", lw=1, label="4x the floor")
+    ax[0].set(xscale="log", xlabel="training labels", ylabel="per-sample AE on held-out grasps (mm)",
+              title="error against labels (dotted: training error)")
+    ax[0].legend(fontsize=8)
+    ax[1].axhline(80, color="grey", ls="-.", lw=1)
+    ax[1].axhline(90, color="grey", ls=":", lw=1)
+    ax[1].set(xscale="log", xlabel="training labels", ylabel="%", ylim=(45, 100),
+              title="balanced accuracy (solid; target 80) and ROC AUC x 100 (dashed; target 90)")
+    ax[1].legend(fontsize=8)
+    g = sorted((v["grasps"], v) for k, v in fits.items() if "-g" in k)
+    if g:
+        ax[2].plot([n for n, _ in g], [v["heldout"]["AE_mm"] for _, v in g], "o-", color="C0",
+                   label=f"{NAMES['point']}, {g[0][1]['labels']} labels")
+        ax[2].axhline(const["AE_mm"], color="k", ls="--", lw=1)
+        if floor:
+            ax[2].axhline(floor, color="r", ls="--", lw=1)
+        ax[2].set(xscale="log", xlabel="distinct training grasps", ylabel="per-sample AE (mm)",
+                  title="error against grasps at a fixed label count")
+        ax[2].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def table(fit: dict) -> str:
+    """The figures of every fit, beside the constant and the floor, as a markdown table."""
+    c, fl = fit["constant"], fit.get("floor", {})
+    lines = ["| fit | labels | grasps | AE (mm) | aggregate AE (mm) | balanced acc. (%) | AUC | training AE (mm) | "
+             "AE vs deepsimho-v1, first draw (mm) | s |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for name, v in sorted(fit["fits"].items(), key=lambda kv: (kv[1]["variant"], "-g" in kv[0], bool(kv[1]["options"]),
+                                                               kv[1]["labels"], kv[0])):
+        h = v["heldout"]
+        lines.append(f"| {name} | {v['labels']} | {v['grasps']} | {h['AE_mm']:.2f} | {h['AE_aggregate_mm']:.2f} | "
+                     f"{h['balanced_acc_pct']:.1f} | {h['auc']:.3f} | {v['train_AE_mm']:.2f} | "
+                     f"{v['vs_exact_first_draw']['AE_mm']:.2f} | {v['seconds']:.0f} |")
+    lines.append(f"| one constant ({1e3 * c['constant_m']:.1f} mm) | | | {c['AE_mm']:.2f} | {c['AE_aggregate_mm']:.2f} | "
+                 f"{c['balanced_acc_pct']:.1f} | 0.5 | | | |")
+    for w in ("object", "hand"):
+        if w in fl:
+            lines.append(f"| jitter floor ({w}, k = {fl[w]['k']}) | | | {fl[w]['floor_mm']:.2f} | | "
+                         f"{100 - fl[w]['flip_pct']:.1f} (same side) | | | | |")
+    fe = fit["fast_vs_exact"]
+    lines.append(f"| deepsimho-v1-fast's SD as a predictor of deepsimho-v1's (first draw) | | | {fe['AE_mm']:.2f} | "
+                 f"{fe['AE_aggregate_mm']:.2f} | {fe['balanced_acc_pct']:.1f} | {fe['auc']:.3f} | | | |")
+    return "\n".join(lines)
 
 
 def main() -> None:
@@ -343,8 +475,12 @@ def main() -> None:
             labels = CachedLabeller(pool, LabelCache(out / "labels.sqlite"))
             report["fit"] = fit_stage(args, out, labels, report_path)
         report_path.write_text(json.dumps(report, indent=1))
+        plot(report["fit"], out / "deepsim_learning.png")
+        (out / "deepsim_learning_table.md").write_text(table(report["fit"]) + "\n")
+        print(table(report["fit"]))
         if args.docs:
-            Path(args.docs, "deepsim_learning.json").write_text(json.dumps(report, indent=1))
+            for name in ("deepsim_learning.json", "deepsim_learning.png", "deepsim_learning_table.md"):
+                Path(args.docs, name).write_bytes((out / name).read_bytes())
 
 
 if __name__ == "__main__":

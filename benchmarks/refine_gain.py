@@ -57,8 +57,14 @@ from trainer.label_cache import CachedLabeller, LabelCache  # noqa: E402
 from trainer.pool import PoolOptions, SimPool  # noqa: E402
 
 BASELINE, MAIN = "w/o DeepSim", "with DeepSim (MLP+S)"
-VARIANT_NAMES = {"mlp_s": "MLP+S", "mlp_t": "MLP+T", "mlp_rt": "MLP+RT", "lstm_t": "LSTM+T"}
-KEYS = ("MJE_cm", "SMCE_cm", "CP_pct", "PD_cm", "SD_cm", "SR_pct", "AE_mm")
+VARIANT_NAMES = {"mlp_s": "MLP+S", "mlp_t": "MLP+T", "mlp_rt": "MLP+RT", "lstm_t": "LSTM+T", "point": "PointNet",
+                 "summary": "summary MLP"}
+KEYS = ("MJE_cm", "SMCE_cm", "CP_pct", "PD_cm", "SD_cm", "SR_pct", "AE_mm", "AE_aggregate_mm")
+
+
+def main_name(variant: str, init: str | None) -> str:
+    """The main arm's name: its DeepSim, and whether it started from a bank-trained one."""
+    return f"with DeepSim ({VARIANT_NAMES[variant]}{', bank-trained' if init else ''})"
 
 
 def noise_multiple_only(args, setup, base_rc, out: Path, say) -> None:
@@ -67,7 +73,7 @@ def noise_multiple_only(args, setup, base_rc, out: Path, say) -> None:
     t0 = time.perf_counter()
     big = setup.scaled(args.noise_x)
     rows = {"noisy input": rf.evaluate_arm(big, None, "noisy-x")}
-    warm = rf.warm_up_states(big, [base_rc], out, say)["mlp_s"][0]
+    warm = rf.warm_up_states(big, [base_rc], out, say)[base_rc.variant][0]
     for name, arm in ((BASELINE, "none"), (MAIN, "deepsim")):
         r = rf.run_arm(big, replace(base_rc, arm=arm, seed=args.seeds[0]), warm, say)
         rows[name] = rf.evaluate_arm(big, r, f"x{args.noise_x:g}-{name}")
@@ -103,9 +109,15 @@ def main() -> None:
     ap.add_argument("--tto-num", type=int, default=64, help="held-out inputs for the test-time optimisation")
     ap.add_argument("--skip", nargs="*", default=[], choices=("variants", "fd", "tto", "x3"))
     ap.add_argument("--local-workers", type=int, default=2)
+    ap.add_argument("--main-variant", default="mlp_s", choices=sorted(VARIANT_NAMES),
+                    help="the main arm's DeepSim (a near-field one: point, summary)")
+    ap.add_argument("--deepsim-init", default=None,
+                    help="start the main arm's DeepSim from this bank-trained checkpoint (benchmarks/deepsim_learning.py)")
     ap.add_argument("--x3-only", action="store_true",
                     help="only the main pair at --noise-x times the noise (first seed); writes refine_gain_x3.json")
     args = ap.parse_args()
+    global MAIN
+    MAIN = main_name(args.main_variant, args.deepsim_init)
     if args.quick:
         args.train_num, args.test_num, args.seeds = 24, 24, [0]
         args.warmup_steps, args.joint_steps, args.batch_size, args.tto_num = 4, 4, 6, 3
@@ -116,7 +128,8 @@ def main() -> None:
     hidden = [64, 64, 64, 32, 16, 8] if args.quick else [1024, 1024, 1024, 512, 256, 128]
     base_rc = rf.RefineConfig(batch_size=args.batch_size, warmup_steps=args.warmup_steps, joint_steps=args.joint_steps,
                               lambda_s=args.lambda_s, lr=args.lr, deepsim_hidden=hidden,
-                              sdf_resolution=24 if args.quick else 48, probe_every=2 if args.quick else 10)
+                              sdf_resolution=24 if args.quick else 48, probe_every=2 if args.quick else 10,
+                              variant=args.main_variant, init_checkpoint=args.deepsim_init)
     report = {"config": vars(args), "arms": {}, "stages_s": {}}
     with SimPool(PoolOptions(local_workers=args.local_workers)) as pool:
         pool.wait_for_workers(args.local_workers, 60)
@@ -147,10 +160,12 @@ def main() -> None:
         report["ae_constant_mm"] = 1e3 * float(np.abs(clamped - np.median(clamped)).mean())
         say(f"AE of one constant prediction (the median SD) on the held-out inputs: {report['ae_constant_mm']:.2f} mm")
         marks = (2 * 3 * args.batch_size,) if args.quick else (5000, 20000)
-        variants = ["mlp_s"] + ([] if "variants" in args.skip else ["mlp_t", "mlp_rt", "lstm_t"])
+        others = [] if "variants" in args.skip else [v for v in ("mlp_s", "mlp_t", "mlp_rt", "lstm_t")
+                                                        if v != args.main_variant]
+        variants = [args.main_variant] + others
         t0 = time.perf_counter()
-        states = rf.warm_up_states(setup, [replace(base_rc, variant=v) for v in variants], out, say, marks,
-                                   (ae_cfg, ae_sd))
+        states = rf.warm_up_states(setup, [base_rc] + [replace(base_rc, variant=v, init_checkpoint=None) for v in others],
+                                   out, say, marks, (ae_cfg, ae_sd))
         warm = {v: states[v][0] for v in variants}
         curves = {v: states[v][1] for v in variants}
         report["stages_s"]["warmups"] = time.perf_counter() - t0
@@ -160,14 +175,15 @@ def main() -> None:
         for seed in args.seeds:
             for name, rc in ((BASELINE, replace(base_rc, arm="none", seed=seed)),
                              (MAIN, replace(base_rc, arm="deepsim", seed=seed))):
-                r = rf.run_arm(setup, rc, warm["mlp_s"], say)
+                r = rf.run_arm(setup, rc, warm[args.main_variant], say)
                 runs[name, seed] = (r, rf.evaluate_arm(setup, r, f"{name}-{seed}"))
         report["stages_s"]["main_pair"] = time.perf_counter() - t0  # besides the shared warm-up
         first = args.seeds[0]
         t0 = time.perf_counter()
         for v in variants[1:]:
             name = f"with DeepSim ({VARIANT_NAMES[v]})"
-            r = rf.run_arm(setup, replace(base_rc, arm="deepsim", variant=v, seed=first), warm[v], say)
+            r = rf.run_arm(setup, replace(base_rc, arm="deepsim", variant=v, seed=first, init_checkpoint=None), warm[v],
+                           say)
             runs[name, first] = (r, rf.evaluate_arm(setup, r, f"{name}-{first}"))
         if "fd" not in args.skip:
             r = rf.run_arm(setup, replace(base_rc, arm="finite_difference", seed=first), None, say)
@@ -179,7 +195,7 @@ def main() -> None:
             t0 = time.perf_counter()
             big = setup.scaled(args.noise_x)
             x3["noisy input"] = rf.evaluate_arm(big, None, "noisy-x")
-            w3 = rf.warm_up_states(big, [base_rc], out, say)["mlp_s"][0]
+            w3 = rf.warm_up_states(big, [base_rc], out, say)[args.main_variant][0]
             for name, rc in ((BASELINE, replace(base_rc, arm="none", seed=first)),
                              (MAIN, replace(base_rc, arm="deepsim", seed=first))):
                 r = rf.run_arm(big, rc, w3, say)
@@ -465,7 +481,8 @@ def figure4(runs, main, base, seed, path: Path) -> dict:
 
 def markdown(report: dict, table: dict) -> str:
     cols = [("MJE_cm", "MJE (cm)"), ("SMCE_cm", "SMCE (cm)"), ("CP_pct", "CP (%)"), ("PD_cm", "PD (cm)"),
-            ("SD_cm", "SD (cm)"), ("SR_pct", "SR (%)"), ("AE_mm", "AE (mm)"), ("n", "n"), ("failed", "failed")]
+            ("SD_cm", "SD (cm)"), ("SR_pct", "SR (%)"), ("AE_mm", "AE (mm)"), ("AE_aggregate_mm", "AE agg. (mm)"),
+            ("n", "n"), ("failed", "failed")]
     lines = ["| arm | " + " | ".join(h for _, h in cols) + " | McNemar p | SR diff 95% |",
              "|---" * (len(cols) + 3) + "|"]
     for name, arm in report["arms"].items():

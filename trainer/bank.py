@@ -23,7 +23,6 @@ contact, PD, final object pose, status). Frames: the OpenCV camera frame, gravit
 
 from __future__ import annotations
 
-import copy
 import time
 from dataclasses import dataclass, fields
 from pathlib import Path

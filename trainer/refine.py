@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import collections
 import copy
+import hashlib
 import time
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -582,12 +583,15 @@ def evaluate_configs(hand, table: ObjectTable, pred: Config, gt: Config, labels,
     m["MJE_cm"], m["SMCE_cm"] = errors_cm(hand, table, pred, gt)
     ok = arrays["status"] == STATUS_OK
     sd = np.where(ok, arrays["displacement"], np.where(arrays["status"] == "error", np.nan, profile.sd_cap_m))
-    m["AE_mm"] = None
+    m["AE_mm"] = m["AE_aggregate_mm"] = None
     if deepsim is not None and ok.any():
         with torch.no_grad():
             f = features(out.verts, out.joints[:, 0], pred.obj_rot, pred.obj_trans, pred.obj_index)
             sd_hat = deepsim.predict_sd(f).numpy()
-        m["AE_mm"] = 1e3 * float(np.abs(sd_hat[ok] - np.minimum(arrays["displacement"][ok], 0.2)).mean())
+        sim = np.minimum(arrays["displacement"][ok], 0.2)
+        m["AE_mm"] = 1e3 * float(np.abs(sd_hat[ok] - sim).mean())  # per sample: what DeepSim is judged by
+        # |mean predicted - mean simulated|: what the paper's 2.70 mm most likely is (docs/deepsim_learning.md)
+        m["AE_aggregate_mm"] = 1e3 * abs(float(sd_hat[ok].mean()) - float(sim.mean()))
     return {**m, "stable": (arrays["stable"] & ok), "sd_m": sd}
 
 
@@ -687,7 +691,8 @@ def warm_up_states(setup: Setup, rcs: list[RefineConfig], cache_dir: Path | None
     configurations and their simulated SDs) after each number of labels in ``ae_at`` and at the end. The
     variants not cached yet warm up together, on one stream of labelled batches."""
     def cache(rc):
-        return None if cache_dir is None else cache_dir / (f"warmup-{rc.variant}-x{setup.noise_scale:g}-"
+        init = "" if not rc.init_checkpoint else "-init" + hashlib.sha256(Path(rc.init_checkpoint).read_bytes()).hexdigest()[:10]
+        return None if cache_dir is None else cache_dir / (f"warmup-{rc.variant}{init}-x{setup.noise_scale:g}-"
                                                            f"{rc.warmup_steps}x{rc.batch_size}.pt")
 
     out = {}
@@ -766,7 +771,8 @@ def evaluate_arm(setup: Setup, r: RefineRun | None, tag: str) -> dict:
 
 
 TABLE = [("MJE_cm", "MJE (cm)"), ("SMCE_cm", "SMCE (cm)"), ("CP_pct", "CP (%)"), ("PD_cm", "PD (cm)"),
-         ("SD_cm", "SD (cm)"), ("SR_pct", "SR (%)"), ("AE_mm", "AE (mm)"), ("n", "n"), ("failed", "failed")]
+         ("SD_cm", "SD (cm)"), ("SR_pct", "SR (%)"), ("AE_mm", "AE (mm)"), ("AE_aggregate_mm", "AE agg"), ("n", "n"),
+         ("failed", "failed")]
 
 
 def format_rows(rows: dict[str, dict]) -> str:

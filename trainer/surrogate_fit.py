@@ -104,11 +104,11 @@ def fit(model, feats: torch.Tensor, sd_m: torch.Tensor, steps: int, batch: int =
         sched.step()
         if val is not None and (step % eval_every == 0 or step == steps):
             ae = scores(predict(model, val[0]), val[1].numpy())["AE_mm"]
-            hist.append({"step": step, "loss": float(loss), "val_AE_mm": ae})
+            hist.append({"step": step, "loss": float(loss.detach()), "val_AE_mm": ae})
             if ae < best[0]:
                 best = (ae, {k: v.detach().clone() for k, v in model.state_dict().items()}, step)
             if say:
-                say(f"    step {step}/{steps}: loss {float(loss):.4f}, validation AE {ae:.2f} mm "
+                say(f"    step {step}/{steps}: loss {float(loss.detach()):.4f}, validation AE {ae:.2f} mm "
                     f"({time.perf_counter() - t0:.0f} s)")
     if best[1] is not None:
         model.load_state_dict(best[1])

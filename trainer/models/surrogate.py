@@ -108,7 +108,7 @@ class NearFieldFeatures:
 
     def __call__(self, hand_verts, root, obj_rot, obj_trans, obj_index) -> torch.Tensor:
         b = hand_verts.shape[0]
-        dev, dt = hand_verts.device, hand_verts.dtype
+        dev = hand_verts.device
         points = torch.stack([self.objects[int(i)].points.to(hand_verts) for i in obj_index])  # (B, P, 3)
         normals = torch.stack([self.normals[int(i)].to(hand_verts) for i in obj_index])
         obj_posed = points @ obj_rot.transpose(1, 2) + obj_trans[:, None]

@@ -1,0 +1,33 @@
+"""The DeepSim learning benchmark's --quick path: every stage runs through real local workers and writes
+its figures (the full run is a benchmark: docs/deepsim_learning.md)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.timeout(600)
+def test_the_quick_path_makes_a_bank_fits_every_surrogate_and_checks_the_gradient(tmp_path):
+    out = tmp_path / "bank"
+    r = subprocess.run([sys.executable, "benchmarks/deepsim_learning.py", "--quick", "--out", str(out)], cwd=ROOT,
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    report = json.loads((out / "deepsim_learning.json").read_text())
+    data, fit = report["data"], report["fit"]
+    assert data["bank"]["labels"] == 16 * 50 and data["floor"]["object"]["n"] > 0
+    assert {"point-400", "summary-400", "mlp_s-200", "point-400-no-augment", "summary-400-sd-head",
+            "point-200-g8", "point-200-g16"} <= set(fit["fits"])
+    for v in fit["fits"].values():
+        assert v["heldout"]["n"] == fit["n_heldout"] and v["heldout"]["AE_mm"] >= 0
+    assert fit["constant"]["auc"] == 0.5 and fit["floor"]["object"]["floor_mm"] >= 0
+    grads = fit["gradient"]
+    assert {"point-400", "summary-400", "mlp_s-200"} <= set(grads)
+    for g in grads.values():
+        assert {"descent", "ascent", "random"} <= set(g) and g["descent"]["n"] > 0
+    assert (out / "deepsim_learning.png").stat().st_size > 10_000
+    assert "| one constant" in (out / "deepsim_learning_table.md").read_text()
