@@ -152,7 +152,7 @@ def data_stage(args, out: Path, labels) -> dict:
     return report
 
 
-PAPER_MAX_LABELS = 100_000  # the paper's MLP reads 8,408 values a row: its features are kept for this many rows
+PAPER_MAX_LABELS = 30_000  # the paper's MLP reads 8,408 values a row: its features are kept for this many rows
 VALIDATION_SEED = 500  # the validation grasps' generator seed: neither the bank's (0) nor the held-out's (1000)
 
 
@@ -225,6 +225,24 @@ def gradient_check(name: str, path: Path, hand, table, rows, labels, profile, st
     return res
 
 
+def paired_ae_difference(pred_a: np.ndarray, pred_b: np.ndarray, sd_m: np.ndarray, cluster: np.ndarray,
+                         n: int = 10000) -> dict:
+    """AE of b minus AE of a on the same inputs (mm), with a 95% bootstrap interval that resamples whole
+    grasps (each held-out grasp has several noise draws, which are not independent)."""
+    ok = np.isfinite(sd_m)
+    s = np.minimum(sd_m[ok], 0.2)
+    ea, eb, c = np.abs(pred_a[ok] - s), np.abs(pred_b[ok] - s), cluster[ok]
+    ids = np.unique(c)
+    da = np.array([(eb[c == i] - ea[c == i]).sum() for i in ids])
+    cnt = np.array([(c == i).sum() for i in ids])
+    rng = np.random.default_rng(0)
+    pick = rng.integers(0, len(ids), (n, len(ids)))
+    boot = 1e3 * da[pick].sum(1) / cnt[pick].sum(1)
+    return {"AE_a_mm": 1e3 * float(ea.mean()), "AE_b_mm": 1e3 * float(eb.mean()),
+            "diff_95": [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))], "n": int(ok.sum()),
+            "grasps": int(len(ids))}
+
+
 def fit_stage(args, out: Path, labels, report_path: Path) -> dict:
     """Learning curves, the ablation and the gradient check (see the module's docstring); each fit's
     result is kept in ``fits.json`` and not redone."""
@@ -280,8 +298,18 @@ def fit_stage(args, out: Path, labels, report_path: Path) -> dict:
         f"AE {c['AE_mm']:.2f} mm, aggregate {c['AE_aggregate_mm']:.2f} mm; floor (object jitters) "
         f"{floor.get('object', {}).get('floor_mm', float('nan')):.2f} mm")
 
-    def run_fit(name, variant, n_rows=None, grasps=None, steps=None, **kw):
+    def run_fit(name, variant, n_rows=None, grasps=None, steps=None, seed=0, **kw):
         if name in fits:
+            saved = fdir.parent / f"model-{name}.pt"
+            if variant != "mlp_s" and not (fdir.parent / f"pred-{name}.npy").is_file() and saved.is_file():
+                model = make_surrogate(variant, near.n_points, near.k_hand, **kw)
+                model.load_state_dict(torch.load(saved, weights_only=True)["deepsim"])
+                np.save(fdir.parent / f"pred-{name}.npy", sf.predict(model, ho_f))
+            if variant != "mlp_s" and "heldout_class_head" not in fits[name] and saved.is_file():  # added later
+                model = make_surrogate(variant, near.n_points, near.k_hand, **kw)
+                model.load_state_dict(torch.load(saved, weights_only=True)["deepsim"])
+                fits[name]["heldout_class_head"] = sf.class_scores(sf.predict_logit(model, ho_f), ho_sd)
+                fits_path.write_text(json.dumps(fits, indent=1))
             return fits[name]
         rng = np.random.default_rng(0)
         if grasps is not None:  # n_rows labels drawn from the rows of the first `grasps` grasps
@@ -310,14 +338,17 @@ def fit_stage(args, out: Path, labels, report_path: Path) -> dict:
         steps = steps or (10 if args.quick else int(np.clip(8 * n / 512, 800, 4000)))
         say(f"  fit {name}: {variant} on {n} labels of {len(np.unique(bank.grasp[idx]))} grasps, {steps} steps")
         res = sf.fit(model, f_tr, bank_sd[torch.from_numpy(idx)], steps, lr=lr, val=(f_val, val_sd),
-                     eval_every=max(10, steps // 8), say=say)
+                     eval_every=max(10, steps // 8), say=say, seed=seed)
         pred = sf.predict(model, f_ho)
+        np.save(fdir.parent / f"pred-{name}.npy", pred)  # per held-out input: the ablation's paired comparison
         r = {"variant": variant, "labels": n, "grasps": int(len(np.unique(bank.grasp[idx]))), "steps": steps,
              "options": {k: v for k, v in kw.items()}, "seconds": res["seconds"], "best_step": res["best_step"],
              "val_AE_mm": res["best_val_AE_mm"], "heldout": sf.scores(pred, ho_sd),
              "heldout_first_draw": sf.scores(pred[:n_first], ho_sd[:n_first]),
              "vs_exact_first_draw": sf.scores(pred[:n_first], exact.sd_m),
              "train_AE_mm": sf.scores(sf.predict(model, f_tr[:20000]), bank.sd_m[idx[:20000]])["AE_mm"]}
+        if hasattr(model, "stable_logit"):  # the class head's side (p > 0.5) instead of the SD head's
+            r["heldout_class_head"] = sf.class_scores(sf.predict_logit(model, f_ho), ho_sd)
         h = r["heldout"]
         say(f"  {name}: held-out AE {h['AE_mm']:.2f} mm (constant {c['AE_mm']:.2f}), aggregate {h['AE_aggregate_mm']:.2f} "
             f"mm, balanced accuracy {h['balanced_acc_pct']:.1f}%, AUC {h['auc']:.3f}; training AE {r['train_AE_mm']:.2f} mm; "
@@ -335,16 +366,27 @@ def fit_stage(args, out: Path, labels, report_path: Path) -> dict:
         run_fit(f"summary-{n}", "summary", n)
     for n in [s for s in sizes if s <= (200 if args.quick else PAPER_MAX_LABELS)]:
         run_fit(f"mlp_s-{n}", "mlp_s", n, steps=(10 if args.quick else int(np.clip(4 * n / 512, 400, 1200))))
-    # the ablation, at 100k labels: one choice off at a time
-    ab_n = 400 if args.quick else 100_000
+    # the ablation, at 30k labels: one choice off at a time
+    ab_n = 400 if args.quick else 30_000
     if len(bank) >= ab_n:
         run_fit(f"point-{ab_n}-no-augment", "point", ab_n, augment=False)
         run_fit(f"point-{ab_n}-sd-head", "point", ab_n, heads="sd")
         run_fit(f"summary-{ab_n}-no-augment", "summary", ab_n, augment=False)
         run_fit(f"summary-{ab_n}-sd-head", "summary", ab_n, heads="sd")
+        run_fit(f"point-{ab_n}-seed1", "point", ab_n, seed=1)  # what a second seed alone changes
+        run_fit(f"summary-{ab_n}-seed1", "summary", ab_n, seed=1)
+        report["ablation"] = {}
+        for base in ("point", "summary"):
+            for other in ("no-augment", "sd-head", "seed1"):
+                a, b = fdir.parent / f"pred-{base}-{ab_n}.npy", fdir.parent / f"pred-{base}-{ab_n}-{other}.npy"
+                if a.is_file() and b.is_file():
+                    d = paired_ae_difference(np.load(a), np.load(b), ho_sd, heldout.grasp)
+                    report["ablation"][f"{base}-{ab_n}-{other}"] = d
+                    say(f"  ablation {base} {other}: AE {d['AE_b_mm'] - d['AE_a_mm']:+.2f} mm against the full model "
+                        f"(95% [{d['diff_95'][0]:+.2f}, {d['diff_95'][1]:+.2f}], grasps resampled)")
     # distinct grasps at a fixed label count
-    fix_n = 200 if args.quick else 50_000
-    for g in ((8, 16) if args.quick else (1000, 3000, 10000)):
+    fix_n = 200 if args.quick else 30_000
+    for g in ((8, 16) if args.quick else (600, 2000, 10000)):
         if bank.grasp.max() + 1 >= g:
             run_fit(f"point-{fix_n}-g{g}", "point", fix_n, grasps=g)
     report["fits"] = fits
@@ -361,6 +403,18 @@ def fit_stage(args, out: Path, labels, report_path: Path) -> dict:
             np.arange(n_first)), labels, train_profile, 0.002, args.quick)
         (out / "gradient.json").write_text(json.dumps(grads, indent=1))
     report["gradient"] = grads
+    # the best near-field surrogate on the whole bank, as the checkpoint deepsim.init_checkpoint takes
+    plain = {k: v for k, v in fits.items() if v["variant"] != "mlp_s" and not v["options"] and "-g" not in k}
+    if plain and len(paths) == n_chunks:
+        top = max(v["labels"] for v in plain.values())
+        best = min((k for k, v in plain.items() if v["labels"] == top), key=lambda k: plain[k]["heldout"]["AE_mm"])
+        d = torch.load(fdir.parent / f"model-{best}.pt", weights_only=True)
+        model = make_surrogate(plain[best]["variant"], near.n_points, near.k_hand)
+        model.load_state_dict(d["deepsim"])
+        path = out / f"deepsim-{plain[best]['variant']}-bank.pt"
+        sf.save_surrogate(path, plain[best]["variant"], model, {"fit": best, **plain[best]})
+        report["best"] = {"fit": best, "checkpoint": str(path)}
+        say(f"best surrogate: {best}, written to {path}")
     report["fit_stage_s"] = time.perf_counter() - t_start
     return report
 
@@ -423,23 +477,25 @@ def plot(fit: dict, path: Path) -> None:
 def table(fit: dict) -> str:
     """The figures of every fit, beside the constant and the floor, as a markdown table."""
     c, fl = fit["constant"], fit.get("floor", {})
-    lines = ["| fit | labels | grasps | AE (mm) | aggregate AE (mm) | balanced acc. (%) | AUC | training AE (mm) | "
-             "AE vs deepsimho-v1, first draw (mm) | s |", "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| fit | labels | grasps | AE (mm) | aggregate AE (mm) | balanced acc. (%) | AUC | balanced acc., class "
+             "head (%) | training AE (mm) | AE vs deepsimho-v1, first draw (mm) | s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, v in sorted(fit["fits"].items(), key=lambda kv: (kv[1]["variant"], "-g" in kv[0], bool(kv[1]["options"]),
                                                                kv[1]["labels"], kv[0])):
         h = v["heldout"]
+        head = f"{v['heldout_class_head']['balanced_acc_pct']:.1f}" if "heldout_class_head" in v else "-"
         lines.append(f"| {name} | {v['labels']} | {v['grasps']} | {h['AE_mm']:.2f} | {h['AE_aggregate_mm']:.2f} | "
-                     f"{h['balanced_acc_pct']:.1f} | {h['auc']:.3f} | {v['train_AE_mm']:.2f} | "
+                     f"{h['balanced_acc_pct']:.1f} | {h['auc']:.3f} | {head} | {v['train_AE_mm']:.2f} | "
                      f"{v['vs_exact_first_draw']['AE_mm']:.2f} | {v['seconds']:.0f} |")
     lines.append(f"| one constant ({1e3 * c['constant_m']:.1f} mm) | | | {c['AE_mm']:.2f} | {c['AE_aggregate_mm']:.2f} | "
-                 f"{c['balanced_acc_pct']:.1f} | 0.5 | | | |")
+                 f"{c['balanced_acc_pct']:.1f} | 0.5 | | | | |")
     for w in ("object", "hand"):
         if w in fl:
             lines.append(f"| jitter floor ({w}, k = {fl[w]['k']}) | | | {fl[w]['floor_mm']:.2f} | | "
-                         f"{100 - fl[w]['flip_pct']:.1f} (same side) | | | | |")
+                         f"{100 - fl[w]['flip_pct']:.1f} (same side) | | | | | |")
     fe = fit["fast_vs_exact"]
     lines.append(f"| deepsimho-v1-fast's SD as a predictor of deepsimho-v1's (first draw) | | | {fe['AE_mm']:.2f} | "
-                 f"{fe['AE_aggregate_mm']:.2f} | {fe['balanced_acc_pct']:.1f} | {fe['auc']:.3f} | | | |")
+                 f"{fe['AE_aggregate_mm']:.2f} | {fe['balanced_acc_pct']:.1f} | {fe['auc']:.3f} | | | | |")
     return "\n".join(lines)
 
 

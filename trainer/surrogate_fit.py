@@ -75,6 +75,21 @@ def constant_scores(train_sd_m: np.ndarray, sd_m: np.ndarray) -> dict:
     return {**out, "constant_m": c}
 
 
+def class_scores(logit: np.ndarray, sd_m: np.ndarray, threshold_m: float = STABLE_THRESHOLD_M) -> dict:
+    """Balanced accuracy of a class head's side (logit > 0: stable) and the ROC AUC of its logit."""
+    ok = np.isfinite(sd_m)
+    stable, pred = np.minimum(sd_m[ok], SD_CLAMP_M) < threshold_m, logit[ok] > 0
+    tpr = float((pred & stable).sum() / max(1, stable.sum()))
+    tnr = float((~pred & ~stable).sum() / max(1, (~stable).sum()))
+    return {"n": int(ok.sum()), "balanced_acc_pct": 50 * (tpr + tnr), "auc": roc_auc(logit[ok], stable)}
+
+
+def predict_logit(model, feats: torch.Tensor, batch: int = 4096) -> np.ndarray:
+    model.eval()
+    with torch.no_grad():
+        return torch.cat([model.stable_logit(feats[i:i + batch].float()) for i in range(0, len(feats), batch)]).numpy()
+
+
 def predict(model, feats: torch.Tensor, batch: int = 4096) -> np.ndarray:
     model.eval()
     with torch.no_grad():
