@@ -286,7 +286,7 @@ def fit_stage(args, out: Path, labels, report_path: Path) -> dict:
 
     fits_path = out / "fits.json"
     fits = json.loads(fits_path.read_text()) if fits_path.is_file() else {}
-    floor = json.loads(report_path.read_text())["data"]["floor"] if report_path.is_file() else {}
+    floor = json.loads(report_path.read_text()).get("data", {}).get("floor", {}) if report_path.is_file() else {}
     report = {"n_bank": len(bank), "n_heldout": int(ho_ok.sum()), "n_validation": len(val_sd),
               "constant": sf.constant_scores(bank.sd_m[bank.group == 1], ho_sd),
               "constant_first_draw": sf.constant_scores(bank.sd_m[bank.group == 1], ho_sd[:n_first]),
@@ -393,7 +393,7 @@ def fit_stage(args, out: Path, labels, report_path: Path) -> dict:
     # does the gradient point the right way? the best near-field fit and the paper's, at their largest size
     grads = json.loads((out / "gradient.json").read_text()) if (out / "gradient.json").is_file() else {}
     for family in ("point", "summary", "mlp_s"):
-        done = [k for k, v in fits.items() if v["variant"] == family and not v["options"] and "-g" not in k]
+        done = [k for k, v in fits.items() if v["variant"] == family and on_curve(k, v)]
         if not done or (len(paths) < n_chunks and family != "mlp_s"):
             continue
         name = max(done, key=lambda k: fits[k]["labels"])
@@ -404,7 +404,7 @@ def fit_stage(args, out: Path, labels, report_path: Path) -> dict:
         (out / "gradient.json").write_text(json.dumps(grads, indent=1))
     report["gradient"] = grads
     # the best near-field surrogate on the whole bank, as the checkpoint deepsim.init_checkpoint takes
-    plain = {k: v for k, v in fits.items() if v["variant"] != "mlp_s" and not v["options"] and "-g" not in k}
+    plain = {k: v for k, v in fits.items() if v["variant"] != "mlp_s" and on_curve(k, v)}
     if plain and len(paths) == n_chunks:
         top = max(v["labels"] for v in plain.values())
         best = min((k for k, v in plain.items() if v["labels"] == top), key=lambda k: plain[k]["heldout"]["AE_mm"])
@@ -422,10 +422,16 @@ def fit_stage(args, out: Path, labels, report_path: Path) -> dict:
 NAMES = {"point": "near-field PointNet", "summary": "contact-summary MLP", "mlp_s": "paper's MLP+S"}
 
 
+def on_curve(name: str, fit: dict) -> bool:
+    """Whether a fit is a point of its variant's learning curve against labels: default options, seed 0,
+    the first rows of the bank (not a grasp-count or ablation fit)."""
+    return not fit["options"] and "-g" not in name and "-seed" not in name
+
+
 def curve(fits: dict, variant: str) -> list[tuple[int, dict]]:
-    """(labels, fit) of a variant's learning curve against labels: plain options, the bank as it grows."""
-    return sorted((v["labels"], v) for k, v in fits.items() if v["variant"] == variant and not v["options"]
-                  and "-g" not in k)
+    """(labels, fit) of a variant's learning curve against labels, by labels."""
+    return sorted(((v["labels"], v) for k, v in fits.items() if v["variant"] == variant and on_curve(k, v)),
+                  key=lambda t: t[0])
 
 
 def plot(fit: dict, path: Path) -> None:
@@ -459,7 +465,7 @@ def plot(fit: dict, path: Path) -> None:
     ax[1].set(xscale="log", xlabel="training labels", ylabel="%", ylim=(45, 100),
               title="balanced accuracy (solid; target 80) and ROC AUC x 100 (dashed; target 90)")
     ax[1].legend(fontsize=8)
-    g = sorted((v["grasps"], v) for k, v in fits.items() if "-g" in k)
+    g = sorted(((v["grasps"], v) for k, v in fits.items() if "-g" in k), key=lambda t: t[0])
     if g:
         ax[2].plot([n for n, _ in g], [v["heldout"]["AE_mm"] for _, v in g], "o-", color="C0",
                    label=f"{NAMES['point']}, {g[0][1]['labels']} labels")
