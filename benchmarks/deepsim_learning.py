@@ -384,6 +384,10 @@ def fit_stage(args, out: Path, labels, report_path: Path) -> dict:
                     report["ablation"][f"{base}-{ab_n}-{other}"] = d
                     say(f"  ablation {base} {other}: AE {d['AE_b_mm'] - d['AE_a_mm']:+.2f} mm against the full model "
                         f"(95% [{d['diff_95'][0]:+.2f}, {d['diff_95'][1]:+.2f}], grasps resampled)")
+    if len(paths) == n_chunks and sizes:  # the ablation's better AE choice, on the whole bank
+        run_fit(f"point-{sizes[-1]}-sd-head", "point", sizes[-1], heads="sd")
+        if args.long_steps:  # the same bank, more optimisation: is the curve's flattening data or compute?
+            run_fit(f"point-{sizes[-1]}-steps{args.long_steps}", "point", sizes[-1], steps=args.long_steps)
     # distinct grasps at a fixed label count
     fix_n = 200 if args.quick else 30_000
     for g in ((8, 16) if args.quick else (600, 2000, 10000)):
@@ -404,7 +408,7 @@ def fit_stage(args, out: Path, labels, report_path: Path) -> dict:
         (out / "gradient.json").write_text(json.dumps(grads, indent=1))
     report["gradient"] = grads
     # the best near-field surrogate on the whole bank, as the checkpoint deepsim.init_checkpoint takes
-    plain = {k: v for k, v in fits.items() if v["variant"] != "mlp_s" and on_curve(k, v)}
+    plain = {k: v for k, v in fits.items() if v["variant"] != "mlp_s" and (on_curve(k, v) or "-steps" in k)}
     if plain and len(paths) == n_chunks:
         top = max(v["labels"] for v in plain.values())
         best = min((k for k, v in plain.items() if v["labels"] == top), key=lambda k: plain[k]["heldout"]["AE_mm"])
@@ -425,7 +429,7 @@ NAMES = {"point": "near-field PointNet", "summary": "contact-summary MLP", "mlp_
 def on_curve(name: str, fit: dict) -> bool:
     """Whether a fit is a point of its variant's learning curve against labels: default options, seed 0,
     the first rows of the bank (not a grasp-count or ablation fit)."""
-    return not fit["options"] and "-g" not in name and "-seed" not in name
+    return not fit["options"] and "-g" not in name and "-seed" not in name and "-steps" not in name
 
 
 def curve(fits: dict, variant: str) -> list[tuple[int, dict]]:
@@ -517,6 +521,8 @@ def main() -> None:
     ap.add_argument("--sdf-resolution", type=int, default=48)
     ap.add_argument("--train-profile", default="deepsimho-v1-fast")
     ap.add_argument("--local-workers", type=int, default=2)
+    ap.add_argument("--long-steps", type=int, default=0,
+                    help="also fit the PointNet on the whole bank for this many steps (default 8 passes, at most 4000)")
     ap.add_argument("--quick", action="store_true", help="a tiny run of every stage (the test suite's)")
     args = ap.parse_args()
     if args.quick:

@@ -20,7 +20,8 @@ def test_the_quick_path_makes_a_bank_fits_every_surrogate_and_checks_the_gradien
     report = json.loads((out / "deepsim_learning.json").read_text())
     data, fit = report["data"], report["fit"]
     assert data["bank"]["labels"] == 16 * 50 and data["floor"]["object"]["n"] > 0
-    assert {"point-400", "point-800", "summary-800", "mlp_s-200", "point-400-no-augment", "summary-400-sd-head",
+    assert {"point-400", "point-800", "summary-800", "point-800-sd-head", "mlp_s-200", "point-400-no-augment",
+            "summary-400-sd-head",
             "point-200-g8", "point-200-g16"} <= set(fit["fits"])
     for v in fit["fits"].values():
         assert v["heldout"]["n"] == fit["n_heldout"] and v["heldout"]["AE_mm"] >= 0

@@ -3,7 +3,7 @@ symmetry, a two-headed output.
 
 What the label depends on is the contact: which hand vertices touch or enter the object, where they are
 relative to the object's origin and to gravity, and which way the surfaces face there. The paper's MLP
-reads all 4V + 4P raw values at once and, at 10^4-10^5 labels, memorises them (docs/deepsim_learning.md).
+reads all 4V + 4P raw values at once and stays near a constant's error at 10^4 labels (docs/deepsim_learning.md).
 These surrogates read the near field instead:
 
 - :class:`NearFieldFeatures`: the ``k_hand`` hand vertices nearest the object (by the object's signed
@@ -11,12 +11,14 @@ These surrogates read the near field instead:
   the object's origin, its distance to the other surface (linear in the near field and a fine tanh code of
   the first millimetres), its outward surface normal and a flag (hand or object); plus per sample the hand
   root relative to the object, soft counts of the hand vertices within 5 mm and inside, and the object's
-  identity. Positions stay in the camera frame's orientation, so gravity is +y for the network. Every
+  extents and volume (no identity: a surrogate runs on objects it was not trained on). Positions stay
+  in the camera frame's orientation, so gravity is +y for the network. Every
   value is differentiable in the hand vertices and the object pose (the choice of the nearest points is
   not: it is piecewise constant).
 - The symmetry: SD does not change when the whole configuration turns about the gravity axis (or moves:
   positions are relative to the object already). Training turns every sample's features by a random
-  angle about +y (``augment``): exact for the physics, checked against the simulator in the tests.
+  angle about +y (``augment``): exact in physics, and in floats for the training profile to the
+  stable side and to 1 mm for 98% of grasps (docs/facts.md, tests/test_surrogate.py).
 - :class:`PointSD` (``point``): a PointNet over the near-field points (a shared per-point MLP, max and
   mean pooled) with the per-sample values, then a head with two outputs: the log of SD + 1 mm (L1, so the
   conditional median, which is what a per-sample absolute error rewards) and the logit of "stable"
