@@ -41,9 +41,11 @@ from trainer.batches import ObjectTable  # noqa: E402
 from trainer.data.synth import DEFAULT_OBJECTS  # noqa: E402
 from trainer.hand import load_hand  # noqa: E402
 from trainer.label_cache import CachedLabeller, LabelCache  # noqa: E402
+from trainer.models.deepsim import HIDDEN  # noqa: E402
 from trainer.pool import PoolOptions, SimPool  # noqa: E402
 
 JITTER_TRANS_M = 0.001
+QUICK_HIDDEN = [64, 64, 64, 32, 16, 8]  # the paper's MLP, shrunk for --quick
 JITTER_ROT_RAD = 0.01
 
 
@@ -71,7 +73,7 @@ def heldout_setup(out: Path, labels, test_num: int, objects, sdf_resolution: int
 
 
 def label_rows(labels, hand, table, cfg, profile, tag, group=1, grasp=None, scale=1.0) -> bk.BankRows:
-    futures = bk.submit_configs(labels, hand, cfg, table.assets(), hand.topology(), profile, tag)
+    futures = rf.submit_configs(labels, cfg, table.assets(), hand.topology(), profile, tag, hand)
     n = len(cfg)
     grasp = np.arange(n) if grasp is None else grasp
     return bk.rows_of(cfg, np.full(n, group), grasp, np.full(n, scale), [f.result() for f in futures])
@@ -170,9 +172,8 @@ def validation_rows(out: Path, labels, hand, table, noise, profile, num: int, dr
     cfg, group, grasp, scale = bk.chunk_configs(hand, g, bk.BankSpec(noisy=draws, noisy_wide=0, perturbed=0), noise,
                                                 VALIDATION_SEED, 0)
     keep = group == 1
-    cfg = rf.Config(*(getattr(cfg, k)[torch.from_numpy(keep)] for k in
-                      ("rot", "betas", "trans", "obj_rot", "obj_trans", "obj_index")))
-    futures = bk.submit_configs(labels, hand, cfg, table.assets(), hand.topology(), profile, "val")
+    cfg = cfg.select(torch.from_numpy(keep))
+    futures = rf.submit_configs(labels, cfg, table.assets(), hand.topology(), profile, "val", hand)
     rows = bk.rows_of(cfg, group[keep], grasp[keep], scale[keep], [f.result() for f in futures])
     rows.save(path)
     return rows
@@ -198,8 +199,7 @@ def gradient_check(name: str, path: Path, hand, table, rows, labels, profile, st
 
     d = torch.load(path, weights_only=True)
     variant = d["variant"]
-    model = build_deepsim(variant, hand.n_verts, [64, 64, 64, 32, 16, 8] if quick else
-                          [1024, 1024, 1024, 512, 256, 128])
+    model = build_deepsim(variant, hand.n_verts, QUICK_HIDDEN if quick else HIDDEN)
     model.load_state_dict(d["deepsim"])
     model.eval()
     features = deepsim_features(variant, table.geometry, hand.faces, hand.n_verts)
@@ -300,14 +300,13 @@ def fit_stage(args, out: Path, labels, report_path: Path) -> dict:
 
     def run_fit(name, variant, n_rows=None, grasps=None, steps=None, seed=0, **kw):
         if name in fits:
-            saved = fdir.parent / f"model-{name}.pt"
-            if variant != "mlp_s" and not (fdir.parent / f"pred-{name}.npy").is_file() and saved.is_file():
+            # figures added after a fit was made (its predictions, the class head's scores): from its weights
+            saved, pred_path = fdir.parent / f"model-{name}.pt", fdir.parent / f"pred-{name}.npy"
+            missing = not pred_path.is_file() or "heldout_class_head" not in fits[name]
+            if variant != "mlp_s" and missing and saved.is_file():
                 model = make_surrogate(variant, near.n_points, near.k_hand, **kw)
                 model.load_state_dict(torch.load(saved, weights_only=True)["deepsim"])
-                np.save(fdir.parent / f"pred-{name}.npy", sf.predict(model, ho_f))
-            if variant != "mlp_s" and "heldout_class_head" not in fits[name] and saved.is_file():  # added later
-                model = make_surrogate(variant, near.n_points, near.k_hand, **kw)
-                model.load_state_dict(torch.load(saved, weights_only=True)["deepsim"])
+                np.save(pred_path, sf.predict(model, ho_f))
                 fits[name]["heldout_class_head"] = sf.class_scores(sf.predict_logit(model, ho_f), ho_sd)
                 fits_path.write_text(json.dumps(fits, indent=1))
             return fits[name]
@@ -328,7 +327,7 @@ def fit_stage(args, out: Path, labels, report_path: Path) -> dict:
             f_ho = cached_features(fdir / "paper-heldout.pt", heldout, hand, paper, say)
             f_val = cached_features(fdir / "paper-validation.pt", val, hand, paper, say)[torch.from_numpy(val_ok)]
             model = make_deepsim("mlp_s", feature_dim(hand.n_verts, len(table.geometry[0].points)),
-                                 [64, 64, 64, 32, 16, 8] if args.quick else [1024, 1024, 1024, 512, 256, 128])
+                                 QUICK_HIDDEN if args.quick else HIDDEN)
             lr = kw.pop("lr", 1e-4)
         else:
             f_tr, f_ho, f_val = bank_f[idx], ho_f, val_f

@@ -338,8 +338,7 @@ def test_time_optimisation(setup, r, labels, num, quick, say) -> dict:
     from trainer.refine import Config, posed, simulate_configs
 
     n = min(num, len(setup.test))
-    sub = Config(*(x[:n] for x in (setup.noisy_test.rot, setup.noisy_test.betas, setup.noisy_test.trans,
-                                   setup.noisy_test.obj_rot, setup.noisy_test.obj_trans, setup.noisy_test.obj_index)))
+    sub = setup.noisy_test.select(slice(0, n))
     with torch.no_grad():
         verts, root, _ = posed(r, sub)
     objects, topo = setup.table.assets(), setup.hand.topology()

@@ -40,7 +40,7 @@ def world():
     gen = SynthGenerator(copy.deepcopy(hand), table.names, 7, image_size=64)
     g = bk.grasp_arrays(gen, range(50), table.names)
     cfg, *_ = bk.chunk_configs(hand, g, bk.BankSpec(noisy=1, noisy_wide=0, perturbed=0), rf.Noise(), 7, 0)
-    noisy = rf.Config(*(x[50:] for x in (cfg.rot, cfg.betas, cfg.trans, cfg.obj_rot, cfg.obj_trans, cfg.obj_index)))
+    noisy = cfg.select(slice(50, None))
     return hand, table, noisy
 
 

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from protocol import STATUS_OK, SimJob, SimProfile
+from protocol import STATUS_OK, SimProfile
 
 from .algorithm import perturb, step_generator
 from .hand.lbs import axis_angle_to_matrix
@@ -126,8 +126,7 @@ def chunk_configs(hand, g: dict[str, np.ndarray], spec: BankSpec, noise, seed: i
                 t(g["obj_trans"]), torch.tensor(g["obj_index"]))
 
     def rep(k: int) -> Config:
-        idx = torch.arange(n).repeat_interleave(k)
-        return Config(gt.rot[idx], gt.betas[idx], gt.trans[idx], gt.obj_rot[idx], gt.obj_trans[idx], gt.obj_index[idx])
+        return gt.select(torch.arange(n).repeat_interleave(k))
 
     parts, group, grasp, scale = [gt], [np.zeros(n, int)], [g["grasp"]], [np.zeros(n)]
     if spec.noisy:
@@ -153,9 +152,7 @@ def chunk_configs(hand, g: dict[str, np.ndarray], spec: BankSpec, noise, seed: i
         group.append(np.full(n * spec.perturbed, 3))
         grasp.append(np.repeat(g["grasp"], spec.perturbed))
         scale.append(np.zeros(n * spec.perturbed))
-    cfg = Config(*(torch.cat([getattr(p, k) for p in parts]) for k in
-                   ("rot", "betas", "trans", "obj_rot", "obj_trans", "obj_index")))
-    return cfg, np.concatenate(group), np.concatenate(grasp), np.concatenate(scale)
+    return Config.cat(parts), np.concatenate(group), np.concatenate(grasp), np.concatenate(scale)
 
 
 def _scale_noise(base, noisy, k: torch.Tensor):
@@ -179,17 +176,6 @@ def _scale_noise(base, noisy, k: torch.Tensor):
     return Config(hand_rot, base.betas, base.trans + k[:, None] * (noisy.trans - base.trans),
                   rot(base.obj_rot, noisy.obj_rot, True), base.obj_trans + k[:, None] * (noisy.obj_trans - base.obj_trans),
                   base.obj_index)
-
-
-def submit_configs(labels, hand, cfg, objects: list, topology, profile: SimProfile, tag: str) -> list:
-    """Futures of the simulator's results for every configuration of ``cfg``, in order."""
-    with torch.no_grad():
-        verts = hand(cfg.rot, cfg.betas, cfg.trans).verts
-    labels.add_assets(topology, *objects)
-    jobs = [SimJob.of(f"{tag}-{i}", hand_verts=verts[i].double().numpy(), hand=topology,
-                      obj=objects[int(cfg.obj_index[i])].hash, obj_rot=cfg.obj_rot[i].double().numpy(),
-                      obj_trans=cfg.obj_trans[i].double().numpy(), profile=profile) for i in range(len(cfg))]
-    return labels.submit_many(jobs)
 
 
 def rows_of(cfg, group, grasp, scale, results) -> BankRows:
@@ -219,6 +205,8 @@ def build_bank(out: Path, labels, hand, table, noise, profile: SimProfile, num_g
     todo = [c for c, p in enumerate(paths) if not p.is_file()]
     if not todo:
         return paths
+    from .refine import submit_configs
+
     paths[0].parent.mkdir(parents=True, exist_ok=True)
     objects, topology = table.assets(), hand.topology()
     t0, done_labels, pending = time.perf_counter(), 0, None
@@ -249,7 +237,7 @@ def build_bank(out: Path, labels, hand, table, noise, profile: SimProfile, num_g
             if k + 1 < len(todo):
                 next_grasps = ex.submit(_grasps_job, hand_args, table.names, seed, grasp_range(todo[k + 1]))
             cfg, group, grasp, scale = chunk_configs(hand, g, spec, noise, seed, c)
-            futures = submit_configs(labels, hand, cfg, objects, topology, profile, f"bank{seed}-{c}")
+            futures = submit_configs(labels, cfg, objects, topology, profile, f"bank{seed}-{c}", hand)
             if pending is not None:
                 finish(pending)
             pending = (c, cfg, group, grasp, scale, futures)

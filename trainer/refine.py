@@ -138,11 +138,25 @@ class Config:
         return Config(*(x.detach() for x in (self.rot, self.betas, self.trans, self.obj_rot, self.obj_trans)),
                       self.obj_index)
 
+    def select(self, idx) -> "Config":
+        """The configurations ``idx`` (a slice, indices or a boolean mask)."""
+        return Config(*(getattr(self, f.name)[idx] for f in fields(self)))
+
+    @classmethod
+    def cat(cls, parts: list["Config"]) -> "Config":
+        return cls(*(torch.cat([getattr(p, f.name) for p in parts]) for f in fields(cls)))
+
 
 def simulate_configs(labels, cfg: Config, objects: list, topology, profile: SimProfile, tag: str,
                      hand=None, verts: torch.Tensor | None = None, gradient: bool = False):
     """The simulator's results for every configuration of ``cfg`` (``objects[i]`` the asset of object
     index i), in order; ``verts`` if already computed, else from ``hand``."""
+    return [f.result() for f in submit_configs(labels, cfg, objects, topology, profile, tag, hand, verts, gradient)]
+
+
+def submit_configs(labels, cfg: Config, objects: list, topology, profile: SimProfile, tag: str,
+                   hand=None, verts: torch.Tensor | None = None, gradient: bool = False) -> list:
+    """:func:`simulate_configs` without waiting: the futures of the results, in order."""
     if verts is None:
         with torch.no_grad():
             verts = hand(cfg.rot, cfg.betas, cfg.trans).verts
@@ -151,7 +165,7 @@ def simulate_configs(labels, cfg: Config, objects: list, topology, profile: SimP
                       obj=objects[int(cfg.obj_index[i])].hash, obj_rot=cfg.obj_rot[i].double().numpy(),
                       obj_trans=cfg.obj_trans[i].double().numpy(), profile=profile, gradient=gradient)
             for i in range(len(cfg))]
-    return [f.result() for f in labels.submit_many(jobs)]
+    return labels.submit_many(jobs)
 
 
 # ------------------------------------------------------------------------------------------ noise

@@ -23,8 +23,7 @@ import numpy as np
 import torch
 
 from .models.deepsim import SD_CLAMP_M, SimTargets
-
-STABLE_THRESHOLD_M = 0.01
+from .models.surrogate import STABLE_THRESHOLD_M
 
 
 def bank_features(rows, hand, features, batch: int = 256, dtype=torch.float16, progress=None) -> torch.Tensor:

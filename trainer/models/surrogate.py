@@ -39,8 +39,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from protocol import DEEPSIMHO_V1
+
 from ..geometry import vertex_normals
-from .deepsim import SD_CLAMP_M, DeepSimBase, ObjectGeometry, SimTargets, object_sdf_at
+from .deepsim import SD_CLAMP_M, SD_SOFTPLUS_BETA, DeepSimBase, ObjectGeometry, SimTargets, object_sdf_at
 
 POSITION_SCALE = 10.0  # metres -> decimetres: a hand spans about +-1
 DISTANCE_CLIP_M = 0.05
@@ -49,11 +51,11 @@ FINE_DISTANCE_M = 0.003  # tanh(d / 3 mm): resolves the first millimetres of con
 CONTACT_BAND_M = 0.005  # "near" for the soft counts
 POINT_CHANNELS = 9  # position (3), distance linear and fine (2), normal (3), is-hand (1)
 SD_EPS_M = 0.001  # the regression head predicts log(SD + 1 mm)
-STABLE_THRESHOLD_M = 0.01  # the profiles' stable threshold: the class head's label
+STABLE_THRESHOLD_M = DEEPSIMHO_V1.stable_threshold_m  # the class head's label (every profile's threshold)
 NEAR_CANDIDATES = 64  # hand vertices nearest the object that the object side measures against
-
-
-N_GLOBAL = 10
+N_GLOBAL = 10  # per-sample values after the points (NearFieldFeatures)
+K_HAND = 48  # near-field hand vertices a surrogate reads
+K_OBJ = 48  # near-field object points
 
 
 def object_descriptor(geometry: ObjectGeometry) -> torch.Tensor:
@@ -86,7 +88,7 @@ class NearFieldFeatures:
     surrogate trained on one set of objects runs on another."""
 
     def __init__(self, objects: list[ObjectGeometry], hand_faces: torch.Tensor, n_hand_verts: int,
-                 k_hand: int = 48, k_obj: int = 48):
+                 k_hand: int = K_HAND, k_obj: int = K_OBJ):
         self.objects = objects
         self.hand_faces = hand_faces
         self.n_hand_verts = n_hand_verts
@@ -118,14 +120,16 @@ class NearFieldFeatures:
         # hand side: the object's signed distance at every vertex, the k nearest kept
         sd_h = object_sdf_at(hand_verts, obj_rot, obj_trans, obj_index, self.objects)  # (B, V)
         hand_n = vertex_normals(hand_verts, self.hand_faces)
-        kh = min(self.k_hand, hand_verts.shape[1])
-        ih = sd_h.detach().topk(kh, dim=1, largest=False).indices
+        # the hand vertices nearest the object, nearest first: the first k_hand are the hand's points, the
+        # first NEAR_CANDIDATES what the object side measures against (an object point near the hand is
+        # near one of those)
+        order = sd_h.detach().topk(min(max(self.k_hand, NEAR_CANDIDATES), hand_verts.shape[1]), dim=1,
+                                   largest=False).indices
+        ih = order[:, :self.k_hand]
         take = lambda x, i: x.gather(1, i[..., None].expand(-1, -1, x.shape[-1]))  # noqa: E731
         h_pos, h_d, h_n = take(hand_verts, ih), sd_h.gather(1, ih), take(hand_n, ih)
-        # object side: each surface point's distance to the nearest of the hand vertices nearest the object
-        # (NEAR_CANDIDATES of them: an object point near the hand is near one of those), the k nearest kept
-        cand = take(hand_verts, sd_h.detach().topk(min(NEAR_CANDIDATES, hand_verts.shape[1]), dim=1,
-                                                     largest=False).indices)
+        # object side: each surface point's distance to the nearest candidate, the k_obj nearest kept
+        cand = take(hand_verts, order[:, :NEAR_CANDIDATES])
         with torch.no_grad():  # which candidate is nearest: |q|^2 - 2 q.c + |c|^2 by one batched product
             d2 = (cand ** 2).sum(-1)[:, None] - 2 * obj_posed @ cand.transpose(1, 2)
             nearest = d2.argmin(-1)  # (B, P)
@@ -196,17 +200,20 @@ class _TwoHeaded(DeepSimBase):
                 last.bias[0] = math.log(0.02 + SD_EPS_M)
                 last.bias[1] = math.log(0.2 / 0.8)
 
-    def predict_sd(self, features):
-        y = self.outputs(features)[:, 0]
+    def _sd(self, y: torch.Tensor) -> torch.Tensor:
+        """SD (m, never negative) from the first output."""
         if self.heads == "sd":
-            return F.softplus(y, beta=100.0)
-        return (torch.exp(y.clamp(max=math.log(1.0))) - SD_EPS_M).clamp(min=0.0)
+            return F.softplus(y, beta=SD_SOFTPLUS_BETA)
+        return (torch.exp(y.clamp(max=0.0)) - SD_EPS_M).clamp(min=0.0)  # at most 1 m
+
+    def predict_sd(self, features):
+        return self._sd(self.outputs(features)[:, 0])
 
     def stable_logit(self, features) -> torch.Tensor:
         """(B,) the class head's logit of "stable" (the SD head's side where heads="sd")."""
         y = self.outputs(features)
         if self.heads == "sd":
-            return (STABLE_THRESHOLD_M - F.softplus(y[:, 0], beta=100.0)) * 1000.0
+            return (STABLE_THRESHOLD_M - self._sd(y[:, 0])) * 1000.0
         return y[:, 1]
 
     def loss(self, features, targets: SimTargets):
@@ -216,7 +223,7 @@ class _TwoHeaded(DeepSimBase):
         sd = targets.displacement_m.clamp(max=SD_CLAMP_M)
         y = self.outputs(features)
         if self.heads == "sd":
-            return F.l1_loss(F.softplus(y[:, 0], beta=100.0), sd)
+            return F.l1_loss(self._sd(y[:, 0]), sd)
         reg = F.l1_loss(y[:, 0], torch.log(sd + SD_EPS_M))
         stable = (sd < STABLE_THRESHOLD_M).to(y.dtype)
         cls = F.binary_cross_entropy_with_logits(y[:, 1], stable, pos_weight=torch.tensor(self.pos_weight, device=y.device))
@@ -291,8 +298,6 @@ class SummarySD(_TwoHeaded):
 
 
 NEAR_FIELD_VARIANTS = ("point", "summary")
-K_HAND = 48  # near-field hand vertices a surrogate reads
-K_OBJ = 48  # near-field object points
 
 
 def make_surrogate(variant: str, n_points: int = K_HAND + K_OBJ, k_hand: int = K_HAND, **kw) -> _TwoHeaded:
@@ -318,7 +323,7 @@ def deepsim_features(variant: str, objects: list[ObjectGeometry], hand_faces: to
     from .deepsim import DeepSimFeatures
 
     if variant in NEAR_FIELD_VARIANTS:
-        return NearFieldFeatures(objects, hand_faces, n_hand_verts, K_HAND, K_OBJ)
+        return NearFieldFeatures(objects, hand_faces, n_hand_verts)
     return DeepSimFeatures(objects, hand_faces, n_hand_verts)
 
 
