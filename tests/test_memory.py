@@ -44,5 +44,7 @@ def test_worker_memory_is_flat_over_thousands_of_jobs_from_many_clients(tmp_path
     for name, mib in (("worker", worker_mib), ("router", router_mib)):
         after = np.array(mib[WARM_UP:])
         slope = np.polyfit(x, after, 1)[0]  # MiB per client (100 jobs)
-        # The leak grew each by 5-20 MiB per client; allocator noise is well under 0.1 MiB per client.
-        assert slope < 0.1 and after[-1] - after[0] < 3.0, f"{name} RSS grows: {np.round(mib, 1).tolist()} MiB"
+        # The leak grew each by 5-20 MiB per client. Without it the allocator still rises in steps while its
+        # heap settles: up to 0.17 MiB per client and 5 MiB over these 20 clients on CI's machine, flat on
+        # others. The bounds sit 4-6x above that noise and 5x below the smallest leak seen.
+        assert slope < 1.0 and after[-1] - after[0] < 20.0, f"{name} RSS grows: {np.round(mib, 1).tolist()} MiB"
