@@ -1,4 +1,4 @@
-"""The refinement benchmark's pieces (trainer/refine.py) against known answers, and the benchmark end to end."""
+"""The refinement benchmark's pieces (trainer/refine/) against known answers, and the benchmark end to end."""
 
 import json
 import subprocess

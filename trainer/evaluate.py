@@ -35,8 +35,9 @@ from protocol import DEFAULT_PROFILE_NAME, HandTopology, SimJob, SimProfile, get
 from .batches import ObjectTable, make_batch
 from .config import REAL_DATA_KINDS
 from .objects.ids import resolve_name
-
-PREDICTION_KEYS = ("hand_verts", "hand_faces", "hand_parts", "obj_name", "obj_rot", "obj_trans")
+from .predictions import data_kind as predictions_kind  # noqa: F401  (the command line reads both from here)
+from .predictions import check_predictions, load_predictions, object_table
+from .predictions import topology as predictions_topology
 
 TABLE_KEYS = [("MJE_cm", "MJE (cm)"), ("MCE_cm", "MCE (cm)"), ("SMCE_cm", "SMCE (cm)"), ("CP_pct", "CP (%)"),
               ("PD_cm", "PD (cm)"), ("SD_cm", "SD (cm)"), ("SR_pct", "SR (%)"), ("AE_mm", "AE (mm)"), ("n", "n"),
@@ -168,21 +169,6 @@ def is_real_data(kind: str | None, obj_names) -> bool:
     return True
 
 
-def load_predictions(path: str | Path) -> dict[str, np.ndarray]:
-    """A PREDICTIONS.npz file's arrays (see the module docstring); ValueError naming a missing one."""
-    with np.load(path, allow_pickle=False) as d:
-        pred = {k: d[k] for k in d.files}
-    for k in PREDICTION_KEYS:
-        if k not in pred:
-            raise ValueError(f"{path}: missing array {k!r}")
-    return pred
-
-
-def predictions_kind(pred: dict) -> str | None:
-    """The data set kind a predictions file names (``data_kind``), or None."""
-    return str(pred["data_kind"]) if "data_kind" in pred else None
-
-
 def evaluate_checkpoint(checkpoint, pool, data: str | None = None, split: str | None = None,
                         save_predictions: str | None = None, *, ycb_root: str | None = None,
                         procedural_objects: bool = False) -> tuple[dict, dict]:
@@ -210,8 +196,8 @@ def evaluate_checkpoint(checkpoint, pool, data: str | None = None, split: str | 
     metrics["AE_mm"] = deepsim_error(tr.deepsim, tr.features(table), table, pred, results)
     pred["sim_displacement_m"] = scored_sd(results, get_profile(cfg.pool.profile))
     if save_predictions:
-        np.savez(save_predictions, **pred, hand_faces=tr.hand.faces.cpu().numpy(),
-                 hand_parts=tr.hand.parts.cpu().numpy(),
+        topo = tr.hand.topology()
+        np.savez(save_predictions, **pred, hand_faces=topo.faces, hand_parts=topo.parts, hand_rest_verts=topo.rest_verts,
                  data_kind=np.array(cfg.data.kind))
     return metrics, pred
 
@@ -220,9 +206,9 @@ def evaluate_predictions(predictions, pool, profile_name: str = DEFAULT_PROFILE_
                          ycb_root: str | None = None) -> dict:
     """The table for a PREDICTIONS.npz file (a path, or its :func:`load_predictions` arrays), simulated
     through ``pool``, against the real models under ``ycb_root`` or, without one, the procedural objects."""
-    pred = predictions if isinstance(predictions, dict) else load_predictions(predictions)
-    table = ObjectTable(sorted({str(n) for n in pred["obj_name"]}), ycb_root)
-    topology = HandTopology(pred["hand_faces"], pred["hand_parts"])
+    pred = check_predictions(predictions) if isinstance(predictions, dict) else load_predictions(predictions)
+    table = object_table(pred, ycb_root)
+    topology = predictions_topology(pred)
     pool.add_assets(topology, *table.assets())
     results = simulate(pool, pred, topology, table, get_profile(profile_name))
     return {**(accuracy_metrics(pred, table) if "joints3d" in pred else {}), **physics(results)}

@@ -66,3 +66,20 @@ def open_pool(args, **over):
 
     check_transport(args)
     return SimPool(pool_options(args, **over))
+
+
+def scoring_objects(real: bool, kind: str | None, ycb_root: str | None, procedural: bool, what: str) -> str | None:
+    """The YCB root to score against (None: the procedural objects), after checking the choice."""
+    if procedural:
+        if real:
+            say(f"warning: {what}: the figures are against procedural look-alike objects, not the real YCB meshes")
+        return None
+    if ycb_root:
+        if not Path(ycb_root).is_dir():
+            raise CliError(f"YCB root {ycb_root}: no such folder (pass --ycb-root DIR or --procedural-objects)")
+        return ycb_root
+    if real:
+        data = f"{kind} data" if kind else "real data (YCB objects, no data_kind)"
+        raise CliError(f"{what}: {data} needs --ycb-root DIR (the real YCB models) or --procedural-objects "
+                       "(score against procedural look-alikes)")
+    return None

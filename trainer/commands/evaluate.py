@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from .common import CliError, add_parser, add_transport_args, check_transport, open_pool, say
+from .common import CliError, add_parser, add_transport_args, check_transport, open_pool, scoring_objects
 
 
 def register(sub) -> None:
@@ -31,23 +31,6 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def _objects(real: bool, kind: str | None, ycb_root: str | None, procedural: bool, what: str) -> str | None:
-    """The YCB root to score against (None: the procedural objects), after checking the choice."""
-    if procedural:
-        if real:
-            say(f"warning: {what}: the figures are against procedural look-alike objects, not the real YCB meshes")
-        return None
-    if ycb_root:
-        if not Path(ycb_root).is_dir():
-            raise CliError(f"YCB root {ycb_root}: no such folder (pass --ycb-root DIR or --procedural-objects)")
-        return ycb_root
-    if real:
-        data = f"{kind} data" if kind else "real data (YCB objects, no data_kind)"
-        raise CliError(f"{what}: {data} needs --ycb-root DIR (the real YCB models) or --procedural-objects "
-                       "(score against procedural look-alikes)")
-    return None
-
-
 def run(args) -> int:
     from .. import evaluate as ev
 
@@ -58,12 +41,15 @@ def run(args) -> int:
 
             tr = load_trained(Path(args.checkpoint), args.device)
             kind = tr.cfg.data.kind
-            ycb_root = _objects(kind in ev.REAL_DATA_KINDS, kind, args.ycb_root or tr.cfg.data.ycb_root,
+            ycb_root = scoring_objects(kind in ev.REAL_DATA_KINDS, kind, args.ycb_root or tr.cfg.data.ycb_root,
                                 args.procedural_objects, args.checkpoint)
         else:
+            from ..predictions import check_objects
+
             pred = ev.load_predictions(args.predictions)
+            check_objects(pred, args.predictions)
             kind = ev.predictions_kind(pred)
-            ycb_root = _objects(ev.is_real_data(kind, pred["obj_name"]), kind, args.ycb_root,
+            ycb_root = scoring_objects(ev.is_real_data(kind, pred["obj_name"]), kind, args.ycb_root,
                                 args.procedural_objects, args.predictions)
     except (FileNotFoundError, ValueError, KeyError) as exc:
         raise CliError(str(exc)) from None
