@@ -227,8 +227,8 @@ def main() -> None:
                              "sr_diff_95": rf.bootstrap_sr_diff(base_flags[seed], m["stable"])}
     a = np.concatenate([base_flags[s] for s in args.seeds])
     b = np.concatenate([runs[MAIN, s][1]["stable"] for s in args.seeds])
-    pooled = {**rf.mcnemar(a, b), "sr_diff_95": paired_cluster_bootstrap(base_flags, {s: runs[MAIN, s][1]["stable"]
-                                                                                       for s in args.seeds})}
+    main_flags = {s: runs[MAIN, s][1]["stable"] for s in args.seeds}
+    pooled = {**rf.mcnemar(a, b), "sr_diff_95": rf.paired_cluster_bootstrap(base_flags, main_flags)}
     print()
     print(rf.format_rows(table))
     print()
@@ -298,15 +298,6 @@ def main() -> None:
 def mean_of(ms, k):
     v = [m[k] for m in ms if m.get(k) is not None]
     return float(np.mean(v)) if v else None
-
-
-def paired_cluster_bootstrap(base: dict, other: dict, n: int = 10000) -> list[float]:
-    """95% interval of the SR difference over samples, every seed's pair of a sample kept together."""
-    a = np.stack([base[s] for s in base]).astype(float)  # (seeds, N)
-    b = np.stack([other[s] for s in base]).astype(float)
-    idx = np.random.default_rng(0).integers(0, a.shape[1], (n, a.shape[1]))
-    d = 100 * (b[:, idx].mean((0, 2)) - a[:, idx].mean((0, 2)))
-    return [float(np.percentile(d, 2.5)), float(np.percentile(d, 97.5))]
 
 
 def targets(table: dict, seeds, pooled) -> dict:

@@ -29,7 +29,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -43,19 +42,6 @@ from trainer.refine import experiment as rx  # noqa: E402
 from trainer.refine.search import SearchOptions, refine_predictions  # noqa: E402
 
 CORES = (8, 32, 128)
-
-
-def predictions_of(setup, noisy, gt) -> dict:
-    """A PREDICTIONS dict of configurations (trainer/predictions.py), with the ground truth."""
-    hand = setup.hand
-    with torch.no_grad():
-        out, g = hand(noisy.rot, noisy.betas, noisy.trans), hand(gt.rot, gt.betas, gt.trans)
-    topo = hand.topology()
-    return dict(hand_verts=out.verts.double().numpy(), joints3d=out.joints.double().numpy(), hand_faces=topo.faces,
-                hand_parts=topo.parts, hand_rest_verts=topo.rest_verts,
-                obj_name=np.array(setup.table.names)[noisy.obj_index.numpy()], obj_rot=noisy.obj_rot.double().numpy(),
-                obj_trans=noisy.obj_trans.double().numpy(), gt_joints3d=g.joints.double().numpy(),
-                gt_obj_rot=gt.obj_rot.double().numpy(), gt_obj_trans=gt.obj_trans.double().numpy())
 
 
 def run_one(setup, labels, pred, opts, workers: int, say) -> dict:
@@ -128,13 +114,23 @@ def main() -> None:
                            DEFAULT_OBJECTS[:4] if args.quick else DEFAULT_OBJECTS, get_profile("deepsimho-v1-fast"),
                            get_profile("deepsimho-v1"), say, 24 if args.quick else 48)
         say(f"{len(setup.test)} held-out ground-truth-stable grasps; noise {json.dumps(setup.noise.to_dict())}")
-        for k, seed in enumerate(args.seeds):
-            gt, noisy = rx.held_out_inputs(setup.test, setup.hand, setup.noise, rx.NOISE_SEED + seed)
-            pred = predictions_of(setup, noisy, gt)
-            for budget in (args.budgets if k == 0 else [args.seed_budget]):
-                opts = SearchOptions(budget=budget, rounds=2 if args.quick else 4, elite=2 if args.quick else 6,
-                                     hand=args.search_hand, seed=seed)
-                rows.append(run_one(setup, labels, pred, opts, args.local_workers, say))
+        # the budget every seed runs first, then the first seed's other budgets: the main figure comes first
+        plan = [(s, args.seed_budget) for s in args.seeds] + [(args.seeds[0], b) for b in args.budgets
+                                                              if b != args.seed_budget]
+        preds = {}
+        for seed, budget in plan:
+            if seed not in preds:
+                gt, noisy = rx.held_out_inputs(setup.test, setup.hand, setup.noise, rx.NOISE_SEED + seed)
+                preds[seed] = rx.predictions_of(setup, noisy, gt)
+            opts = SearchOptions(budget=budget, rounds=2 if budget <= 16 else 4, hand=args.search_hand, seed=seed)
+            rows.append(run_one(setup, labels, preds[seed], opts, args.local_workers, say))
+            write(args, out, rows, t0)
+    write(args, out, rows, t0, final=True)
+
+
+def write(args, out: Path, rows: list[dict], t0: float, final: bool = False) -> None:
+    """The report so far (after every run: a stopped benchmark keeps what it measured)."""
+    rows = sorted(rows, key=lambda r: (r["seed"], r["budget"]))
     at = [r for r in rows if r["budget"] == args.seed_budget]
     pooled = {"budget": args.seed_budget, "seeds": [r["seed"] for r in at],
               "SR_gain_pts_mean": float(np.mean([r["SR_gain_pts"] for r in at])),
@@ -142,11 +138,12 @@ def main() -> None:
               "SMCE_worse_pct_mean": float(np.mean([100 * (r["SMCE_after_cm"] / r["SMCE_before_cm"] - 1) for r in at]))}
     report = {"config": vars(args), "runs": rows, "pooled": pooled, "wall_s": time.perf_counter() - t0}
     md = table_md(rows)
-    print("\n" + md)
-    print(f"budget {args.seed_budget} over {len(at)} noise seeds: SR +{pooled['SR_gain_pts_mean']:.1f} points"
-          + (f" (sd {pooled['SR_gain_pts_sd']:.1f})" if pooled["SR_gain_pts_sd"] is not None else "")
-          + f", SMCE {pooled['SMCE_worse_pct_mean']:+.1f}%; wall {report['wall_s'] / 60:.1f} min")
-    for d in [out] + ([Path(args.docs)] if args.docs else []):
+    if final:
+        print("\n" + md)
+        print(f"budget {args.seed_budget} over {len(at)} noise seeds: SR +{pooled['SR_gain_pts_mean']:.1f} points"
+              + (f" (sd {pooled['SR_gain_pts_sd']:.1f})" if pooled["SR_gain_pts_sd"] is not None else "")
+              + f", SMCE {pooled['SMCE_worse_pct_mean']:+.1f}%; wall {report['wall_s'] / 60:.1f} min")
+    for d in [out] + ([Path(args.docs)] if args.docs and final else []):
         d.mkdir(parents=True, exist_ok=True)
         (d / "refine_search.json").write_text(json.dumps(report, indent=2, default=float) + "\n")
         (d / "refine_search_table.md").write_text(md)

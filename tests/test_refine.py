@@ -96,3 +96,21 @@ def test_the_benchmark_runs_end_to_end_quickly(tmp_path):
     assert set(report["tto"]) >= {"DeepSim gradient", "FD gradient", "cross-entropy method (simulator)", "n"}
     assert (tmp_path / "refine_gain_fig4.png").stat().st_size > 0 and "McNemar" in p.stdout
     print(f"refine_gain.py --quick: {time.perf_counter() - t0:.0f} s")
+
+
+@pytest.mark.timeout(400)
+def test_the_distillation_benchmark_runs_end_to_end_quickly(tmp_path):
+    """The distilled refiner's arm and the table beside test-time search (benchmarks/refine_distill.py)."""
+    p = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "refine_distill.py"), "--quick", "--out",
+                        str(tmp_path)], capture_output=True, text=True, timeout=390)
+    assert p.returncode == 0, p.stderr[-3000:]
+    report = json.loads((tmp_path / "refine_distill.json").read_text())
+    table = report["table"]
+    assert list(table) == ["noisy input", "w/o DeepSim", "distilled refiner", "test-time search on the input (8)",
+                           "distilled, then test-time search (8)"]
+    d = report["seeds"]["distilled refiner, seed 0"]
+    assert d["labels"] == 6 * 6 * 16 and d["searched"] == 6 * 6  # steps x rows searched x budget
+    assert report["seeds"]["w/o DeepSim, seed 0"]["labels"] == 0
+    # test-time search never loses a stable sample, from the input or from the distilled output
+    assert table["test-time search on the input (8)"]["SR_pct"] >= table["noisy input"]["SR_pct"]
+    assert table["distilled, then test-time search (8)"]["SR_pct"] >= table["distilled refiner"]["SR_pct"]

@@ -31,7 +31,8 @@ def register(sub) -> None:
     p.add_argument("--budget", type=int, default=d.budget, metavar="N",
                    help="simulations per sample under the driving profile, the input's own included")
     p.add_argument("--rounds", type=int, default=d.rounds, help="rounds of the cross-entropy method")
-    p.add_argument("--elite", type=int, default=d.elite, help="candidates each round's next mean comes from")
+    p.add_argument("--elite", type=int, default=None,
+                   help="candidates each round's next mean comes from (default: 3/16 of a round's, at least 2)")
     p.add_argument("--search-hand", action="store_true", help="also move the hand's root and global rotation")
     p.add_argument("--proximity-weight", type=float, default=d.proximity_weight, metavar="W",
                    help="cm of SD that a 1 cm move costs (the cost grows with the move squared)")

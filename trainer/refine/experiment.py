@@ -75,6 +75,28 @@ def bootstrap_sr_diff(a: np.ndarray, b: np.ndarray, n: int = 10000, seed: int = 
     return [float(np.percentile(d, 2.5)), float(np.percentile(d, 97.5))]
 
 
+def paired_cluster_bootstrap(base: dict, other: dict, n: int = 10000) -> list[float]:
+    """95% interval of the SR difference over samples, every seed's pair of a sample kept together."""
+    a = np.stack([base[s] for s in base]).astype(float)  # (seeds, N)
+    b = np.stack([other[s] for s in base]).astype(float)
+    idx = np.random.default_rng(0).integers(0, a.shape[1], (n, a.shape[1]))
+    d = 100 * (b[:, idx].mean((0, 2)) - a[:, idx].mean((0, 2)))
+    return [float(np.percentile(d, 2.5)), float(np.percentile(d, 97.5))]
+
+
+def predictions_of(setup, noisy, gt) -> dict:
+    """A PREDICTIONS dict of configurations (trainer/predictions.py), with the ground truth."""
+    hand = setup.hand
+    with torch.no_grad():
+        out, g = hand(noisy.rot, noisy.betas, noisy.trans), hand(gt.rot, gt.betas, gt.trans)
+    topo = hand.topology()
+    return dict(hand_verts=out.verts.double().numpy(), joints3d=out.joints.double().numpy(), hand_faces=topo.faces,
+                hand_parts=topo.parts, hand_rest_verts=topo.rest_verts,
+                obj_name=np.array(setup.table.names)[noisy.obj_index.numpy()], obj_rot=noisy.obj_rot.double().numpy(),
+                obj_trans=noisy.obj_trans.double().numpy(), gt_joints3d=g.joints.double().numpy(),
+                gt_obj_rot=gt.obj_rot.double().numpy(), gt_obj_trans=gt.obj_trans.double().numpy())
+
+
 def timed(fn, *args, **kw):
     t0 = time.perf_counter()
     out = fn(*args, **kw)

@@ -87,7 +87,7 @@ class RefineConfig:
     """One arm's training: ``arm`` is ``none`` (the accuracy losses alone: "w/o DeepSim"), ``deepsim``
     (Algorithm 1) or ``finite_difference`` (the simulator's own gradient through the object's pose)."""
 
-    arm: str = "deepsim"
+    arm: str = "deepsim"  # none | deepsim | finite_difference | distill (trainer/refine/distill.py)
     variant: str = "mlp_s"
     seed: int = 0
     batch_size: int = 32
@@ -112,6 +112,15 @@ class RefineConfig:
     # beyond float32's range turned the refiner's weights to NaN at the first joint step (every held-out
     # prediction then failed). The raw norms are what Figure 4b plots.
     fd_grad_cap: float = 10.0
+    # distill arm: rows searched per step, the search's simulations per row, rounds and elite, the loss
+    # weight (per metre of corner distance), the buffer's size and the pairs drawn from it per step
+    distill_rows: int = 4
+    distill_budget: int = 32
+    distill_rounds: int = 2
+    distill_elite: int = 4
+    lambda_d: float = 1.0
+    distill_capacity: int = 4096
+    distill_batch: int = 32
     init_checkpoint: str | None = None  # DeepSim's starting weights (a bank-trained surrogate), else random
     sdf_resolution: int = 48
     probe_every: int = 10  # "none" arm: simulate its training predictions every this many steps (Figure 4a)
@@ -153,6 +162,7 @@ class RefineRun:
     grad_norms: list = field(default_factory=list)  # per-sample 6-D stability gradient norms (Figure 4b)
     probe_sd: list = field(default_factory=list)  # (step, simulated SD of the predictions, cm) (Figure 4a)
     device: torch.device = torch.device("cpu")
+    labels_used: int = 0  # simulations the training asked for (the stability term's or the search's)
 
     def __post_init__(self):
         self.cfg = _Sections(self.rc)
@@ -246,6 +256,7 @@ def request(r: RefineRun, step: int, stage: str, batch: _RefineBatch, identity: 
                       obj_trans=p.obj_trans[k].double().numpy(), profile=r.profile, gradient=fd and k < len(batch))
             for k in range(len(p.obj_index))]
     p.futures = r.labels.submit_many(jobs)
+    r.labels_used += len(jobs)
     return p
 
 
@@ -258,11 +269,17 @@ def accuracy(r: RefineRun, pred: Config, gt: Config) -> tuple[torch.Tensor, dict
     return r.rc.lambda_h * hand + r.rc.lambda_o2 * o2, {"hand": hand.item(), "o2": o2.item()}
 
 
-def refiner_update(r: RefineRun, batch: _RefineBatch, labelled: Pending | None) -> dict:
-    """One step of the refiner: the accuracy losses, plus (given labels) the stability term."""
+def refiner_update(r: RefineRun, batch: _RefineBatch, labelled: Pending | None, extra=None) -> dict:
+    """One step of the refiner: the accuracy losses, plus (given labels) the stability term, plus
+    ``extra()``'s (loss or None, figures) if given."""
     rc = r.rc
     pred = refine(r, batch.noisy, batch.inputs)
     loss, row = accuracy(r, pred, batch.gt)
+    if extra is not None:
+        more, info = extra()
+        row.update(info)
+        if more is not None:
+            loss = loss + more
     if labelled is not None:
         n = len(batch)
         sim_sd, gt_ok = group_labels(labelled.results, n)
@@ -351,7 +368,13 @@ def joint(r: RefineRun, start: int, steps: int, on_row=None) -> list[dict]:
     for step in range(start, start + steps):
         idx, gt, noisy = training_batch(r, step)
         batch = _RefineBatch(idx, gt, noisy)
-        if rc.arm == "none":
+        if rc.arm == "distill":
+            from .distill import distill_loss, step_searches
+
+            batch.inputs = refiner_inputs(r, noisy)
+            step_searches(r, step, noisy, batch.inputs, last=step == start + steps - 1)
+            row = {"step": step, **refiner_update(r, batch, None, extra=lambda: distill_loss(r, step))}
+        elif rc.arm == "none":
             row = {"step": step, **refiner_update(r, batch, None)}
             if rc.probe_every and (step - start) % rc.probe_every == 0:
                 with torch.no_grad():

@@ -46,7 +46,7 @@ class SearchOptions:
 
     budget: int = 128  # simulations per sample under the driving profile, the input's own included
     rounds: int = 4
-    elite: int = 6  # candidates the next round's mean and spread come from
+    elite: int | None = None  # candidates the next round's mean and spread come from (None: 3/16 of a round's, >= 2)
     hand: bool = False  # also search the hand's root translation and global rotation
     proximity_weight: float = 1.0  # SD centimetres per centimetre squared of move (see the module docstring)
     lever_m: float = 0.05
@@ -61,14 +61,14 @@ class SearchOptions:
     parallel_chunks: int = 2  # chunks in flight, so that the workers do not wait at the end of a round
 
     def __post_init__(self):
-        for name in ("budget", "rounds", "elite", "chunk", "parallel_chunks"):
+        for name in ("budget", "rounds", "n_elite", "chunk", "parallel_chunks"):
             if getattr(self, name) < 1:
                 raise ValueError(f"search: {name} must be at least 1, got {getattr(self, name)}")
         if self.budget < 2 * self.rounds:
             raise ValueError(f"search: a budget of {self.budget} simulations cannot fill {self.rounds} rounds of at "
                              "least 2 candidates")
-        if self.elite >= self.budget // self.rounds:
-            raise ValueError(f"search: elite ({self.elite}) must be fewer than the candidates per round "
+        if self.n_elite >= self.budget // self.rounds:
+            raise ValueError(f"search: elite ({self.n_elite}) must be fewer than the candidates per round "
                              f"({self.budget // self.rounds})")
         for name in ("proximity_weight", "lever_m", "obj_trans_sigma_m", "obj_rot_sigma_rad", "hand_trans_sigma_m",
                      "hand_rot_sigma_rad"):
@@ -77,6 +77,10 @@ class SearchOptions:
                 raise ValueError(f"search: {name} must be a finite number >= 0, got {v}")
         for name in ("profile", "score_profile"):
             get_profile(getattr(self, name))  # KeyError naming the known profiles
+
+    @property
+    def n_elite(self) -> int:
+        return self.elite if self.elite is not None else max(2, round(3 * self.per_round / 16))
 
     @property
     def dims(self) -> int:
@@ -148,7 +152,7 @@ def sd_cm(results, profile: SimProfile) -> np.ndarray:
 # ------------------------------------------------------------------------------------------ the search
 
 
-class _Simulator:
+class Simulator:
     """Candidates of rows to the labeller, as jobs; counts the simulations and reports progress."""
 
     def __init__(self, labels, rows: Rows, topology: HandTopology, progress=None):
@@ -165,8 +169,9 @@ class _Simulator:
         return [f.result() for f in futures]
 
 
-def _search_chunk(sim: _Simulator, rows_idx: np.ndarray, opts: SearchOptions) -> dict:
-    """The cross-entropy search of the rows ``rows_idx``: their best moves and driving-profile costs."""
+def cem(sim: Simulator, rows_idx: np.ndarray, opts: SearchOptions) -> dict:
+    """The cross-entropy search of the rows ``rows_idx`` under the driving profile alone: their best moves
+    ``d``, costs, the best's stable flags (``drive_stable``) and the inputs' own costs."""
     drive = get_profile(opts.profile)
     n, k, dims = len(rows_idx), opts.per_round, opts.dims
     gens = [np.random.default_rng([opts.seed, int(r), 1]) for r in rows_idx]
@@ -192,7 +197,7 @@ def _search_chunk(sim: _Simulator, rows_idx: np.ndarray, opts: SearchOptions) ->
         # the elite: this round's best candidates and the best seen
         pool_d = np.concatenate([cand, best_d[:, None]], 1)
         pool_c = np.concatenate([cost, best_cost[:, None]], 1)
-        el = np.take_along_axis(pool_d, np.argsort(pool_c, 1)[:, :opts.elite, None], 1)
+        el = np.take_along_axis(pool_d, np.argsort(pool_c, 1)[:, :opts.n_elite, None], 1)
         mu, sigma = el.mean(1), np.maximum(el.std(1), floor)
     return {"rows": rows_idx, "d": best_d, "drive_cost": best_cost, "drive_input_cost": input_cost,
             "drive_stable": best_stable}
@@ -203,10 +208,10 @@ def search(labels, rows: Rows, topology: HandTopology, opts: SearchOptions, prog
     (N, 6 or 12: object translation, object rotation vector, then the hand's), its scores under both
     profiles, and the simulations spent."""
     n = len(rows.verts)
-    sim = _Simulator(labels, rows, topology, progress)
+    sim = Simulator(labels, rows, topology, progress)
     chunks = [np.arange(a, min(a + opts.chunk, n)) for a in range(0, n, opts.chunk)]
     with ThreadPoolExecutor(opts.parallel_chunks) as ex:
-        parts = list(ex.map(lambda c: _search_chunk(sim, c, opts), chunks))
+        parts = list(ex.map(lambda c: cem(sim, c, opts), chunks))
     d = np.concatenate([p["d"] for p in parts])
     drive_cost = np.concatenate([p["drive_cost"] for p in parts])
     drive_input_cost = np.concatenate([p["drive_input_cost"] for p in parts])
