@@ -2,7 +2,7 @@
 benchmark's noisy held-out inputs, against how many simulations it spends.
 
     python benchmarks/refine_search.py [--out out/refine_search] [--grasps-from out/refine] [--docs docs]
-        [--budgets 16 64 128 256] [--seeds 0 1 2] [--seed-budget 128] [--search-hand] [--quick]
+        [--budgets 16 64 120 256] [--seeds 0 1 2] [--seed-budget 120] [--search-hand] [--quick]
 
 1. The held-out grasps of benchmarks/refine_gain.py (seed 1000, the ground-truth-stable ones; read from
    ``--grasps-from`` when that run made them, else made here) and its calibrated noise (MJE 1.12 cm, SMCE
@@ -86,9 +86,10 @@ def main() -> None:
     ap.add_argument("--out", default="out/refine_search")
     ap.add_argument("--grasps-from", default="out/refine", help="a refine_gain.py --out folder whose grasps to reuse")
     ap.add_argument("--docs", default=None)
-    ap.add_argument("--budgets", type=int, nargs="+", default=[16, 64, 128, 256])
+    ap.add_argument("--budgets", type=int, nargs="+", default=[16, 64, 120, 256])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    ap.add_argument("--seed-budget", type=int, default=128, help="the budget of the seeds after the first")
+    ap.add_argument("--seed-budget", type=int, default=120,
+                    help="the budget every seed runs (120 driving + 5 scoring: 125 simulations per sample)")
     ap.add_argument("--test-num", type=int, default=600)
     ap.add_argument("--search-hand", action="store_true")
     ap.add_argument("--local-workers", type=int, default=2)

@@ -106,7 +106,7 @@ def test_the_search_never_returns_worse_gains_stability_and_is_independent_of_ch
     # the objective (SD + proximity, under the scoring profile) is never worse than the input's
     assert (rep["cost_after_cm"] <= rep["cost_before_cm"] + 1e-9).all()
     assert s["lost"] == 0 and s["gained"] >= 1 and s["SR_after_pct"] > s["SR_before_pct"]
-    assert (rep["simulations"] == 16 + 2).all()
+    assert (rep["simulations"] == 16 + 1 + 4).all()  # the budget, then the input and 4 finalists scored
     # the object 50 cm away falls whatever the move: returned bit for bit
     assert rep["kept_input"][-1] or rep["obj_moved_mm"][-1] == 0.0
     for k in ("hand_verts", "obj_rot", "obj_trans", "joints3d"):
@@ -134,7 +134,7 @@ def test_trainer_refine_writes_predictions_that_trainer_evaluate_scores(predicti
     assert p.returncode == 0, p.stderr
     assert "simulations per sample" in p.stdout and "SR" in p.stdout
     refined = load_predictions(out)
-    assert refined["refine_simulations"].tolist() == [10] * N
+    assert refined["refine_simulations"].tolist() == [8 + 1 + 4] * N
     summary = json.loads(out.with_suffix(".json").read_text())
     rows = out.with_suffix(".csv").read_text().splitlines()
     assert len(rows) == N + 1 and rows[0].startswith("row,obj_name,sd_before_m")
@@ -224,7 +224,7 @@ def test_the_search_benchmark_runs_end_to_end_quickly(tmp_path):
     report = json.loads((tmp_path / "refine_search.json").read_text())
     assert [r["seed"] for r in report["runs"]] == [0, 1]
     for r in report["runs"]:
-        assert r["lost"] == 0 and r["SR_after_pct"] >= r["SR_before_pct"] and r["simulations_per_sample"] == 8 + 2
+        assert r["lost"] == 0 and r["SR_after_pct"] >= r["SR_before_pct"] and r["simulations_per_sample"] == 8 + 1 + 4
     assert (tmp_path / "refine_search_table.md").read_text().startswith("| budget |")
 
 

@@ -33,6 +33,8 @@ def register(sub) -> None:
     p.add_argument("--rounds", type=int, default=d.rounds, help="rounds of the cross-entropy method")
     p.add_argument("--elite", type=int, default=None,
                    help="candidates each round's next mean comes from (default: 3/16 of a round's, at least 2)")
+    p.add_argument("--finalists", type=int, default=d.finalists, metavar="K",
+                   help="the driving profile's best candidates that the scoring profile simulates to pick the answer")
     p.add_argument("--search-hand", action="store_true", help="also move the hand's root and global rotation")
     p.add_argument("--proximity-weight", type=float, default=d.proximity_weight, metavar="W",
                    help="cm of SD that a 1 cm move costs (the cost grows with the move squared)")
@@ -61,7 +63,7 @@ def _options(args, profile: str):
     try:
         return SearchOptions(budget=args.budget, rounds=args.rounds, elite=args.elite, hand=args.search_hand,
                              proximity_weight=args.proximity_weight, lever_m=args.lever, profile=profile,
-                             score_profile=args.score_profile, seed=args.seed)
+                             score_profile=args.score_profile, finalists=args.finalists, seed=args.seed)
     except ValueError as exc:
         raise CliError(str(exc).replace("search: ", "--")) from None
 
@@ -129,7 +131,7 @@ def run(args) -> int:
             labels = CachedLabeller(pool, LabelCache(args.label_cache))
         if args.local_workers:  # spread the work over all of them, not over the first one up
             pool.wait_for_workers(args.local_workers, 60)
-        total = n * (opts.rounds * opts.per_round + 2)
+        total = n * (opts.rounds * opts.per_round + 1 + opts.finalists)
         with tqdm(total=total, unit="sim", desc="refine", file=sys.stderr, disable=args.quiet or None) as bar:
             try:
                 refined, report, summary = refine_predictions(pred, labels, table, opts, progress=bar.update)

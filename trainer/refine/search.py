@@ -15,9 +15,12 @@ The search is the cross-entropy method: ``rounds`` rounds of ``budget // rounds`
 Gaussian about the elite mean, the first candidate of the first round the input itself; the elite of a
 round is drawn from its candidates and the best one seen so far. The best candidate seen is the answer,
 so under the profile that drives the search no output costs more than its input. The scoring profile
-(the exact one by default) then simulates the input and the answer once each; where the answer scores
-worse on the objective than the input, the input is kept: no output is worse than its input under the
-profile that reports the result either.
+(the exact one by default) then simulates the input and the ``finalists`` (4) best candidates the search
+saw; the finalist of the lowest scored cost is the answer, and where even it scores worse on the
+objective than the input, the input is kept: no output is worse than its input under the profile that
+reports the result. (The fast profile's stable side differs from the exact one's on about a fifth of the
+poses the search lands on, which sit near the stability threshold: choosing among several finalists
+with the exact profile recovers many of them.)
 
 Every sample's candidates come from its own generator (the seed and its row), so the result does not
 depend on how the rows are split into chunks or how many workers answer. Moves are in the camera frame:
@@ -56,17 +59,20 @@ class SearchOptions:
     hand_rot_sigma_rad: float = 0.03
     profile: str = "deepsimho-v1-fast"  # drives the search
     score_profile: str = "deepsimho-v1"  # scores the input and the answer
+    finalists: int = 4  # the driving profile's best candidates that the scoring profile simulates to choose from
     seed: int = 0
     chunk: int = 32  # rows searched together: each round's candidates of a chunk go out in one submission
     parallel_chunks: int = 2  # chunks in flight, so that the workers do not wait at the end of a round
 
     def __post_init__(self):
-        for name in ("budget", "rounds", "n_elite", "chunk", "parallel_chunks"):
+        for name in ("budget", "rounds", "n_elite", "chunk", "parallel_chunks", "finalists"):
             if getattr(self, name) < 1:
                 raise ValueError(f"search: {name} must be at least 1, got {getattr(self, name)}")
         if self.budget < 2 * self.rounds:
             raise ValueError(f"search: a budget of {self.budget} simulations cannot fill {self.rounds} rounds of at "
                              "least 2 candidates")
+        if self.finalists >= self.budget:
+            raise ValueError(f"search: finalists ({self.finalists}) must be fewer than the budget ({self.budget})")
         if self.n_elite >= self.budget // self.rounds:
             raise ValueError(f"search: elite ({self.n_elite}) must be fewer than the candidates per round "
                              f"({self.budget // self.rounds})")
@@ -171,7 +177,8 @@ class Simulator:
 
 def cem(sim: Simulator, rows_idx: np.ndarray, opts: SearchOptions) -> dict:
     """The cross-entropy search of the rows ``rows_idx`` under the driving profile alone: their best moves
-    ``d``, costs, the best's stable flags (``drive_stable``) and the inputs' own costs."""
+    ``d``, costs, the best's stable flags (``drive_stable``), the inputs' own costs, and the ``finalists``
+    best candidates other than the input (``top_d``, ``top_cost``, ``top_stable``)."""
     drive = get_profile(opts.profile)
     n, k, dims = len(rows_idx), opts.per_round, opts.dims
     gens = [np.random.default_rng([opts.seed, int(r), 1]) for r in rows_idx]
@@ -179,6 +186,7 @@ def cem(sim: Simulator, rows_idx: np.ndarray, opts: SearchOptions) -> dict:
     floor = 0.02 * opts.sigma0()  # the spread never collapses below 2% of the first round's
     best_d, best_cost = np.zeros((n, dims)), np.full(n, np.inf)
     best_stable, input_cost = np.zeros(n, bool), np.full(n, np.nan)
+    seen_d, seen_c, seen_s = [], [], []
     for rnd in range(opts.rounds):
         cand = mu[:, None] + sigma[:, None] * np.stack([g.standard_normal((k, dims)) for g in gens])
         if rnd == 0:
@@ -189,6 +197,9 @@ def cem(sim: Simulator, rows_idx: np.ndarray, opts: SearchOptions) -> dict:
         stable = np.array([r.status == STATUS_OK and bool(r.stable) for r in res]).reshape(n, k)
         if rnd == 0:
             input_cost = cost[:, 0].copy()
+        seen_d.append(cand)
+        seen_c.append(np.where(np.arange(k) == 0, np.inf, cost) if rnd == 0 else cost)  # the input: scored apart
+        seen_s.append(stable)
         arg = cost.argmin(1)
         better = cost[np.arange(n), arg] < best_cost
         best_cost = np.where(better, cost[np.arange(n), arg], best_cost)
@@ -199,8 +210,11 @@ def cem(sim: Simulator, rows_idx: np.ndarray, opts: SearchOptions) -> dict:
         pool_c = np.concatenate([cost, best_cost[:, None]], 1)
         el = np.take_along_axis(pool_d, np.argsort(pool_c, 1)[:, :opts.n_elite, None], 1)
         mu, sigma = el.mean(1), np.maximum(el.std(1), floor)
+    seen_d, seen_c, seen_s = np.concatenate(seen_d, 1), np.concatenate(seen_c, 1), np.concatenate(seen_s, 1)
+    top = np.argsort(seen_c, 1, kind="stable")[:, :opts.finalists]
     return {"rows": rows_idx, "d": best_d, "drive_cost": best_cost, "drive_input_cost": input_cost,
-            "drive_stable": best_stable}
+            "drive_stable": best_stable, "top_d": np.take_along_axis(seen_d, top[..., None], 1),
+            "top_cost": np.take_along_axis(seen_c, top, 1), "top_stable": np.take_along_axis(seen_s, top, 1)}
 
 
 def search(labels, rows: Rows, topology: HandTopology, opts: SearchOptions, progress=None) -> dict:
@@ -212,25 +226,24 @@ def search(labels, rows: Rows, topology: HandTopology, opts: SearchOptions, prog
     chunks = [np.arange(a, min(a + opts.chunk, n)) for a in range(0, n, opts.chunk)]
     with ThreadPoolExecutor(opts.parallel_chunks) as ex:
         parts = list(ex.map(lambda c: cem(sim, c, opts), chunks))
-    d = np.concatenate([p["d"] for p in parts])
-    drive_cost = np.concatenate([p["drive_cost"] for p in parts])
-    drive_input_cost = np.concatenate([p["drive_input_cost"] for p in parts])
-    drive_stable = np.concatenate([p["drive_stable"] for p in parts])
-    # the scoring profile: the input and the answer once each (one submission: the pool spreads it)
-    score = get_profile(opts.score_profile)
+    cat = lambda k: np.concatenate([p[k] for p in parts])  # noqa: E731
+    top_d, top_stable, drive_input_cost = cat("top_d"), cat("top_stable"), cat("drive_input_cost")
+    # the scoring profile: the input and the finalists, in one submission (the pool spreads it); the
+    # finalist of the lowest scored cost is the answer, unless the input scores lower still
+    score, f = get_profile(opts.score_profile), opts.finalists
     idx = np.arange(n)
-    res = sim.run(np.concatenate([idx, idx]), np.concatenate([np.zeros_like(d), d]), score, f"score{opts.seed}")
-    before, after = res[:n], res[n:]
-    cost_before = sd_cm(before, score)
-    cost_after = sd_cm(after, score) + proximity_cm(d, opts)
-    keep_input = cost_after > cost_before
-    final = [b if k else a for a, b, k in zip(after, before, keep_input)]
-    d = np.where(keep_input[:, None], 0.0, d)
-    return {"d": d, "before": before, "after": final, "answer_scored": after, "answer_drive_stable": drive_stable,
-            "keep_input": keep_input, "cost_before_cm": cost_before,
-            "cost_after_cm": np.where(keep_input, cost_before, cost_after), "drive_cost_cm": drive_cost,
-            "drive_input_cost_cm": drive_input_cost,
-            "simulations": np.full(n, opts.rounds * opts.per_round + 2)}
+    moves = np.concatenate([np.zeros((n, 1, top_d.shape[2])), top_d], 1)  # (n, 1 + f, dims)
+    res = sim.run(np.repeat(idx, 1 + f), moves.reshape(n * (1 + f), -1), score, f"score{opts.seed}")
+    cost = (sd_cm(res, score) + proximity_cm(moves.reshape(n * (1 + f), -1), opts)).reshape(n, 1 + f)
+    pick = 1 + cost[:, 1:].argmin(1)
+    keep_input = cost[idx, pick] > cost[:, 0]
+    chosen = np.where(keep_input, 0, pick)
+    final = [res[i * (1 + f) + c] for i, c in enumerate(chosen)]
+    answer = [res[i * (1 + f) + c] for i, c in enumerate(pick)]
+    return {"d": moves[idx, chosen], "before": res[::1 + f], "after": final, "answer_scored": answer,
+            "answer_drive_stable": top_stable[idx, pick - 1], "keep_input": keep_input, "cost_before_cm": cost[:, 0],
+            "cost_after_cm": cost[idx, chosen], "drive_input_cost_cm": drive_input_cost,
+            "simulations": np.full(n, opts.rounds * opts.per_round + 1 + f)}
 
 
 # ------------------------------------------------------------------------------------------ PREDICTIONS in and out
