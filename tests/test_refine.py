@@ -79,8 +79,15 @@ def test_mcnemar_and_the_bootstrap_on_known_answers():
     assert lo < 8.0 < hi and lo >= 0.0  # the difference is 8 points; never negative when nothing was lost
 
 
+@pytest.fixture(scope="module")
+def quick_grasps(tmp_path_factory):
+    """The quick benchmarks' folder: the first one makes the grasp sets, the next ones read them."""
+    return tmp_path_factory.mktemp("refine_quick")
+
+
 @pytest.mark.timeout(180)
-def test_the_benchmark_runs_end_to_end_quickly(tmp_path):
+def test_the_benchmark_runs_end_to_end_quickly(quick_grasps):
+    tmp_path = quick_grasps
     t0 = time.perf_counter()
     p = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "refine_gain.py"), "--quick", "--out",
                         str(tmp_path)], capture_output=True, text=True, timeout=170)
@@ -99,10 +106,10 @@ def test_the_benchmark_runs_end_to_end_quickly(tmp_path):
 
 
 @pytest.mark.timeout(400)
-def test_the_distillation_benchmark_runs_end_to_end_quickly(tmp_path):
+def test_the_distillation_benchmark_runs_end_to_end_quickly(tmp_path, quick_grasps):
     """The distilled refiner's arm and the table beside test-time search (benchmarks/refine_distill.py)."""
     p = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "refine_distill.py"), "--quick", "--out",
-                        str(tmp_path)], capture_output=True, text=True, timeout=390)
+                        str(tmp_path), "--grasps-from", str(quick_grasps)], capture_output=True, text=True, timeout=390)
     assert p.returncode == 0, p.stderr[-3000:]
     report = json.loads((tmp_path / "refine_distill.json").read_text())
     table = report["table"]

@@ -124,6 +124,22 @@ def test_the_search_never_returns_worse_gains_stability_and_is_independent_of_ch
     assert get_profile("deepsimho-v1-fast").name == s["options"]["profile"]
 
 
+def test_the_hand_search_moves_the_hand_rigidly_and_keeps_the_guarantee(predictions, pool):
+    from trainer.predictions import object_table
+
+    pred, _ = predictions
+    sub = {k: (v[:6] if k in ("hand_verts", "joints3d", "obj_name", "obj_rot", "obj_trans", "gt_joints3d",
+                              "gt_obj_rot", "gt_obj_trans") else v) for k, v in pred.items()}
+    refined, rep, s = refine_predictions(sub, pool, object_table(sub, None), SearchOptions(**{**QUICK, "hand": True}))
+    assert (rep["cost_after_cm"] <= rep["cost_before_cm"] + 1e-9).all() and s["lost"] == 0
+    moved = rep["hand_moved_mm"] > 0
+    assert moved.any() and (rep["hand_moved_mm"][rep["kept_input"]] == 0).all()
+    pair = lambda x: np.linalg.norm(x[:, ::40, None] - x[:, None, ::40], axis=-1)  # noqa: E731
+    np.testing.assert_allclose(pair(refined["hand_verts"]), pair(sub["hand_verts"]), atol=1e-9)  # rigid
+    shift = np.linalg.norm(refined["joints3d"][:, 0] - sub["joints3d"][:, 0], axis=1)
+    np.testing.assert_allclose(1e3 * shift, rep["hand_moved_mm"], atol=1e-6)  # the root moved as reported
+
+
 def test_trainer_refine_writes_predictions_that_trainer_evaluate_scores(predictions, tmp_path):
     _, path = predictions
     out = tmp_path / "refined.npz"
