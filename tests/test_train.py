@@ -196,6 +196,10 @@ def test_evaluate_prints_the_papers_table(tiny_synth, tmp_path, pool):
     tr = train(tiny_config(root, tmp_path / "run", "train.joint_steps=1"), resume=False, pool=pool)
     m, pred = evaluate_checkpoint(tr.checkpoint, pool, save_predictions=str(tmp_path / "pred.npz"))
     again = evaluate_predictions(str(tmp_path / "pred.npz"), pool)
+    from trainer.predictions import load_predictions
+
+    saved = load_predictions(tmp_path / "pred.npz")  # the shared check accepts what the trainer writes
+    assert np.array_equal(saved["hand_rest_verts"], tr.run.hand.topology().rest_verts)  # the fast profile can drive
     for k in ("MJE_cm", "MCE_cm", "SMCE_cm", "CP_pct", "PD_cm", "SD_cm", "SR_pct", "AE_mm"):
         assert k in m and m[k] is not None
     assert again["SD_cm"] == pytest.approx(m["SD_cm"]) and again["MJE_cm"] == pytest.approx(m["MJE_cm"])
