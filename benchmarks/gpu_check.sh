@@ -47,11 +47,13 @@ print("torch", torch.__version__, "CUDA", torch.version.cuda, torch.cuda.get_dev
 EOF
 if [ "$DEVICE" = cuda ]; then
   IMG=224; NUM=160; W=4; AMP=true; STEPS=(train.base_steps=60 train.warmup_steps=20 train.joint_steps=30)
-  MORE=(train.base_steps=60 train.warmup_steps=20 train.joint_steps=40); BATCH=32; TP=(--base-steps 8 --joint-steps 6)
+  MORE=(train.base_steps=60 train.warmup_steps=20 train.joint_steps=40); BATCH=32
+  TP=(--data "$OUT/synth" --base-steps 8 --joint-steps 6)
 else
   echo "no CUDA device: the CPU fallback at a toy size (every step but the GPU's; step 4 skipped)"
   IMG=64; NUM=24; W=2; AMP=false; STEPS=(train.base_steps=4 train.warmup_steps=2 train.joint_steps=3)
-  MORE=(train.base_steps=4 train.warmup_steps=2 train.joint_steps=5); BATCH=4; TP=(--base-steps 2 --joint-steps 2)
+  MORE=(train.base_steps=4 train.warmup_steps=2 train.joint_steps=5); BATCH=4
+  TP=(--data "$OUT/synth224" --num 24 --shapes synthetic-cpu --base-steps 2 --joint-steps 2)  # it measures at 224 px
 fi
 "$PY" -m trainer synth --out "$OUT/synth" --num "$NUM" --image-size "$IMG" --local-workers "$W" --quiet
 common=(data.root="$OUT/synth" out_dir="$OUT/run" pool.local_workers="$W" pool.label_cache="$OUT/labels.sqlite"
@@ -71,8 +73,8 @@ print(f"on {sys.argv[2]}, last joint row:", {k: last.get(k) for k in ("step", "w
       "labels_per_s_unwaited", "worker_s_per_label", "workers_needed", "workers")})
 EOF
 echo "== 3. throughput on $DEVICE"
-"$PY" benchmarks/train_throughput.py --data "$OUT/synth" --device "$DEVICE" --local-workers "$W" --num-workers "$W" \
-  "${TP[@]}" --json "$OUT/throughput.json"
+"$PY" benchmarks/train_throughput.py --device "$DEVICE" --local-workers "$W" --num-workers "$W" "${TP[@]}" \
+  --json "$OUT/throughput.json"
 if [ "$DEVICE" = cuda ]; then
   "$PY" benchmarks/train_throughput.py --data "$OUT/synth" --device cuda --amp --local-workers 4 --num-workers 4 \
     --base-steps 8 --joint-steps 2 --shapes dexycb --json "$OUT/throughput_amp.json"

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import time
 from dataclasses import replace
@@ -258,10 +259,9 @@ def main() -> None:
     for name, m in table.items():
         arm = {k: m.get(k) for k in KEYS}
         arm.update(n=m.get("n"), failed=m.get("failed"), excluded=m.get("excluded", 0))
-        seeds = [s for (n, s) in runs if n == name.split(", ")[0]]
-        arm["seeds"] = seeds if name.split(", ")[0] in (BASELINE, MAIN) and ", seed" not in name else \
-            ([int(name.rsplit(" ", 1)[1])] if ", seed" in name else seeds)
-        key = name.split(", ")[0]
+        key = arm_of(name)
+        seeds = [s for (n, s) in runs if n == key]
+        arm["seeds"] = [int(name.rsplit(" ", 1)[1])] if ", seed" in name else seeds
         if key != BASELINE and key != "noisy input":
             if ", seed" in name:
                 st = stats[key, int(name.rsplit(" ", 1)[1])]
@@ -293,6 +293,12 @@ def main() -> None:
         if d != out:
             (d / "refine_gain_fig4.png").write_bytes((out / "refine_gain_fig4.png").read_bytes())
     print(f"wrote {out / 'refine_gain.json'}, {out / 'refine_gain_table.md'}, {out / 'refine_gain_fig4.png'}")
+
+
+def arm_of(row: str) -> str:
+    """The arm a table row belongs to: its name without ", seed N" or ", mean of N" (an arm's own name may
+    hold commas: "with DeepSim (PointNet, bank-trained)")."""
+    return re.sub(r", (seed \d+|mean of \d+)$", "", row)
 
 
 def mean_of(ms, k):
