@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from .configs import Config
+from .refiner import _RefineBatch, posed, refine, refiner_inputs, refiner_update, training_batch
 from .search import Rows, SearchOptions, Simulator, cem
 
 
@@ -63,8 +64,6 @@ def _state(r):
 def _rows(r, noisy: Config, inputs) -> tuple[Config, Rows]:
     """The first ``distill_rows`` rows of a batch and the refiner's predictions for them, as search rows
     (computed on the training thread: the search's thread never reads the weights being trained)."""
-    from .refiner import posed, refine
-
     k = min(r.rc.distill_rows, len(noisy))
     sub = noisy.select(slice(0, k))
     with torch.no_grad():
@@ -112,8 +111,6 @@ def step_searches(r, step: int, noisy: Config, inputs, last: bool) -> None:
 def distill_loss(r, step: int) -> tuple[torch.Tensor | None, dict]:
     """``lambda_d`` times the mean corner distance (m) of the refiner's object pose on a sample of the
     buffer's inputs to their searched poses; None while the buffer is empty."""
-    from .refiner import refine
-
     st = _state(r)
     buf = st["buffer"]
     info = {"distill_buffer": len(buf), "distill_made_stable": st["made_stable"], "distill_searched": st["searched"]}
@@ -127,3 +124,19 @@ def distill_loss(r, step: int) -> tuple[torch.Tensor | None, dict]:
     d = (p - t).norm(dim=-1).mean()
     info["distill_m"] = d.item()
     return r.rc.lambda_d * d, info
+
+
+def joint(r, start: int, steps: int, on_row=None) -> list[dict]:
+    """The distill arm's joint stage (refiner.joint's for the other arms): each step, the search around
+    this batch's predictions starts, the one due joins the buffer, and the refiner takes its accuracy
+    losses plus the distillation term."""
+    history = []
+    for step in range(start, start + steps):
+        idx, gt, noisy = training_batch(r, step)
+        batch = _RefineBatch(idx, gt, noisy, refiner_inputs(r, noisy))
+        step_searches(r, step, noisy, batch.inputs, last=step == start + steps - 1)
+        row = {"step": step, **refiner_update(r, batch, None, extra=lambda: distill_loss(r, step))}  # noqa: B023
+        history.append(row)
+        if on_row:
+            on_row(row)
+    return history

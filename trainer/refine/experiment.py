@@ -236,7 +236,12 @@ def run_arm(setup: Setup, rc: RefineConfig, warm: dict | None, say=print) -> Ref
         if r.replay is not None and warm["replay"]:
             r.replay.load_state_dict(warm["replay"])
     t0 = time.perf_counter()
-    r.history = joint(r, rc.warmup_steps, rc.joint_steps)
+    if rc.arm == "distill":
+        from .distill import joint as distill_joint
+
+        r.history = distill_joint(r, rc.warmup_steps, rc.joint_steps)
+    else:
+        r.history = joint(r, rc.warmup_steps, rc.joint_steps)
     r.seconds = time.perf_counter() - t0
     say(f"  {rc.arm} ({rc.variant}) seed {rc.seed} at {setup.noise_scale:g}x noise: {rc.joint_steps} steps in "
         f"{r.seconds:.0f} s")

@@ -87,7 +87,7 @@ class RefineConfig:
     """One arm's training: ``arm`` is ``none`` (the accuracy losses alone: "w/o DeepSim"), ``deepsim``
     (Algorithm 1) or ``finite_difference`` (the simulator's own gradient through the object's pose)."""
 
-    arm: str = "deepsim"  # none | deepsim | finite_difference | distill (trainer/refine/distill.py)
+    arm: str = "deepsim"  # none | deepsim | finite_difference | distill (its joint stage: distill.joint)
     variant: str = "mlp_s"
     seed: int = 0
     batch_size: int = 32
@@ -369,12 +369,8 @@ def joint(r: RefineRun, start: int, steps: int, on_row=None) -> list[dict]:
         idx, gt, noisy = training_batch(r, step)
         batch = _RefineBatch(idx, gt, noisy)
         if rc.arm == "distill":
-            from .distill import distill_loss, step_searches
-
-            batch.inputs = refiner_inputs(r, noisy)
-            step_searches(r, step, noisy, batch.inputs, last=step == start + steps - 1)
-            row = {"step": step, **refiner_update(r, batch, None, extra=lambda: distill_loss(r, step))}
-        elif rc.arm == "none":
+            raise ValueError("the distill arm's joint stage is trainer.refine.distill.joint")
+        if rc.arm == "none":
             row = {"step": step, **refiner_update(r, batch, None)}
             if rc.probe_every and (step - start) % rc.probe_every == 0:
                 with torch.no_grad():
