@@ -117,7 +117,7 @@ def main() -> int:
     if not args.check_only:
         download(CORE, core, deps=True)
         for w in core.glob("*.whl"):  # the machine has these; warp-lang travels split, below
-            if wheel_meta(w)[0] in MACHINE or wheel_meta(w)[0] == "warp-lang":
+            if wheel_meta(w)[0] in (*MACHINE, "warp-lang"):
                 w.unlink()
         tmp = args.out / "tmp"
         download([WARP], tmp, deps=False)

@@ -217,9 +217,10 @@ def test_wrong_search_options_are_one_line_exit_2(predictions, tmp_path, capsys)
     np.savez(tmp_path / "norest.npz", **a)
     args = ["refine", str(tmp_path / "norest.npz"), "--out", str(tmp_path / "r.npz"), "--local-workers", "1",
             "--profile", "deepsimho-v1-fast"]
-    assert trainer_main(args) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "hand_rest_verts" in err[0], err
+    for profiles in (["--profile", "deepsimho-v1-fast"], ["--score-profile", "deepsimho-v1-fast"]):  # auto drives
+        assert trainer_main(args[:-2] + profiles) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "hand_rest_verts" in err[0], err
     assert [p.name for p in tmp_path.iterdir()] == ["norest.npz"]
 
 

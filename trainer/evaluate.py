@@ -35,7 +35,6 @@ from protocol import DEFAULT_PROFILE_NAME, HandTopology, SimJob, SimProfile, get
 from .batches import ObjectTable, make_batch
 from .config import REAL_DATA_KINDS
 from .objects.ids import resolve_name
-from .predictions import data_kind as predictions_kind  # noqa: F401  (the command line reads both from here)
 from .predictions import check_predictions, load_predictions, object_table
 from .predictions import topology as predictions_topology
 

@@ -42,15 +42,15 @@ def run(args) -> int:
             tr = load_trained(Path(args.checkpoint), args.device)
             kind = tr.cfg.data.kind
             ycb_root = scoring_objects(kind in ev.REAL_DATA_KINDS, kind, args.ycb_root or tr.cfg.data.ycb_root,
-                                args.procedural_objects, args.checkpoint)
+                                       args.procedural_objects, args.checkpoint)
         else:
-            from ..predictions import check_objects
+            from ..predictions import check_objects, data_kind, load_predictions
 
-            pred = ev.load_predictions(args.predictions)
+            pred = load_predictions(args.predictions)
             check_objects(pred, args.predictions)
-            kind = ev.predictions_kind(pred)
+            kind = data_kind(pred)
             ycb_root = scoring_objects(ev.is_real_data(kind, pred["obj_name"]), kind, args.ycb_root,
-                                args.procedural_objects, args.predictions)
+                                       args.procedural_objects, args.predictions)
     except (FileNotFoundError, ValueError, KeyError) as exc:
         raise CliError(str(exc)) from None
     with open_pool(args) as pool:

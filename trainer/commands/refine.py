@@ -69,20 +69,21 @@ def _options(args, profile: str):
 
 
 def _driving_profile(args, pred) -> str:
+    """The profile driving the search (``auto`` resolved), after checking that the file has the rest pose
+    any rigid-part profile of the two needs."""
     from protocol import DEFAULT_PROFILE_NAME
-    from protocol.profile import HAND_GEOMETRY_RIGID
 
-    from ..refine.search import SearchOptions
+    from ..refine.search import SearchOptions, needs_rest_pose
 
-    if args.profile == "auto":
-        return SearchOptions.profile if "hand_rest_verts" in pred else DEFAULT_PROFILE_NAME
-    for name, flag in ((args.profile, "--profile"), (args.score_profile, "--score-profile")):
-        from protocol import get_profile
-
-        if get_profile(name).hand_geometry == HAND_GEOMETRY_RIGID and "hand_rest_verts" not in pred:
+    has_rest = "hand_rest_verts" in pred
+    profile = args.profile
+    if profile == "auto":
+        profile = SearchOptions.profile if has_rest else DEFAULT_PROFILE_NAME
+    for name, flag in ((profile, "--profile"), (args.score_profile, "--score-profile")):
+        if needs_rest_pose(name) and not has_rest:
             raise CliError(f"{flag} {name} compiles the hand's rigid parts from its rest pose: {args.predictions} has "
                            "no 'hand_rest_verts' (V, 3); add it, or choose deepsimho-v1")
-    return args.profile
+    return profile
 
 
 def _outputs(args) -> tuple[Path, Path, Path]:

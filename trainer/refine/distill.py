@@ -68,11 +68,9 @@ def _rows(r, noisy: Config, inputs) -> tuple[Config, Rows]:
     sub = noisy.select(slice(0, k))
     with torch.no_grad():
         pred = refine(r, sub, tuple(x[:k] for x in inputs))
-        verts, root, joints = posed(r, pred)
-    models = [r.table.models[int(i)] for i in pred.obj_index]
-    return sub, Rows(verts.double().numpy(), joints.double().numpy(), root.double().numpy(),
-                     pred.obj_rot.double().numpy(), pred.obj_trans.double().numpy(),
-                     np.stack([m.surface_points.mean(0) for m in models]), [m.hash for m in models])
+        verts, _, joints = posed(r, pred)
+    return sub, Rows.of(verts.numpy(), joints.numpy(), pred.obj_rot.numpy(), pred.obj_trans.numpy(),
+                        [r.table.models[int(i)] for i in pred.obj_index])
 
 
 def search_targets(r, step: int, sub: Config, rows: Rows) -> dict:

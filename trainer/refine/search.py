@@ -122,6 +122,17 @@ class Rows:
     obj_centre: np.ndarray  # (N, 3) the object's centre in its own frame
     obj_hash: list[str]
 
+    @classmethod
+    def of(cls, verts: np.ndarray, joints: np.ndarray | None, obj_rot: np.ndarray, obj_trans: np.ndarray,
+           models: list) -> "Rows":
+        """Rows of hand meshes (and joints, when known), object poses and the objects' models
+        (``ObjectModel``): the hand's pivot is its root joint, else its vertices' mean."""
+        f64 = lambda a: np.asarray(a, dtype=np.float64)  # noqa: E731
+        verts = f64(verts)
+        joints = None if joints is None else f64(joints)
+        return cls(verts, joints, joints[:, 0] if joints is not None else verts.mean(1), f64(obj_rot), f64(obj_trans),
+                   np.stack([m.surface_points.mean(0) for m in models]), [m.hash for m in models])
+
     def moved(self, i: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray, np.ndarray]:
         """(verts, joints, obj_rot, obj_trans) of rows ``i`` moved by ``d`` (K, 6 or 12)."""
         rot, trans, c = self.obj_rot[i], self.obj_trans[i], self.obj_centre[i]
@@ -148,6 +159,15 @@ def proximity_cm(d: np.ndarray, opts: SearchOptions) -> np.ndarray:
     return (opts.proximity_weight * sq / CM ** 2).reshape(d.shape[:-1])
 
 
+def needs_rest_pose(profile_name: str) -> bool:
+    """Whether a profile compiles the hand's rigid parts from its rest pose (``hand_rest_verts``)."""
+    return get_profile(profile_name).hand_geometry == HAND_GEOMETRY_RIGID
+
+
+def stable_flags(results) -> np.ndarray:
+    return np.array([r.status == STATUS_OK and bool(r.stable) for r in results])
+
+
 def sd_cm(results, profile: SimProfile) -> np.ndarray:
     """Each result's SD (cm) as the objective counts it: capped at the profile's free fall, a failed
     simulation at the cap."""
@@ -159,7 +179,7 @@ def sd_cm(results, profile: SimProfile) -> np.ndarray:
 
 
 class Simulator:
-    """Candidates of rows to the labeller, as jobs; counts the simulations and reports progress."""
+    """Candidates of rows to the labeller, as jobs, reporting each answer to ``progress``."""
 
     def __init__(self, labels, rows: Rows, topology: HandTopology, progress=None):
         self.labels, self.rows, self.topology, self.progress = labels, rows, topology, progress
@@ -177,8 +197,8 @@ class Simulator:
 
 def cem(sim: Simulator, rows_idx: np.ndarray, opts: SearchOptions) -> dict:
     """The cross-entropy search of the rows ``rows_idx`` under the driving profile alone: their best moves
-    ``d``, costs, the best's stable flags (``drive_stable``), the inputs' own costs, and the ``finalists``
-    best candidates other than the input (``top_d``, ``top_cost``, ``top_stable``)."""
+    ``d`` and its stable flags (``drive_stable``), the inputs' own costs (``drive_input_cost``, cm), and the
+    ``finalists`` best candidates other than the input (``top_d``, ``top_stable``)."""
     drive = get_profile(opts.profile)
     n, k, dims = len(rows_idx), opts.per_round, opts.dims
     gens = [np.random.default_rng([opts.seed, int(r), 1]) for r in rows_idx]
@@ -194,7 +214,7 @@ def cem(sim: Simulator, rows_idx: np.ndarray, opts: SearchOptions) -> dict:
         flat_rows = np.repeat(rows_idx, k)
         res = sim.run(flat_rows, cand.reshape(n * k, dims), drive, f"cem{opts.seed}-{rnd}")
         cost = (sd_cm(res, drive) + proximity_cm(cand.reshape(n * k, dims), opts)).reshape(n, k)
-        stable = np.array([r.status == STATUS_OK and bool(r.stable) for r in res]).reshape(n, k)
+        stable = stable_flags(res).reshape(n, k)
         if rnd == 0:
             input_cost = cost[:, 0].copy()
         seen_d.append(cand)
@@ -212,9 +232,8 @@ def cem(sim: Simulator, rows_idx: np.ndarray, opts: SearchOptions) -> dict:
         mu, sigma = el.mean(1), np.maximum(el.std(1), floor)
     seen_d, seen_c, seen_s = np.concatenate(seen_d, 1), np.concatenate(seen_c, 1), np.concatenate(seen_s, 1)
     top = np.argsort(seen_c, 1, kind="stable")[:, :opts.finalists]
-    return {"rows": rows_idx, "d": best_d, "drive_cost": best_cost, "drive_input_cost": input_cost,
-            "drive_stable": best_stable, "top_d": np.take_along_axis(seen_d, top[..., None], 1),
-            "top_cost": np.take_along_axis(seen_c, top, 1), "top_stable": np.take_along_axis(seen_s, top, 1)}
+    return {"d": best_d, "drive_input_cost": input_cost, "drive_stable": best_stable,
+            "top_d": np.take_along_axis(seen_d, top[..., None], 1), "top_stable": np.take_along_axis(seen_s, top, 1)}
 
 
 def search(labels, rows: Rows, topology: HandTopology, opts: SearchOptions, progress=None) -> dict:
@@ -227,7 +246,7 @@ def search(labels, rows: Rows, topology: HandTopology, opts: SearchOptions, prog
     with ThreadPoolExecutor(opts.parallel_chunks) as ex:
         parts = list(ex.map(lambda c: cem(sim, c, opts), chunks))
     cat = lambda k: np.concatenate([p[k] for p in parts])  # noqa: E731
-    top_d, top_stable, drive_input_cost = cat("top_d"), cat("top_stable"), cat("drive_input_cost")
+    top_d, top_stable = cat("top_d"), cat("top_stable")
     # the scoring profile: the input and the finalists, in one submission (the pool spreads it); the
     # finalist of the lowest scored cost is the answer, unless the input scores lower still
     score, f = get_profile(opts.score_profile), opts.finalists
@@ -242,8 +261,7 @@ def search(labels, rows: Rows, topology: HandTopology, opts: SearchOptions, prog
     answer = [res[i * (1 + f) + c] for i, c in enumerate(pick)]
     return {"d": moves[idx, chosen], "before": res[::1 + f], "after": final, "answer_scored": answer,
             "answer_drive_stable": top_stable[idx, pick - 1], "keep_input": keep_input, "cost_before_cm": cost[:, 0],
-            "cost_after_cm": cost[idx, chosen], "drive_input_cost_cm": drive_input_cost,
-            "simulations": np.full(n, opts.rounds * opts.per_round + 1 + f)}
+            "cost_after_cm": cost[idx, chosen], "simulations": np.full(n, opts.rounds * opts.per_round + 1 + f)}
 
 
 # ------------------------------------------------------------------------------------------ PREDICTIONS in and out
@@ -251,13 +269,8 @@ def search(labels, rows: Rows, topology: HandTopology, opts: SearchOptions, prog
 
 def rows_of(pred: dict, table) -> Rows:
     """The rows of a checked PREDICTIONS dict (trainer/predictions.py), ``table`` its ObjectTable."""
-    models = [table.model_of(n) for n in pred["obj_name"]]
-    joints = pred.get("joints3d")
-    verts = pred["hand_verts"].astype(np.float64)
-    pivot = joints[:, 0].astype(np.float64) if joints is not None else verts.mean(1)
-    return Rows(verts, None if joints is None else joints.astype(np.float64), pivot,
-                pred["obj_rot"].astype(np.float64), pred["obj_trans"].astype(np.float64),
-                np.stack([m.surface_points.mean(0) for m in models]), [m.hash for m in models])
+    return Rows.of(pred["hand_verts"], pred.get("joints3d"), pred["obj_rot"], pred["obj_trans"],
+                   [table.model_of(n) for n in pred["obj_name"]])
 
 
 REPORT_KEYS = ("sd_before_m", "stable_before", "sd_after_m", "stable_after", "obj_moved_mm", "obj_turned_deg",
@@ -276,15 +289,15 @@ def refine_predictions(pred: dict, labels, table, opts: SearchOptions | None = N
 
     topology = predictions_topology(pred)
     for name in (opts.profile, opts.score_profile):
-        if get_profile(name).hand_geometry == HAND_GEOMETRY_RIGID and topology.rest_verts is None:
+        if needs_rest_pose(name) and topology.rest_verts is None:
             raise ValueError(f"profile {name} moves the hand's parts rigidly from its rest pose: the predictions need "
                              "'hand_rest_verts' (V, 3), or choose deepsimho-v1")
     labels.add_assets(topology, *table.assets())
     rows = rows_of(pred, table)
     s = search(labels, rows, topology, opts, progress)
     n = len(rows.verts)
-    d = s["d"] if opts.hand else np.concatenate([s["d"], np.zeros((n, 6))], 1)
-    verts, joints, rot, trans = rows.moved(np.arange(n), d if opts.hand else d[:, :6])
+    verts, joints, rot, trans = rows.moved(np.arange(n), s["d"])
+    d = s["d"] if opts.hand else np.concatenate([s["d"], np.zeros((n, 6))], 1)  # the report's hand columns: 0
     out = dict(pred)
     out["hand_verts"], out["obj_rot"], out["obj_trans"] = (verts.astype(pred["hand_verts"].dtype),
                                                            rot.astype(pred["obj_rot"].dtype),
@@ -293,9 +306,8 @@ def refine_predictions(pred: dict, labels, table, opts: SearchOptions | None = N
         out["joints3d"] = joints.astype(pred["joints3d"].dtype)
     score = get_profile(opts.score_profile)
     sd = lambda res: np.array([r.displacement_m if r.status == STATUS_OK else score.sd_cap_m for r in res])  # noqa: E731
-    stable = lambda res: np.array([r.status == STATUS_OK and bool(r.stable) for r in res])  # noqa: E731
-    report = {"sd_before_m": sd(s["before"]), "stable_before": stable(s["before"]), "sd_after_m": sd(s["after"]),
-              "stable_after": stable(s["after"]), "obj_moved_mm": 1e3 * np.linalg.norm(d[:, :3], axis=1),
+    report = {"sd_before_m": sd(s["before"]), "stable_before": stable_flags(s["before"]),
+              "sd_after_m": sd(s["after"]), "stable_after": stable_flags(s["after"]), "obj_moved_mm": 1e3 * np.linalg.norm(d[:, :3], axis=1),
               "obj_turned_deg": np.degrees(np.linalg.norm(d[:, 3:6], axis=1)),
               "hand_moved_mm": 1e3 * np.linalg.norm(d[:, 6:9], axis=1),
               "hand_turned_deg": np.degrees(np.linalg.norm(d[:, 9:12], axis=1)), "simulations": s["simulations"],
@@ -303,7 +315,7 @@ def refine_predictions(pred: dict, labels, table, opts: SearchOptions | None = N
               "drive_stable_after": s["answer_drive_stable"]}
     wall = time.perf_counter() - t0
     answered = ~s["keep_input"]
-    disagree = stable(s["answer_scored"]) != report["drive_stable_after"]
+    disagree = stable_flags(s["answer_scored"]) != report["drive_stable_after"]
     summary = {"n": n, "SR_before_pct": 100 * float(report["stable_before"].mean()),
                "SR_after_pct": 100 * float(report["stable_after"].mean()),
                "SD_before_cm": 100 * float(report["sd_before_m"].mean()),
