@@ -3,7 +3,7 @@ sessions that come and go (each as a ``trainer label`` run), and workers killed 
 labels, retries, errors and lost jobs, and every process's memory over time with its slope.
 
     python benchmarks/soak.py [--minutes 30] [--procs 2] [--batch 64] [--client-rounds 10]
-        [--kill-every-s 120] [--sample-s 5] [--warm-up-s 60] [--out out/soak]
+        [--kill-every-s 120] [--sample-s 5] [--warm-up-s 60] [--audit-fraction 0.01] [--out out/soak]
 
 Workload: the mug and 16-part hand of examples/make_example.py (1056 vertices, as a trainer's job),
 ``deepsimho-v1-fast``, every label checked against the same configuration simulated once in this process
@@ -15,6 +15,10 @@ a new process) and this client, every ``--sample-s``. The slope of each is a lea
 its samples after ``--warm-up-s`` of its life, in MiB per 10,000 jobs of that process (a worker's own jobs,
 from its stats; the router's, the supervisor's and the client's: all jobs). Target: under 1 MiB per 10,000
 jobs for each process that lived long enough to fit (at least 5 samples after its warm-up).
+Audit (trainer/audit.py): every client session audits ``--audit-fraction`` of its labels, as a trainer's
+pool does; the report sums their audits, agreements, disagreements, quarantines and extra simulations
+(their cost in % of the labels) and gives the largest |dSD| p95 of any session. On one machine the
+workers agree exactly: any disagreement or quarantine is a finding.
 Writes ``soak.json`` (every sample) to ``--out``.
 """
 
@@ -121,6 +125,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--kill-every-s", type=float, default=120.0, help="mean seconds between worker kills (0: none)")
     ap.add_argument("--sample-s", type=float, default=5.0)
     ap.add_argument("--warm-up-s", type=float, default=60.0, help="each process's life left out of its slope")
+    ap.add_argument("--audit-fraction", type=float, default=PoolOptions.audit_fraction,
+                    help="share of each session's labels simulated again on another worker")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="out/soak")
     args = ap.parse_args(argv)
@@ -144,13 +150,16 @@ def main(argv=None) -> dict:
     supervisor = subprocess.Popen([sys.executable, "-m", "simworker", "serve", "--connect", ep, "--namespace", ns,
                                    "--procs", str(args.procs)], stdout=logs, stderr=subprocess.STDOUT)
     counts = {"labels": 0, "retries": 0, "errors": 0, "lost": 0, "wrong": 0, "clients": 0, "kills": 0}
+    audit = {k: 0 for k in ("audited", "agreed", "disagreed", "refereed", "unresolved", "skipped", "extra_sims",
+                            "relabelled")}
+    audit.update(quarantined=[], dsd_p95_max_m=0.0)
     sampler = Sampler(ep, ns, router.pid, supervisor.pid, lambda: counts["labels"], args.sample_s)
     t_end = time.monotonic() + 60 * args.minutes
     next_kill = time.monotonic() + (rng.expovariate(1 / args.kill_every_s) if args.kill_every_s else float("inf"))
     sampler.start()
     try:
         while time.monotonic() < t_end:
-            with SimPool(PoolOptions(connect=[ep], namespace=ns)) as pool:
+            with SimPool(PoolOptions(connect=[ep], namespace=ns, audit_fraction=args.audit_fraction)) as pool:
                 counts["clients"] += 1
                 pool.add_assets(batch.topology, batch.object)
                 pool.wait_for_workers(1, 120)
@@ -176,7 +185,13 @@ def main(argv=None) -> dict:
                         elif got.displacement_m != want.displacement_m or got.stable != want.stable:
                             counts["wrong"] += 1
                         counts["labels"] += 1
-                counts["retries"] += pool.stats()["retries"]
+                pool.drain_audit(120)
+                st = pool.stats()
+                counts["retries"] += st["retries"]
+                for k in audit:
+                    if k != "dsd_p95_max_m":
+                        audit[k] += st["audit"][k]  # counts, and the list of quarantined workers
+                audit["dsd_p95_max_m"] = max(audit["dsd_p95_max_m"], st["audit"]["dsd_p95_m"] or 0.0)
             print(f"{(time.monotonic() - sampler.t0) / 60:5.1f} min: " + ", ".join(f"{k} {v}" for k, v in counts.items())
                   + "; worker RSS " + " ".join(f"{rss_mib(p) or 0:.0f}" for p in children(supervisor.pid)) + " MiB",
                   flush=True)
@@ -197,6 +212,12 @@ def main(argv=None) -> dict:
     print(f"\n{wall / 60:.1f} min, {args.procs} workers: {counts['labels']} labels ({counts['labels'] / wall:.1f}/s), "
           f"{counts['retries']} retried jobs, {counts['errors']} errors, {counts['lost']} lost, {counts['wrong']} "
           f"wrong, {counts['clients']} client sessions, {counts['kills']} workers killed")
+    audit["cost_pct"] = 100 * audit["extra_sims"] / max(1, counts["labels"])
+    print(f"audit ({args.audit_fraction:g} of the labels): {audit['audited']} audited, {audit['agreed']} agreed, "
+          f"{audit['disagreed']} disagreed ({audit['refereed']} refereed, {audit['unresolved']} unresolved), "
+          f"{audit['skipped']} skipped, largest |dSD| p95 {1e3 * audit['dsd_p95_max_m']:.4f} mm, "
+          f"{len(audit['quarantined'])} quarantined, {audit['extra_sims']} extra simulations "
+          f"({audit['cost_pct']:.2f}% of labels)")
     print(f"{'process':<16}{'life (s)':>10}{'jobs':>9}{'RSS first':>11}{'last':>8}{'max':>8}{'MiB/10k jobs':>14}")
     fitted = []
     for name, p in procs.items():
@@ -205,10 +226,13 @@ def main(argv=None) -> dict:
             fitted.append(slope)
         print(f"{name:<16}{p['life_s']:>10.0f}{p['jobs']:>9.0f}{p['rss_first_mib']:>11.1f}{p['rss_last_mib']:>8.1f}"
               f"{p['rss_max_mib']:>8.1f}{'-' if slope is None else f'{slope:+.3f}':>14}")
-    ok = bool(fitted) and max(fitted) < TARGET_MIB_PER_10K and counts["lost"] == 0 and counts["wrong"] == 0
-    print(f"target (every fitted slope < {TARGET_MIB_PER_10K} MiB per 10,000 jobs, nothing lost or wrong): "
+    ok = (bool(fitted) and max(fitted) < TARGET_MIB_PER_10K and counts["lost"] == 0 and counts["wrong"] == 0
+          and not audit["quarantined"])
+    print(f"target (every fitted slope < {TARGET_MIB_PER_10K} MiB per 10,000 jobs, nothing lost or wrong, no "
+          f"worker quarantined): "
           f"{'met' if ok else 'NOT met'}")
-    report = {"config": vars(args), "wall_s": wall, "counts": counts, "processes": procs, "target_met": ok,
+    report = {"config": vars(args), "wall_s": wall, "counts": counts, "audit": audit, "processes": procs,
+              "target_met": ok,
               "samples": sampler.samples}
     (out / "soak.json").write_text(json.dumps(report, indent=1) + "\n")
     return report

@@ -7,7 +7,9 @@ Fields (all numbers; times in seconds): ``worker_id``, ``host``, ``pid``, ``simu
 its result, over the last 1000 jobs), ``sim_p50_s`` (simulation time per job), ``busy_fraction``
 (time simulating over uptime), ``asset_hits``/``asset_misses`` (asset lookups), ``asset_fetches``
 (assets fetched over Zenoh), ``decompositions`` (count per source: convex, cache, coacd),
-``queue_depth`` (requests waiting), ``backend`` (``mujoco`` or ``warp``), ``max_batch`` and
+``queue_depth`` (requests waiting), ``cpu_model`` (the CPU's name from ``/proc/cpuinfo``: the pool's
+audit keeps it beside the worker's disagreements, since labels differ in the last bits between CPU
+kinds), ``backend`` (``mujoco`` or ``warp``), ``max_batch`` and
 ``max_in_flight`` (the batch size and batches in flight the worker is built for: 16 and 2 for a CPU
 worker, larger for a GPU worker).
 """
@@ -15,12 +17,27 @@ worker, larger for a GPU worker).
 from __future__ import annotations
 
 import collections
+import functools
 import os
+import platform
 import socket
 import threading
 import time
 
 import numpy as np
+
+
+@functools.cache
+def cpu_model() -> str:
+    """This machine's CPU model (``model name`` in ``/proc/cpuinfo``; else what ``platform`` knows)."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 class WorkerStats:
@@ -75,6 +92,7 @@ class WorkerStats:
                 "host": socket.gethostname(),
                 "pid": os.getpid(),
                 "simulator": self.simulator,
+                "cpu_model": cpu_model(),
                 "backend": self.backend,
                 "max_batch": self.max_batch,
                 "max_in_flight": self.max_in_flight,

@@ -27,10 +27,11 @@ class WorkerProcess:
     """``simworker serve`` as a user starts it, in its own process."""
 
     def __init__(self, endpoint: str, namespace: str, log_dir: Path, *extra: str, procs: int = 1,
-                 env: dict | None = None):
+                 env: dict | None = None, program: tuple[str, ...] = ("-m", "simworker")):
+        """``program``: what the Python interpreter runs (``tests/wrong_worker.py`` for a wrong worker)."""
         self.log_path = Path(log_dir) / f"worker-{secrets.token_hex(3)}.log"
         self._log = open(self.log_path, "w")
-        cmd = [sys.executable, "-m", "simworker", "serve", "--connect", endpoint, "--namespace", namespace,
+        cmd = [sys.executable, *program, "serve", "--connect", endpoint, "--namespace", namespace,
                "--procs", str(procs), *extra]
         env = dict(os.environ, DEEPSIMHO_LOG_LEVEL="INFO", **(env or {}))
         self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, env=env)

@@ -175,12 +175,27 @@ def close_row(run: Run, state: TrainState, row: dict) -> None:
     """A step's row gets the run's device and whether the simulation keeps up (:meth:`TrainState.feed`)."""
     row["waited_fraction"] = state.waited_fraction
     row.update(state.feed(pool_workers(run)), device=str(run.device))
+    row.update(pool_audit(run))
 
 
 def pool_workers(run: Run) -> int | None:
     """How many simulation workers the run's pool sees now (None without a pool)."""
     pool = getattr(run.labels, "pool", None)
     return len(pool.workers) if pool is not None and hasattr(pool, "workers") else None
+
+
+def pool_audit(run: Run) -> dict:
+    """The pool's audit so far (trainer/audit.py), as row fields: labels audited, the answers' agreement
+    (same stable side, |dSD| p95), disagreements, quarantined workers, extra simulations in % of labels."""
+    pool = getattr(run.labels, "pool", None)
+    a = pool.stats().get("audit") if pool is not None and hasattr(pool, "stats") else None
+    if not a:
+        return {}
+    out = {"audit_audited": a["audited"], "audit_disagreed": a["disagreed"], "audit_quarantined": len(a["quarantined"]),
+           "audit_cost_pct": a["cost_pct"]}
+    if a["same_side_fraction"] is not None:
+        out.update(audit_same_side=a["same_side_fraction"], audit_dsd_p95_mm=1e3 * a["dsd_p95_m"])
+    return out
 
 
 def learn_from_labels(run: Run, state: TrainState, p: Pending) -> dict:

@@ -29,6 +29,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+from .audit import DEFAULT_FRACTION as DEFAULT_AUDIT_FRACTION
+
+
 class ConfigError(ValueError):
     """A configuration value, key or file that cannot be used; the message is one line."""
 
@@ -176,6 +179,11 @@ class PoolSection:
     zenoh_config: str | None = None
     profile: str = "deepsimho-v1"
     label_cache: str | None = "out/labels.sqlite"
+    audit_fraction: float = DEFAULT_AUDIT_FRACTION  # labels simulated again on another worker (trainer/audit.py)
+
+    def __post_init__(self):
+        if not 0.0 <= self.audit_fraction <= 1.0:
+            raise ConfigError(f"config key pool.audit_fraction: {self.audit_fraction!r} is not in [0, 1]")
 
 
 SECTIONS = {"data": DataConfig, "model": ModelConfig, "deepsim": DeepSimConfig, "train": TrainSection,

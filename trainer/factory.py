@@ -199,7 +199,8 @@ def open_pool(pool: PoolSection, **options):
     from .pool import PoolOptions, SimPool
 
     return SimPool(PoolOptions(namespace=pool.namespace, connect=list(pool.connect), zenoh_config=pool.zenoh_config,
-                               local_workers=0 if pool.connect else pool.local_workers, **options))
+                               local_workers=0 if pool.connect else pool.local_workers,
+                               **{"audit_fraction": pool.audit_fraction, **options}))
 
 
 def attach_labels(pool, topology, table: ObjectTable, label_cache: str | None):

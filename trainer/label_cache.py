@@ -153,6 +153,14 @@ class CachedLabeller:
     def __init__(self, pool, cache: LabelCache | None):
         self.pool = pool
         self.cache = cache
+        self.replaced = 0  # rows the pool's audit replaced (a quarantined worker's, or found wrong)
+        if cache is not None and hasattr(pool, "add_relabel_listener"):
+            pool.add_relabel_listener(self._relabelled)
+
+    def _relabelled(self, job: SimJob, result: SimResult) -> None:
+        """The pool's audit simulated an already returned label again: the new answer replaces the row."""
+        if self.cache.put(job, result):
+            self.replaced += 1
 
     def add_assets(self, *assets) -> list[str]:
         """Serve the assets through the pool (see ``SimPool.add_assets``)."""

@@ -11,13 +11,17 @@
   ``deepsimho/<ns>/assets/<hash>``; workers fetch them once.
 - Local mode (``local_workers=N``): this client's session listens on a free loopback port as a
   router and starts ``simworker serve --procs N`` connected to it: the same code path as a cluster.
+- Audit: a share of the labels (``audit_fraction``) is simulated again on another worker and the
+  answers compared; a worker that keeps disagreeing is quarantined and its recent labels simulated again
+  elsewhere, for the relabel listeners (the label cache). See :mod:`trainer.audit`.
 - Metrics: this client answers (and puts every ``stats_every_s``) JSON on
-  ``deepsimho/<ns>/clients/<id>/stats``.
+  ``deepsimho/<ns>/clients/<id>/stats``, the audit's figures included.
 """
 
 from __future__ import annotations
 
 import collections
+import dataclasses
 import itertools
 import json
 import logging
@@ -49,6 +53,16 @@ from protocol import (
     unpackb,
 )
 from protocol.profile import ENGINE_MUJOCO_WARP
+
+from .audit import (
+    DEFAULT_FRACTION,
+    DEFAULT_HISTORY,
+    DEFAULT_QUARANTINE_AFTER,
+    DEFAULT_SD_TOLERANCE_M,
+    DEFAULT_WINDOW,
+    AuditBook,
+    AuditCase,
+)
 
 log = logging.getLogger("trainer.pool")
 
@@ -86,6 +100,15 @@ class PoolOptions:
     cache_dir: Path | None = None  # for local workers
     connect_timeout_s: float = 30.0
     local_worker_nice: int = 5
+    # The audit (trainer/audit.py): the share of labels simulated again on another worker, the |dSD| two
+    # honest answers may differ by, and the rule that quarantines a worker: charged with
+    # ``audit_quarantine_after`` disagreements within its last ``audit_window`` audits.
+    audit_fraction: float = DEFAULT_FRACTION
+    audit_sd_tolerance_m: float = DEFAULT_SD_TOLERANCE_M
+    audit_window: int = DEFAULT_WINDOW
+    audit_quarantine_after: int = DEFAULT_QUARANTINE_AFTER
+    audit_history: int = DEFAULT_HISTORY  # labels kept per worker to simulate again if it is quarantined
+    audit_seed: int | None = None  # None: unpredictable, so a worker cannot tell which answers are checked
 
 
 def _needs_gpu(profile_name: str) -> bool:
@@ -106,6 +129,13 @@ class _Job:
     attempts: int = 0
     last_error: str = ""
     gpu: bool = False  # a profile of the MuJoCo Warp engine: only a GPU worker (backend warp) runs it
+    # "job" (the caller's), "relabel" (a quarantined worker's label simulated again), "audit" (a second
+    # answer) or "referee" (a third); the last two run only on a worker not in ``exclude`` and, when
+    # ``avoid_host`` is set, on another host.
+    role: str = "job"
+    exclude: frozenset = frozenset()
+    avoid_host: str = ""
+    case: AuditCase | None = None
 
 
 @dataclass(eq=False)
@@ -119,6 +149,8 @@ class _Worker:
     max_batch: int | None = None
     max_in_flight: int | None = None
     backend: str = "mujoco"  # from its stats; until they arrive it counts as a CPU worker
+    host: str = ""  # from its stats ("" until they arrive)
+    quarantined: bool = False  # by the audit: it gets no jobs and its answers are dropped
 
     @property
     def gpu(self) -> bool:
@@ -181,6 +213,12 @@ class SimPool:
         self.counts = collections.Counter()  # submitted, done, failed, retries, batches
         self._done_times: collections.deque = collections.deque(maxlen=100_000)
         self.batch_timings: collections.deque[BatchTiming] = collections.deque(maxlen=100_000)
+        self.audit = AuditBook(opts.audit_fraction, opts.audit_sd_tolerance_m, opts.audit_window,
+                               opts.audit_quarantine_after, opts.audit_history, opts.audit_seed)
+        self._pending_audit: collections.deque[_Job] = collections.deque()  # audit and referee jobs
+        self._label_seq = itertools.count()  # orders the labels workers returned, for the audit's history
+        self._relabel_listeners: list = []
+        self._audit_work = 0  # audit, referee and relabel jobs not yet finished
 
         self._assets_q = session.declare_queryable(self.keys.all_assets, self._on_asset_query)
         self._stats_q = session.declare_queryable(self.keys.client_stats(self.client_id), self._on_stats_query)
@@ -229,6 +267,23 @@ class SimPool:
             self._cond.notify_all()
         return out
 
+    def add_relabel_listener(self, fn) -> None:
+        """Call ``fn(job, result)`` (on a pool thread) for every label that replaces one already returned:
+        a quarantined worker's labels simulated again, or a label the audit found wrong."""
+        with self._cond:
+            self._relabel_listeners.append(fn)
+
+    def drain_audit(self, timeout_s: float = 60.0) -> bool:
+        """Wait until no audit, referee or relabel job is queued or in flight; whether that happened."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while self._audit_work:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(min(left, 0.1))
+            return True
+
     def map(self, jobs: list[SimJob]) -> list[SimResult]:
         """Simulate ``jobs`` and return their results in order (raises on the first failed job)."""
         return [f.result() for f in self.submit_many(jobs)]
@@ -267,6 +322,7 @@ class SimPool:
                 "retries": self.counts["retries"],
                 "batches": self.counts["batches"],
                 "labels_per_s": round(len(self._done_times) / window, 3),
+                "audit": self.audit.summary(self.counts["done"]),
             }
 
     def close(self) -> None:
@@ -274,9 +330,11 @@ class SimPool:
             if self._closed:
                 return
             self._closed = True
-            pending = list(self._pending) + list(self._pending_gpu)
+            pending = list(self._pending) + list(self._pending_gpu) + list(self._pending_audit)
             self._pending.clear()
             self._pending_gpu.clear()
+            self._pending_audit.clear()
+            self._audit_work = 0
             self._cond.notify_all()
         for j in pending:
             if not j.future.done():
@@ -335,7 +393,8 @@ class SimPool:
         with self._cond:
             if sample.kind == self._zenoh.SampleKind.PUT:
                 if wid not in self._workers:
-                    self._workers[wid] = _Worker(wid)
+                    book = self.audit.workers.get(wid)
+                    self._workers[wid] = _Worker(wid, quarantined=book is not None and book.quarantined)
                     self._ask_capacity(wid)
                 self._last_worker_seen = time.monotonic()
             else:
@@ -343,22 +402,34 @@ class SimPool:
             self._cond.notify_all()
 
     def _ask_capacity(self, wid: str) -> None:
-        """Read a new worker's stats once, in the background: a worker whose ``backend`` is not
-        ``mujoco`` (one GPU simulating many worlds at once) is given the ``max_batch`` and
-        ``max_in_flight`` it names; a CPU worker keeps the pool's options."""
+        """Read a new worker's stats once, in the background: what it runs on (host, CPU model, backend,
+        simulator: the audit's ledger and its choice of another host), and for a worker whose ``backend``
+        is not ``mujoco`` (one GPU simulating many worlds at once) the ``max_batch`` and ``max_in_flight``
+        it names; a CPU worker keeps the pool's options."""
         def on_reply(reply) -> None:
             try:
                 d = json.loads(reply.ok.payload.to_bytes())
-                if d.get("backend", "mujoco") == "mujoco":
+                if not isinstance(d, dict):
                     return
-                batch, in_flight = int(d["max_batch"]), int(d["max_in_flight"])
+                backend = str(d.get("backend", "mujoco"))
             except Exception:  # noqa: BLE001 - an error reply, an old worker, a malformed answer: defaults
                 return
             with self._cond:
+                book = self.audit.worker(wid)
+                book.host, book.cpu_model = str(d.get("host", ""))[:256], str(d.get("cpu_model", ""))[:256]
+                book.pid = int(d["pid"]) if isinstance(d.get("pid"), int) else 0
+                book.backend, book.simulator = backend[:64], str(d.get("simulator", ""))[:64]
                 w = self._workers.get(wid)
-                if w is not None and batch > 0 and in_flight > 0:
-                    w.max_batch, w.max_in_flight, w.backend = batch, in_flight, str(d["backend"])
-                    self._cond.notify_all()
+                if w is None:
+                    return
+                w.host = book.host
+                try:
+                    batch, in_flight = int(d["max_batch"]), int(d["max_in_flight"])
+                except (KeyError, TypeError, ValueError):
+                    return
+                if backend != "mujoco" and batch > 0 and in_flight > 0:
+                    w.max_batch, w.max_in_flight, w.backend = batch, in_flight, backend
+                self._cond.notify_all()
 
         try:
             self.session.get(self.keys.worker_stats(wid), self._zenoh.handlers.Callback(on_reply, lambda: None),
@@ -417,9 +488,17 @@ class SimPool:
         EXPIRY_CHECK_S: a scan per dispatched batch made dispatching quadratic in the queue's length."""
         o = self.options
         gpu_less = self._pending_gpu and not any(w.gpu for w in self._workers.values())
-        if (self._workers and not gpu_less and o.job_deadline_s is None) or now - self._expiry_checked < EXPIRY_CHECK_S:
+        if ((self._workers and not gpu_less and o.job_deadline_s is None and not self._pending_audit)
+                or now - self._expiry_checked < EXPIRY_CHECK_S):
             return []
         self._expiry_checked = now
+        # An audit or referee job that no eligible worker took for no_worker_timeout_s (its other workers
+        # left) is dropped: the audit of that label is skipped, nothing fails.
+        keep = [j for j in self._pending_audit if now - j.enqueued <= o.no_worker_timeout_s]
+        for j in self._pending_audit:
+            if now - j.enqueued > o.no_worker_timeout_s:
+                self._end_internal(j, "skipped")
+        self._pending_audit = collections.deque(keep)
         out = []
         for gpu in (False, True):
             queue, keep = self._queue(gpu), []
@@ -439,8 +518,12 @@ class SimPool:
                     keep.append(j)
             queue.clear()
             queue.extend(keep)
-        self.counts["failed"] += len(out)
-        return [(j.future, e) for j, e in out]
+        for j, _ in out:
+            if j.role == "job":
+                self.counts["failed"] += 1
+            else:
+                self._end_internal(j, f"{j.role}_failed")
+        return [(j.future, e) for j, e in out if j.role == "job"]
 
     def _in_flight_cap(self, w: _Worker) -> int:
         return w.max_in_flight or self.options.max_in_flight_per_worker
@@ -470,9 +553,19 @@ class SimPool:
             return True
         return False if self._pending else None
 
+    def _audits_for(self, w: _Worker, limit: int) -> list[_Job]:
+        """Up to ``limit`` queued audit or referee jobs that worker ``w`` may run."""
+        out = []
+        for j in self._pending_audit:
+            if len(out) >= limit:
+                break
+            if w.worker_id not in j.exclude and (w.gpu or not j.gpu) and not (j.avoid_host and w.host == j.avoid_host):
+                out.append(j)
+        return out
+
     def _pick_worker(self, now: float) -> _Worker | None:
         ready = [w for w in self._workers.values() if w.in_flight < self._in_flight_cap(w) and w.suspended_until <= now
-                 and self._queue_of(w) is not None]
+                 and not w.quarantined and (self._queue_of(w) is not None or self._audits_for(w, 1))]
         return min(ready, key=lambda w: (w.in_flight / self._in_flight_cap(w), w.batches, w.worker_id), default=None)
 
     def _dispatch_loop(self) -> None:
@@ -481,7 +574,7 @@ class SimPool:
                 if self._closed:
                     return
                 now = time.monotonic()
-                queued = self._pending or self._pending_gpu
+                queued = self._pending or self._pending_gpu or self._pending_audit
                 expired = self._expire(now) if queued else []
                 worker = self._pick_worker(now) if queued else None
                 if worker is None:
@@ -489,10 +582,17 @@ class SimPool:
                         self._cond.wait(0.05)
                     batch = None
                 else:
+                    # Audit and referee jobs this worker may run first (few: a share of the labels), then
+                    # the queue it serves.
+                    size = worker.max_batch or self.options.batch_size
+                    batch = self._audits_for(worker, size)
+                    for j in batch:
+                        self._pending_audit.remove(j)
                     gpu = self._queue_of(worker)
-                    n = self._batch_len(worker, now, gpu)
-                    queue = self._queue(gpu)
-                    batch = [queue.popleft() for _ in range(n)]
+                    if gpu is not None and len(batch) < size:
+                        queue = self._queue(gpu)
+                        batch += [queue.popleft() for _ in range(min(self._batch_len(worker, now, gpu),
+                                                                       size - len(batch)))]
                     worker.in_flight += 1
                     worker.batches += 1
                     self.counts["batches"] += 1
@@ -555,10 +655,14 @@ class SimPool:
     def _finish(self, worker: _Worker, batch: list[_Job], got: dict, error: str, retry: bool,
                 timed_out: bool) -> None:
         settle: list[tuple[Future, object, bool]] = []
+        relabels: list[tuple[SimJob, SimResult]] = []
         now = time.monotonic()
         with self._cond:
             worker.in_flight -= 1
-            if timed_out or not got:
+            if worker.quarantined and got:
+                # Quarantined while this batch was out: none of its answers is used; others run the jobs.
+                got, error, retry = {}, f"worker {worker.worker_id} is quarantined", True
+            elif timed_out or not got:
                 # Timed out (hung or swamped) or answered nothing: give its work to others for a while.
                 worker.suspended_until = now + (self.options.suspend_s if timed_out else 1.0)
             requeue = []
@@ -568,24 +672,153 @@ class SimPool:
                 r = got.get(j.wire_id)
                 if r is not None:
                     r.job_id = j.job.job_id
-                    settle.append((j.future, r, True))
-                    self.counts["done"] += 1
-                    self._done_times.append(now)
+                    if j.role == "job":
+                        settle.append((j.future, r, True))
+                        self.counts["done"] += 1
+                        self._done_times.append(now)
+                        self._label_returned(worker, j, r)
+                    elif j.role == "relabel":
+                        relabels.append((j.job, r))
+                        self.audit.counts["relabelled"] += 1
+                        self._label_returned(worker, j, r)
+                        self._end_internal(j)
+                    else:
+                        relabels += self._audit_answer(worker, j, r)
+                        self._end_internal(j)
                     continue
                 j.last_error = error
                 if not retry or j.attempts >= self.options.max_attempts or self._closed:
                     why = "not retried" if not retry else f"after {j.attempts} attempts"
-                    settle.append((j.future, PoolError(f"job {j.job.job_id}: {error} ({why})"), False))
-                    self.counts["failed"] += 1
+                    exc = PoolError(f"job {j.job.job_id}: {error} ({why})")
+                    if j.role == "job":
+                        settle.append((j.future, exc, False))
+                        self.counts["failed"] += 1
+                    else:
+                        log.warning("%s job for %s failed: %s", j.role, j.job.job_id, exc)
+                        self._end_internal(j, f"{j.role}_failed")
                 else:
                     requeue.append(j)
             if requeue:
                 self.counts["retries"] += len(requeue)
+                self._pending_audit.extendleft(reversed([j for j in requeue if j.role in ("audit", "referee")]))
                 for gpu in (False, True):
-                    self._queue(gpu).extendleft(reversed([j for j in requeue if j.gpu == gpu]))
+                    self._queue(gpu).extendleft(reversed([j for j in requeue
+                                                          if j.gpu == gpu and j.role in ("job", "relabel")]))
+            listeners = list(self._relabel_listeners) if relabels else []
             self._cond.notify_all()
         for fut, value, ok in settle:
             if ok:
                 fut.set_result(value)
             else:
                 fut.set_exception(value)
+        for job, r in relabels:
+            for fn in listeners:
+                try:
+                    fn(job, r)
+                except Exception:  # noqa: BLE001 - a listener's bug must not stop the pool
+                    log.exception("relabel listener %r failed", fn)
+
+    # ------------------------------------------------------------------ audit (under self._cond)
+
+    def _label_returned(self, worker: _Worker, j: _Job, r: SimResult) -> None:
+        """A label went out (to the caller or a relabel listener): note it in the worker's history and
+        maybe audit it."""
+        seq = next(self._label_seq)
+        self.audit.record_label(worker.worker_id, seq, j.job)
+        if self.audit.sample() and not self._queue_internal(
+                AuditCase(j.job, worker.worker_id, r, seq), "audit", {worker.worker_id}, j.gpu):
+            self.audit.counts["skipped"] += 1
+
+    def _queue_internal(self, case: AuditCase, role: str, exclude: set, gpu: bool) -> bool:
+        """Queue an audit or referee job of ``case`` for a worker not in ``exclude``; False when the pool
+        has no such worker now."""
+        others = [w for w in self._workers.values() if w.worker_id not in exclude and not w.quarantined
+                  and (w.gpu or not gpu)]
+        if not others:
+            return False
+        host = self.audit.worker(case.first).host
+        avoid = host if role == "audit" and host and any(w.host and w.host != host for w in others) else ""
+        # The second answer needs the label, not a finite-difference gradient (13x the simulations).
+        job = dataclasses.replace(case.job, gradient=False) if case.job.gradient else case.job
+        self._pending_audit.append(self._internal_job(job, role, gpu, exclude=frozenset(exclude), avoid_host=avoid,
+                                                      case=case))
+        return True
+
+    def _internal_job(self, job: SimJob, role: str, gpu: bool, **kw) -> _Job:
+        wire_id = f"{next(self._seq)}"
+        wire = job.to_wire()
+        wire["job_id"] = wire_id
+        fut: Future = Future()
+        fut.set_running_or_notify_cancel()
+        self._audit_work += 1
+        self.audit.counts[f"{role}_sims"] += 1
+        return _Job(wire_id, job, wire, fut, time.monotonic(), gpu=gpu, role=role, **kw)
+
+    def _end_internal(self, j: _Job, count: str | None = None) -> None:
+        self._audit_work -= 1
+        if count:
+            self.audit.counts[count] += 1
+        if not j.future.done():
+            j.future.set_result(None)
+
+    def _audit_answer(self, worker: _Worker, j: _Job, r: SimResult) -> list[tuple[SimJob, SimResult]]:
+        """An audit or referee answer arrived: compare, charge, maybe quarantine. Returns the corrected
+        labels for the relabel listeners."""
+        book, case, wid = self.audit, j.case, worker.worker_id
+        seq = next(self._label_seq)
+        if j.role == "audit":
+            case.second, case.second_result, case.second_seq = wid, r, seq
+            book.counts["audited"] += 1
+            why = book.compare(case, case.first_result, r)
+            if why is None:
+                book.counts["agreed"] += 1
+                book.passed(case.first, case.first_seq)
+                book.passed(wid, seq)
+                return []
+            book.counts["disagreed"] += 1
+            log.info("audit: workers %s and %s disagree on job %s: %s", case.first, wid, case.job.job_id, why)
+            if not self._queue_internal(case, "referee", {case.first, wid}, j.gpu):
+                log.warning("audit: workers %s and %s disagree on job %s (%s) and no third worker can referee",
+                            case.first, wid, case.job.job_id, why)
+                book.counts["unresolved"] += 1
+                book.unresolved(case.first)
+                book.unresolved(wid)
+            return []
+        book.counts["refereed"] += 1
+        first_ok = book.compare(case, case.first_result, r) is None
+        second_ok = book.compare(case, case.second_result, r) is None
+        if first_ok == second_ok:  # the referee agrees with both (near the tolerance) or with neither
+            book.counts["unresolved"] += 1
+            book.unresolved(case.first)
+            book.unresolved(case.second)
+            return []
+        right, right_seq, wrong = ((case.first, case.first_seq, case.second) if first_ok
+                                   else (case.second, case.second_seq, case.first))
+        book.passed(right, right_seq)
+        book.passed(wid, seq)
+        out = []
+        if not first_ok:  # the label that went out was wrong: the agreed answer replaces it
+            book.counts["corrected"] += 1
+            out.append((case.job, case.second_result))
+        log.warning("audit: worker %s charged with a disagreement on job %s (referee %s sided with %s)",
+                    wrong, case.job.job_id, wid, right)
+        if book.charge(wrong):
+            self._quarantine(wrong)
+        return out
+
+    def _quarantine(self, wid: str) -> None:
+        book = self.audit.worker(wid)
+        jobs = self.audit.quarantine(wid)
+        w = self._workers.get(wid)
+        if w is not None:
+            w.quarantined = True
+        log.warning("audit: worker %s (host %s, CPU %s, %s) quarantined: %d of its last %d audits went against it; "
+                    "%d labels it returned since its last passed audit are simulated again elsewhere%s",
+                    wid, book.host or "?", book.cpu_model or "?", book.simulator or "?", book.charged_recently(),
+                    len(book.recent), len(jobs),
+                    f" ({book.history_dropped} older ones were not kept)" if book.history_dropped else "")
+        for job in jobs:
+            gpu = _needs_gpu(job.profile)
+            job = dataclasses.replace(job, gradient=False) if job.gradient else job  # the label, not the gradient
+            self._queue(gpu).append(self._internal_job(job, "relabel", gpu, exclude=frozenset({wid})))
+        self._cond.notify_all()

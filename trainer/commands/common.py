@@ -33,6 +33,11 @@ def add_transport_args(p: argparse.ArgumentParser, local: bool = True) -> None:
     if local:
         g.add_argument("--local-workers", type=int, metavar="N",
                        help="start N simworker processes on this machine, connected to this process")
+        from ..audit import DEFAULT_FRACTION
+
+        p.add_argument("--audit-fraction", type=float, default=DEFAULT_FRACTION, metavar="F",
+                       help="share of the labels simulated again on another worker to check the workers "
+                            "(docs/operations.md, 'The audit'; 0: off)")
     p.add_argument("--namespace", default="default", help="key namespace: deepsimho/<NS>/...")
     p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config (user/password, TLS, ...)")
     p.add_argument("--connect-timeout", type=float, default=30.0, metavar="S",
@@ -50,6 +55,8 @@ def check_transport(args) -> None:
         raise CliError(f"--zenoh-config {args.zenoh_config}: no such file")
     if getattr(args, "local_workers", None) is not None and args.local_workers < 1:
         raise CliError("--local-workers must be at least 1")
+    if not 0.0 <= getattr(args, "audit_fraction", 0.0) <= 1.0:
+        raise CliError(f"--audit-fraction must be in [0, 1], got {args.audit_fraction:g}")
 
 
 def pool_options(args, **over):
@@ -57,7 +64,8 @@ def pool_options(args, **over):
 
     return PoolOptions(namespace=args.namespace, connect=args.connect or [], zenoh_config=args.zenoh_config,
                        local_workers=args.local_workers or 0, connect_timeout_s=args.connect_timeout,
-                       cache_dir=getattr(args, "cache_dir", None), **over)
+                       cache_dir=getattr(args, "cache_dir", None),
+                       **{"audit_fraction": getattr(args, "audit_fraction", PoolOptions.audit_fraction), **over})
 
 
 def open_pool(args, **over):

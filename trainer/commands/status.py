@@ -53,23 +53,45 @@ def _ms(x) -> str:
 def format_status(prefix: str, workers: list[dict], clients: list[dict], runs: list[dict] = ()) -> str:
     lines = [f"{prefix}: {len(workers)} workers, {len(clients)} pool clients", ""]
     head = (f"{'worker':<34} {'jobs':>7} {'errors':>6} {'labels/s':>9} {'p50 ms':>7} {'p95 ms':>7} "
-            f"{'busy':>5} {'queue':>5} {'assets h/m':>10} {'uptime':>8}")
+            f"{'busy':>5} {'queue':>5} {'assets h/m':>10} {'uptime':>8}  cpu")
     lines.append(head)
     for w in workers:
         lines.append(
             f"{w['worker_id']:<34} {w['jobs']:>7} {w['errors']:>6} {w['labels_per_s']:>9.1f} "
             f"{_ms(w['latency_p50_s']):>7} {_ms(w['latency_p95_s']):>7} {100 * w['busy_fraction']:>4.0f}% "
-            f"{w['queue_depth']:>5} {w['asset_hits']:>5}/{w['asset_misses']:<4} {w['uptime_s']:>7.0f}s")
+            f"{w['queue_depth']:>5} {w['asset_hits']:>5}/{w['asset_misses']:<4} {w['uptime_s']:>7.0f}s  "
+            f"{w.get('cpu_model', '-')}")
     if clients:
         lines += ["", f"{'client':<34} {'workers':>7} {'queue':>7} {'in flight':>9} {'done':>8} {'failed':>6} "
                       f"{'retries':>7} {'labels/s':>9}"]
         for c in clients:
             lines.append(f"{c['client_id']:<34} {c['workers']:>7} {c['queue_depth']:>7} {c['in_flight_batches']:>9} "
                          f"{c['done']:>8} {c['failed']:>6} {c['retries']:>7} {c['labels_per_s']:>9.1f}")
+    for c in clients:
+        if c.get("audit"):
+            lines += ["", format_audit(c["client_id"], c["audit"])]
     if runs:
         lines += ["", f"{'training':<34} {'step':>7} {'stage':>7} {'loss':>9} {'DeepSim AE mm':>14} {'waited':>7}"]
         for r in runs:
             fmt = lambda k, f: format(r[k], f) if isinstance(r.get(k), (int, float)) else "-"  # noqa: E731
             lines.append(f"{r['run_id']:<34} {fmt('step', 'd'):>7} {r.get('stage', '-'):>7} {fmt('loss', '.4g'):>9} "
                          f"{fmt('deepsim_ae_mm', '.2f'):>14} {fmt('waited_fraction', '.1%'):>7}")
+    return "\n".join(lines)
+
+
+def format_audit(client_id: str, a: dict) -> str:
+    """A pool client's audit (trainer/audit.py): the pairs compared and how they agreed, the disagreements,
+    the extra simulations, and a line per quarantined worker."""
+    mm = lambda m: "-" if m is None else f"{1e3 * m:.3f}"  # noqa: E731
+    side = "-" if a.get("same_side_fraction") is None else f"{100 * a['same_side_fraction']:.2f}%"
+    lines = [f"audit of {client_id}: {a['audited']} labels audited ({100 * a['fraction']:g}% sampled, "
+             f"{a['skipped']} skipped), {a['agreed']} agreed, {a['disagreed']} disagreed ({a['refereed']} refereed, "
+             f"{a['unresolved']} unresolved); same side {side}, |dSD| median {mm(a['dsd_median_m'])} mm, "
+             f"p95 {mm(a['dsd_p95_m'])} mm (tolerance {mm(a['sd_tolerance_m'])} mm); extra simulations "
+             f"{a['extra_sims']} ({a['cost_pct']:.2f}% of labels); {len(a['quarantined'])} quarantined"]
+    for wid in a["quarantined"]:
+        w = a["workers"].get(wid, {})
+        lines.append(f"  QUARANTINED {wid} (host {w.get('host') or '?'}, pid {w.get('pid') or '?'}, "
+                     f"CPU {w.get('cpu_model') or '?'}, {w.get('simulator') or '?'}): {w.get('disagreements', '?')} "
+                     f"disagreements in {w.get('audited', '?')} audits; {a['relabelled']} labels simulated again")
     return "\n".join(lines)

@@ -1,0 +1,211 @@
+"""The pool's audit: a wrong worker (tests/wrong_worker.py, real processes over Zenoh on 127.0.0.1) is
+quarantined and its labels replaced; an honest pool raises no alarm; the book's rules on their own."""
+
+import collections
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from protocol import DEEPSIMHO_V1, STATUS_ERROR, STATUS_OK, SimResult
+from simworker.batch import simulate_configs
+from trainer.audit import AuditBook, AuditCase, disagreement
+from trainer.label_cache import CachedLabeller, LabelCache
+from trainer.pool import PoolOptions, SimPool
+from zenoh_helpers import WorkerProcess, cube_workload, free_loopback_endpoint, unique_namespace, wait_until
+
+pytestmark = pytest.mark.timeout(300)
+
+WRONG_WORKER = (str(Path(__file__).with_name("wrong_worker.py")),)
+WRONG_OFFSET_M = 0.03
+
+
+def result(sd_m: float, status: str = STATUS_OK) -> SimResult:
+    return SimResult("j", status, displacement_m=sd_m, stable=sd_m < DEEPSIMHO_V1.stable_threshold_m)
+
+
+# ------------------------------------------------------------------------------------------ the rules
+
+
+def test_two_answers_agree_only_on_status_side_and_sd_within_the_tolerance():
+    tol = 0.001
+    assert disagreement(result(0.002), result(0.0029), tol) is None
+    assert "SD" in disagreement(result(0.002), result(0.0031), tol)
+    assert "stable" in disagreement(result(0.0095), result(0.0105), tol)  # 1 mm apart, across the threshold
+    assert "status" in disagreement(result(0.002), result(np.nan, STATUS_ERROR), tol)
+    assert disagreement(result(np.nan, STATUS_ERROR), result(np.nan, STATUS_ERROR), tol) is None
+    assert disagreement(result(np.nan), result(0.002), tol) is not None  # NaN never agrees
+
+
+def test_the_book_quarantines_after_the_stated_charges_in_its_window_and_keeps_the_unaudited_labels():
+    book = AuditBook(0.5, window=4, quarantine_after=2, history=3, seed=0)
+    for seq in range(5):
+        book.record_label("w", seq, f"job{seq}")
+    w = book.workers["w"]
+    assert w.history_dropped == 2 and [s for s, _ in w.history] == [2, 3, 4]  # at most 3 kept
+    book.passed("w", 3)
+    assert [s for s, _ in w.history] == [4]  # labels up to the passed audit are trusted
+    assert not book.charge("w")
+    for _ in range(3):
+        book.passed("w", 3)  # 1 charge in the last 4: no
+    assert not book.charge("w")  # the first charge left the window: still 1 of 4
+    assert book.charge("w")  # 2 of the last 4
+    assert book.quarantine("w") == ["job4"] and w.quarantined and w.quarantined_after == 7
+    # a fair share is sampled, from the seed
+    half, never = AuditBook(0.5, seed=1), AuditBook(0.0)
+    assert 400 < sum(half.sample() for _ in range(1000)) < 600
+    assert not any(never.sample() for _ in range(100))
+
+
+@pytest.mark.parametrize("bad", [dict(fraction=1.5), dict(fraction=-0.1), dict(fraction=0.1, quarantine_after=11),
+                                 dict(fraction=0.1, quarantine_after=0), dict(fraction=0.1, sd_tolerance_m=-1.0),
+                                 dict(fraction=0.1, history=-1)])
+def test_a_wrong_audit_option_is_refused_by_name(bad):
+    with pytest.raises(ValueError, match="audit_"):
+        AuditBook(**bad)
+
+
+def test_an_audit_case_pairs_are_counted():
+    book = AuditBook(1.0)
+    case = AuditCase(None, "a", result(0.002), 0)
+    assert book.compare(case, result(0.002), result(0.0021)) is None
+    assert book.compare(case, result(0.002), result(0.02)) is not None
+    s = book.summary(labels=10)
+    assert s["same_side_fraction"] == 0.5 and s["dsd_median_m"] == pytest.approx((0.0001 + 0.018) / 2)
+
+
+def test_the_audit_is_shown_in_status_and_in_the_metrics_rows():
+    from types import SimpleNamespace
+
+    from trainer.algorithm import pool_audit
+    from trainer.commands.status import format_audit
+
+    book = AuditBook(0.01, sd_tolerance_m=0.005)
+    case = AuditCase(None, "w1", result(0.002), 0)
+    for sd in (0.002, 0.0021, 0.02):
+        book.compare(case, result(0.002), result(sd))
+    book.counts.update(audited=3, agreed=2, disagreed=1, refereed=1, audit_sims=3, referee_sims=1)
+    book.worker("w2").host, book.worker("w2").cpu_model = "node-7", "Some CPU"
+    book.charge("w2")
+    book.quarantine("w2")
+    summary = book.summary(labels=400)
+    text = format_audit("pool-1", summary)
+    assert "3 labels audited (1% sampled, 0 skipped), 2 agreed, 1 disagreed" in text
+    assert "same side 66.67%" in text and "|dSD| median 0.100 mm" in text and "(1.00% of labels)" in text
+    assert "QUARANTINED w2 (host node-7, pid ?, CPU Some CPU" in text
+    row = pool_audit(SimpleNamespace(labels=SimpleNamespace(pool=SimpleNamespace(stats=lambda: {"audit": summary}))))
+    assert row == {"audit_audited": 3, "audit_disagreed": 1, "audit_quarantined": 1, "audit_cost_pct": 1.0,
+                   "audit_same_side": pytest.approx(2 / 3, abs=1e-6),
+                   "audit_dsd_p95_mm": pytest.approx(1e3 * np.percentile([0, 0.0001, 0.018], 95))}
+
+
+# ------------------------------------------------------------------------------------------ real workers
+
+
+def endpoint(pool: SimPool) -> str:
+    return pool.listen_endpoints[0]
+
+
+def honest_results(batch):
+    return simulate_configs(batch, DEEPSIMHO_V1)
+
+
+def submit(labels, batch, tag):
+    labels.add_assets(batch.topology, batch.object)
+    jobs = [batch.job(i, DEEPSIMHO_V1, f"{tag}-{i}") for i in range(len(batch))]
+    return jobs, [f.result(timeout=120) for f in labels.submit_many(jobs)]
+
+
+def same_label(a: SimResult, b: SimResult) -> bool:
+    return (a.status, bool(a.stable), bool(a.contact)) == (b.status, bool(b.stable), bool(b.contact)) and (
+        a.displacement_m == b.displacement_m or (np.isnan(a.displacement_m) and np.isnan(b.displacement_m)))
+
+
+@pytest.fixture
+def pool_and_workers(tmp_path):
+    started, pools = [], []
+    endpoint, namespace = free_loopback_endpoint(), unique_namespace()
+
+    def start(**over):
+        opts = dict(namespace=namespace, listen=[endpoint], batch_size=2, query_timeout_s=60.0, audit_seed=0)
+        pool = SimPool(PoolOptions(**{**opts, **over}))
+        pools.append(pool)
+        return pool
+
+    def worker(*, procs=1, wrong=False):
+        w = WorkerProcess(endpoint, namespace, tmp_path, procs=procs,
+                          **({"program": WRONG_WORKER} if wrong else {}))
+        started.append(w)
+        return w
+
+    yield start, worker
+    for p in pools:
+        p.close()
+    for w in started:
+        w.stop()
+
+
+def test_a_wrong_worker_is_quarantined_and_the_cache_ends_with_the_honest_labels(pool_and_workers, tmp_path):
+    start, worker = pool_and_workers
+    pool = start(audit_fraction=1.0, audit_window=10, audit_quarantine_after=3)
+    worker(procs=2)
+    bad = worker(wrong=True)
+    pool.wait_for_workers(3, timeout_s=60)
+    wait_until(lambda: len(pool.stats()["audit"]["workers"]) == 3
+               and all(w["pid"] for w in pool.stats()["audit"]["workers"].values()), 30, "the workers' stats", 0.05)
+    cache = LabelCache(tmp_path / "labels.sqlite")
+    labels = CachedLabeller(pool, cache)
+    first, second = cube_workload(60, seed=1), cube_workload(60, seed=2)
+
+    jobs1, got1 = submit(labels, first, "a")
+    assert pool.drain_audit(120)
+    audit = pool.stats()["audit"]
+    assert len(audit["quarantined"]) == 1, audit
+    q = audit["workers"][audit["quarantined"][0]]
+    assert q["pid"] == bad.pid  # the wrong one, and only it
+    assert q["quarantined_after"] <= 3 + 2  # 3 charges, at most 2 passed audits between (its first answers)
+    assert all(not w["quarantined"] and w["disagreements"] == 0 for wid, w in audit["workers"].items()
+               if wid != audit["quarantined"][0])
+    honest1 = honest_results(first)
+    assert any(not same_label(g, h) for g, h in zip(got1, honest1))  # its labels did reach the trainer first
+
+    p = subprocess.run([sys.executable, "-m", "trainer", "status", "--connect", endpoint(pool), "--namespace",
+                        pool.keys.namespace], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert f"QUARANTINED {audit['quarantined'][0]}" in p.stdout and f"pid {bad.pid}" in p.stdout
+    assert f"audit of {pool.client_id}: {audit['audited']} labels audited" in p.stdout
+
+    jobs2, got2 = submit(labels, second, "b")  # after the quarantine: only honest labels
+    assert all(same_label(g, h) for g, h in zip(got2, honest_results(second)))
+    assert pool.drain_audit(120)
+
+    # The cache holds exactly the labels of an all-honest run: the quarantined worker's were replaced.
+    cached = cache.get_many(jobs1 + jobs2)
+    assert all(c is not None for c in cached)
+    assert all(same_label(c, h) for c, h in zip(cached, honest1 + honest_results(second)))
+    audit = pool.stats()["audit"]
+    assert labels.replaced >= audit["relabelled"] > 0
+    assert audit["extra_sims"] == audit["audit_sims"] + audit["referee_sims"] + audit["relabel_sims"]
+    assert audit["cost_pct"] == pytest.approx(100 * audit["extra_sims"] / 120, abs=0.01)
+
+
+def test_an_honest_pool_raises_no_alarm_over_2000_jobs(pool_and_workers, tmp_path):
+    start, worker = pool_and_workers
+    pool = start(audit_fraction=0.1, batch_size=16)
+    worker(procs=3)
+    pool.wait_for_workers(3, timeout_s=60)
+    batch = cube_workload(2000, seed=3)
+    jobs, got = submit(pool, batch, "h")
+    assert pool.drain_audit(120)
+    audit = pool.stats()["audit"]
+    assert audit["disagreed"] == 0 and audit["quarantined"] == [] and audit["unresolved"] == 0
+    assert 150 <= audit["audited"] <= 250 and audit["skipped"] == 0
+    assert audit["same_side_fraction"] == 1.0 and audit["dsd_p95_m"] == 0.0  # one machine: bit-identical
+    assert audit["cost_pct"] == pytest.approx(100 * audit["audited"] / 2000, abs=0.01)
+    per_worker = collections.Counter({w: d["audited"] for w, d in audit["workers"].items()})
+    assert len(per_worker) == 3 and sum(per_worker.values()) == 2 * audit["audited"]
+    assert all(d["cpu_model"] and d["host"] and d["simulator"].startswith("mujoco")
+               for d in audit["workers"].values())
+    assert all(same_label(g, h) for g, h in zip(got, honest_results(batch)))
