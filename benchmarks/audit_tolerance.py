@@ -102,8 +102,20 @@ def simulate(jobs_path: Path, out: Path, move: str) -> None:
     np.savez(out, status=np.array(status), sd_m=np.array(sd), stable=np.array(stable))
 
 
+def audit_disagreements(base: dict, other: dict) -> int:
+    """Pairs the pool's audit, with its default tolerance, would call a disagreement."""
+    from protocol import SimResult
+    from trainer.audit import disagreement
+
+    res = lambda d, i: SimResult(str(i), str(d["status"][i]), displacement_m=float(d["sd_m"][i]),  # noqa: E731
+                                 stable=bool(d["stable"][i]))
+    return sum(disagreement(res(base, i), res(other, i)) is not None for i in range(len(base["status"])))
+
+
 def compare(base: dict, other: dict) -> dict:
     ok = (base["status"] == "ok") & (other["status"] == "ok")
+    m = np.maximum(base["sd_m"][ok], other["sd_m"][ok])
+    stable_range = m < 0.01  # both SDs under the stable threshold (deepsimho-v1: 1 cm)
     dsd_mm = 1e3 * np.abs(base["sd_m"][ok] - other["sd_m"][ok])
     n = len(base["status"])
     return {
@@ -116,6 +128,9 @@ def compare(base: dict, other: dict) -> dict:
         "dsd_p99_mm": float(np.percentile(dsd_mm, 99)) if len(dsd_mm) else None,
         "dsd_max_mm": float(dsd_mm.max()) if len(dsd_mm) else None,
         "dsd_over_mm": {str(t): int(np.sum(dsd_mm > t)) for t in TOLERANCES_MM},
+        "dsd_max_stable_range_mm": float(dsd_mm[stable_range].max()) if stable_range.any() else None,
+        "rel_dsd_max": float(np.max(dsd_mm / 1e3 / np.maximum(m, 1e-12))) if len(m) else None,
+        "audit_disagreements": audit_disagreements(base, other),
     }
 
 
@@ -156,13 +171,17 @@ def main() -> int:
               "native_stable": int(np.sum(runs["native"]["stable"])),
               "variants": {name: {"env": env, "move": move, **compare(runs["native"], runs[name])}
                            for name, env, move in VARIANTS}}
-    print(f"{a.num} noisy grasps, profile {a.profile}, on {cpu}; each variant against the native run")
+    print(f"{a.num} noisy grasps, profile {a.profile}, on {cpu}; each variant against the native run "
+          f"(stable max: the largest |dSD| where both SDs are under 1 cm; audit: pairs the audit's default "
+          f"tolerance calls a disagreement)")
     print(f"{'variant':<24} {'status':>6} {'same SD':>8} {'side':>5} {'|dSD| med':>10} {'p95':>8} {'p99':>8} "
-          f"{'max mm':>8}  over " + " ".join(f"{t:g}" for t in TOLERANCES_MM) + " mm")
+          f"{'max mm':>8} {'stable max':>10} {'max rel':>8} {'audit':>5}  over "
+          + " ".join(f"{t:g}" for t in TOLERANCES_MM) + " mm")
     for name, v in report["variants"].items():
         f = lambda x: "-" if x is None else f"{x:.4f}"  # noqa: E731
         print(f"{name:<24} {v['status_differs']:>6} {v['bit_identical_sd']:>8} {v['side_differs']:>5} "
-              f"{f(v['dsd_median_mm']):>10} {f(v['dsd_p95_mm']):>8} {f(v['dsd_p99_mm']):>8} {f(v['dsd_max_mm']):>8}  "
+              f"{f(v['dsd_median_mm']):>10} {f(v['dsd_p95_mm']):>8} {f(v['dsd_p99_mm']):>8} {f(v['dsd_max_mm']):>8} "
+              f"{f(v['dsd_max_stable_range_mm']):>10} {f(v['rel_dsd_max']):>8} {v['audit_disagreements']:>5}  "
               + " ".join(str(v["dsd_over_mm"][str(t)]) for t in TOLERANCES_MM))
     (a.out / "audit_tolerance.json").write_text(json.dumps(report, indent=2) + "\n")
     return 0

@@ -19,7 +19,9 @@ from zenoh_helpers import WorkerProcess, cube_workload, free_loopback_endpoint, 
 pytestmark = pytest.mark.timeout(300)
 
 WRONG_WORKER = (str(Path(__file__).with_name("wrong_worker.py")),)
-WRONG_OFFSET_M = 0.03
+# What a CPU without FMA and AVX2 runs: glibc's libm picks other code for exp, sin, pow (labels may
+# differ in the last bits; benchmarks/audit_tolerance.py).
+OTHER_CPU = {"GLIBC_TUNABLES": "glibc.cpu.hwcaps=-AVX2,-FMA"}
 
 
 def result(sd_m: float, status: str = STATUS_OK) -> SimResult:
@@ -30,13 +32,15 @@ def result(sd_m: float, status: str = STATUS_OK) -> SimResult:
 
 
 def test_two_answers_agree_only_on_status_side_and_sd_within_the_tolerance():
-    tol = 0.001
-    assert disagreement(result(0.002), result(0.0029), tol) is None
-    assert "SD" in disagreement(result(0.002), result(0.0031), tol)
-    assert "stable" in disagreement(result(0.0095), result(0.0105), tol)  # 1 mm apart, across the threshold
-    assert "status" in disagreement(result(0.002), result(np.nan, STATUS_ERROR), tol)
-    assert disagreement(result(np.nan, STATUS_ERROR), result(np.nan, STATUS_ERROR), tol) is None
-    assert disagreement(result(np.nan), result(0.002), tol) is not None  # NaN never agrees
+    tol, rel = 0.001, 0.1  # 1 mm, or 10% of the larger SD
+    assert disagreement(result(0.002), result(0.0029), tol, rel) is None
+    assert "SD" in disagreement(result(0.002), result(0.0031), tol, rel)
+    assert disagreement(result(0.100), result(0.109), tol, rel) is None  # 9 mm of 109: within 10%
+    assert "SD" in disagreement(result(0.100), result(0.112), tol, rel)
+    assert "stable" in disagreement(result(0.0095), result(0.0105), tol, rel)  # 1 mm apart, across the threshold
+    assert "status" in disagreement(result(0.002), result(np.nan, STATUS_ERROR), tol, rel)
+    assert disagreement(result(np.nan, STATUS_ERROR), result(np.nan, STATUS_ERROR), tol, rel) is None
+    assert disagreement(result(np.nan), result(0.002), tol, rel) is not None  # NaN never agrees
 
 
 def test_the_book_quarantines_after_the_stated_charges_in_its_window_and_keeps_the_unaudited_labels():
@@ -61,6 +65,7 @@ def test_the_book_quarantines_after_the_stated_charges_in_its_window_and_keeps_t
 
 @pytest.mark.parametrize("bad", [dict(fraction=1.5), dict(fraction=-0.1), dict(fraction=0.1, quarantine_after=11),
                                  dict(fraction=0.1, quarantine_after=0), dict(fraction=0.1, sd_tolerance_m=-1.0),
+                                 dict(fraction=0.1, sd_rel_tolerance=-0.1),
                                  dict(fraction=0.1, history=-1)])
 def test_a_wrong_audit_option_is_refused_by_name(bad):
     with pytest.raises(ValueError, match="audit_"):
@@ -82,7 +87,7 @@ def test_the_audit_is_shown_in_status_and_in_the_metrics_rows():
     from trainer.algorithm import pool_audit
     from trainer.commands.status import format_audit
 
-    book = AuditBook(0.01, sd_tolerance_m=0.005)
+    book = AuditBook(0.01, sd_tolerance_m=0.005, sd_rel_tolerance=0.1)
     case = AuditCase(None, "w1", result(0.002), 0)
     for sd in (0.002, 0.0021, 0.02):
         book.compare(case, result(0.002), result(sd))
@@ -94,6 +99,7 @@ def test_the_audit_is_shown_in_status_and_in_the_metrics_rows():
     text = format_audit("pool-1", summary)
     assert "3 labels audited (1% sampled, 0 skipped), 2 agreed, 1 disagreed" in text
     assert "same side 66.67%" in text and "|dSD| median 0.100 mm" in text and "(1.00% of labels)" in text
+    assert "(tolerance 5.000 mm or 10%)" in text
     assert "QUARANTINED w2 (host node-7, pid ?, CPU Some CPU" in text
     row = pool_audit(SimpleNamespace(labels=SimpleNamespace(pool=SimpleNamespace(stats=lambda: {"audit": summary}))))
     assert row == {"audit_audited": 3, "audit_disagreed": 1, "audit_quarantined": 1, "audit_cost_pct": 1.0,
@@ -134,8 +140,8 @@ def pool_and_workers(tmp_path):
         pools.append(pool)
         return pool
 
-    def worker(*, procs=1, wrong=False):
-        w = WorkerProcess(endpoint, namespace, tmp_path, procs=procs,
+    def worker(*, procs=1, wrong=False, env=None):
+        w = WorkerProcess(endpoint, namespace, tmp_path, procs=procs, env=env,
                           **({"program": WRONG_WORKER} if wrong else {}))
         started.append(w)
         return w
@@ -194,7 +200,8 @@ def test_a_wrong_worker_is_quarantined_and_the_cache_ends_with_the_honest_labels
 def test_an_honest_pool_raises_no_alarm_over_2000_jobs(pool_and_workers, tmp_path):
     start, worker = pool_and_workers
     pool = start(audit_fraction=0.1, batch_size=16)
-    worker(procs=3)
+    worker(procs=2)
+    worker(env=OTHER_CPU)  # a second CPU kind: libm without FMA and AVX2
     pool.wait_for_workers(3, timeout_s=60)
     batch = cube_workload(2000, seed=3)
     jobs, got = submit(pool, batch, "h")
@@ -202,7 +209,7 @@ def test_an_honest_pool_raises_no_alarm_over_2000_jobs(pool_and_workers, tmp_pat
     audit = pool.stats()["audit"]
     assert audit["disagreed"] == 0 and audit["quarantined"] == [] and audit["unresolved"] == 0
     assert 150 <= audit["audited"] <= 250 and audit["skipped"] == 0
-    assert audit["same_side_fraction"] == 1.0 and audit["dsd_p95_m"] == 0.0  # one machine: bit-identical
+    assert audit["same_side_fraction"] == 1.0 and audit["dsd_p95_m"] < 1e-6
     assert audit["cost_pct"] == pytest.approx(100 * audit["audited"] / 2000, abs=0.01)
     per_worker = collections.Counter({w: d["audited"] for w, d in audit["workers"].items()})
     assert len(per_worker) == 3 and sum(per_worker.values()) == 2 * audit["audited"]

@@ -2,7 +2,8 @@
 
 A share of the labels the pool returns (``PoolOptions.audit_fraction``) is simulated a second time on
 another worker (on another host when the pool has one). Two answers agree when they have the same
-status and, when ok, the same stable side and SDs within ``sd_tolerance_m``. When they disagree a third
+status and, when ok, the same stable side and SDs within the tolerance: ``sd_tolerance_m`` or
+``sd_rel_tolerance`` of the larger SD, whichever is larger. When they disagree a third
 worker referees: the answer it agrees with stands and the other worker is charged with a disagreement;
 when it agrees with both or neither, or when there is no third worker, nobody is charged
 (``unresolved``). A worker charged ``quarantine_after`` times within its last ``window`` audits is
@@ -11,9 +12,11 @@ elsewhere every label it returned since its last passed audit (the book keeps up
 per worker); the new answers go to the pool's relabel listeners (the label cache replaces its rows).
 
 The tolerance: on one CPU, labels are bit-identical; between CPU kinds they differ in the last bits
-(libm and numpy choose their code by the CPU's features) and contact can amplify that.
-``benchmarks/audit_tolerance.py`` measured those differences (docs/operations.md, "The audit"), and the
-default tolerance is set well above what it saw.
+(libm and numpy choose their code by the CPU's features) and contact amplifies that, in proportion to
+how far the object slides. ``benchmarks/audit_tolerance.py`` measured it on 400 noisy grasps
+(docs/operations.md, "The audit"): moving each object by one unit in the last place changed 373 SDs, by
+at most 0.05 mm where the grasp was stable and by at most 4.1% of the SD where it was not; no side
+flipped. The defaults (1 mm, 10%) are 20x and 2.4x above those.
 
 This module holds no threads and no transport: the pool calls it under its own lock.
 """
@@ -31,13 +34,15 @@ from protocol import STATUS_OK, SimJob, SimResult
 
 # |dSD| between two honest answers for the same job; see the module's docstring and docs/operations.md.
 DEFAULT_FRACTION = 0.01  # the share of labels audited: small, but on
-DEFAULT_SD_TOLERANCE_M = 0.005
+DEFAULT_SD_TOLERANCE_M = 0.001
+DEFAULT_SD_REL_TOLERANCE = 0.10
 DEFAULT_WINDOW = 10
 DEFAULT_QUARANTINE_AFTER = 3
 DEFAULT_HISTORY = 5000
 
 
-def disagreement(a: SimResult, b: SimResult, sd_tolerance_m: float) -> str | None:
+def disagreement(a: SimResult, b: SimResult, sd_tolerance_m: float = DEFAULT_SD_TOLERANCE_M,
+                 sd_rel_tolerance: float = DEFAULT_SD_REL_TOLERANCE) -> str | None:
     """Why two answers for the same job disagree, or None when they agree."""
     if a.status != b.status:
         return f"status {a.status} against {b.status}"
@@ -46,7 +51,8 @@ def disagreement(a: SimResult, b: SimResult, sd_tolerance_m: float) -> str | Non
     if bool(a.stable) != bool(b.stable):
         return f"stable {bool(a.stable)} against {bool(b.stable)}"
     d = abs(float(a.displacement_m) - float(b.displacement_m))
-    if not d <= sd_tolerance_m:  # NaN disagrees too
+    if not d <= max(sd_tolerance_m, sd_rel_tolerance * max(float(a.displacement_m), float(b.displacement_m))):
+        # (NaN disagrees too)
         return f"SD {1e3 * a.displacement_m:.3f} against {1e3 * b.displacement_m:.3f} mm"
     return None
 
@@ -105,18 +111,21 @@ class AuditCase:
 class AuditBook:
     """Per-worker audit ledgers and the pool-wide counts (no locking: the pool holds its lock)."""
 
-    def __init__(self, fraction: float, sd_tolerance_m: float = DEFAULT_SD_TOLERANCE_M, window: int = DEFAULT_WINDOW,
+    def __init__(self, fraction: float, sd_tolerance_m: float = DEFAULT_SD_TOLERANCE_M,
+                 sd_rel_tolerance: float = DEFAULT_SD_REL_TOLERANCE, window: int = DEFAULT_WINDOW,
                  quarantine_after: int = DEFAULT_QUARANTINE_AFTER, history: int = DEFAULT_HISTORY,
                  seed: int | None = None, max_pairs: int = 100_000):
         if not 0.0 <= fraction <= 1.0:
             raise ValueError(f"audit_fraction must be in [0, 1], got {fraction!r}")
         if not sd_tolerance_m >= 0.0:
             raise ValueError(f"audit_sd_tolerance_m must be >= 0, got {sd_tolerance_m!r}")
+        if not sd_rel_tolerance >= 0.0:
+            raise ValueError(f"audit_sd_rel_tolerance must be >= 0, got {sd_rel_tolerance!r}")
         if not 1 <= quarantine_after <= window:
             raise ValueError(f"audit_quarantine_after must be in [1, audit_window={window}], got {quarantine_after!r}")
         if history < 0:
             raise ValueError(f"audit_history must be >= 0, got {history!r}")
-        self.fraction, self.sd_tolerance_m = fraction, sd_tolerance_m
+        self.fraction, self.sd_tolerance_m, self.sd_rel_tolerance = fraction, sd_tolerance_m, sd_rel_tolerance
         self.window, self.quarantine_after, self.history = window, quarantine_after, history
         self._rng = random.Random(seed)
         self.workers: dict[str, WorkerAudit] = {}
@@ -143,7 +152,7 @@ class AuditBook:
 
     def compare(self, case: AuditCase, a: SimResult, b: SimResult) -> str | None:
         """Compare two answers of one case and count the pair; the disagreement or None."""
-        why = disagreement(a, b, self.sd_tolerance_m)
+        why = disagreement(a, b, self.sd_tolerance_m, self.sd_rel_tolerance)
         if a.status == b.status == STATUS_OK:
             self.same_side["same" if bool(a.stable) == bool(b.stable) else "differs"] += 1
             d = abs(float(a.displacement_m) - float(b.displacement_m))
@@ -194,6 +203,7 @@ class AuditBook:
         return {
             "fraction": self.fraction,
             "sd_tolerance_m": self.sd_tolerance_m,
+            "sd_rel_tolerance": self.sd_rel_tolerance,
             "audited": c["audited"],  # labels compared with a second worker's answer
             "agreed": c["agreed"],
             "disagreed": c["disagreed"],

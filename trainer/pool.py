@@ -58,6 +58,7 @@ from .audit import (
     DEFAULT_FRACTION,
     DEFAULT_HISTORY,
     DEFAULT_QUARANTINE_AFTER,
+    DEFAULT_SD_REL_TOLERANCE,
     DEFAULT_SD_TOLERANCE_M,
     DEFAULT_WINDOW,
     AuditBook,
@@ -101,10 +102,11 @@ class PoolOptions:
     connect_timeout_s: float = 30.0
     local_worker_nice: int = 5
     # The audit (trainer/audit.py): the share of labels simulated again on another worker, the |dSD| two
-    # honest answers may differ by, and the rule that quarantines a worker: charged with
-    # ``audit_quarantine_after`` disagreements within its last ``audit_window`` audits.
+    # honest answers may differ by (metres, or that share of the larger SD), and the rule that quarantines
+    # a worker: charged with ``audit_quarantine_after`` disagreements within its last ``audit_window`` audits.
     audit_fraction: float = DEFAULT_FRACTION
     audit_sd_tolerance_m: float = DEFAULT_SD_TOLERANCE_M
+    audit_sd_rel_tolerance: float = DEFAULT_SD_REL_TOLERANCE
     audit_window: int = DEFAULT_WINDOW
     audit_quarantine_after: int = DEFAULT_QUARANTINE_AFTER
     audit_history: int = DEFAULT_HISTORY  # labels kept per worker to simulate again if it is quarantined
@@ -213,8 +215,8 @@ class SimPool:
         self.counts = collections.Counter()  # submitted, done, failed, retries, batches
         self._done_times: collections.deque = collections.deque(maxlen=100_000)
         self.batch_timings: collections.deque[BatchTiming] = collections.deque(maxlen=100_000)
-        self.audit = AuditBook(opts.audit_fraction, opts.audit_sd_tolerance_m, opts.audit_window,
-                               opts.audit_quarantine_after, opts.audit_history, opts.audit_seed)
+        self.audit = AuditBook(opts.audit_fraction, opts.audit_sd_tolerance_m, opts.audit_sd_rel_tolerance,
+                               opts.audit_window, opts.audit_quarantine_after, opts.audit_history, opts.audit_seed)
         self._pending_audit: collections.deque[_Job] = collections.deque()  # audit and referee jobs
         self._label_seq = itertools.count()  # orders the labels workers returned, for the audit's history
         self._relabel_listeners: list = []

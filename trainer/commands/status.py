@@ -87,7 +87,8 @@ def format_audit(client_id: str, a: dict) -> str:
     lines = [f"audit of {client_id}: {a['audited']} labels audited ({100 * a['fraction']:g}% sampled, "
              f"{a['skipped']} skipped), {a['agreed']} agreed, {a['disagreed']} disagreed ({a['refereed']} refereed, "
              f"{a['unresolved']} unresolved); same side {side}, |dSD| median {mm(a['dsd_median_m'])} mm, "
-             f"p95 {mm(a['dsd_p95_m'])} mm (tolerance {mm(a['sd_tolerance_m'])} mm); extra simulations "
+             f"p95 {mm(a['dsd_p95_m'])} mm (tolerance {mm(a['sd_tolerance_m'])} mm or "
+             f"{100 * a.get('sd_rel_tolerance', 0):g}%); extra simulations "
              f"{a['extra_sims']} ({a['cost_pct']:.2f}% of labels); {len(a['quarantined'])} quarantined"]
     for wid in a["quarantined"]:
         w = a["workers"].get(wid, {})
