@@ -171,7 +171,7 @@ def test_a_wrong_worker_is_quarantined_and_the_cache_ends_with_the_honest_labels
     assert len(audit["quarantined"]) == 1, audit
     q = audit["workers"][audit["quarantined"][0]]
     assert q["pid"] == bad.pid  # the wrong one, and only it
-    assert q["quarantined_after"] <= 3 + 2  # 3 charges, at most 2 passed audits between (its first answers)
+    assert q["quarantined_after"] == 3 and q["disagreements"] >= 3  # every audit of it went against it
     assert all(not w["quarantined"] and w["disagreements"] == 0 for wid, w in audit["workers"].items()
                if wid != audit["quarantined"][0])
     honest1 = honest_results(first)

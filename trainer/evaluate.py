@@ -33,8 +33,6 @@ import torch
 from protocol import DEFAULT_PROFILE_NAME, HandTopology, SimJob, SimProfile, get_profile
 
 from .batches import ObjectTable, make_batch
-from .config import REAL_DATA_KINDS
-from .objects.ids import resolve_name
 from .predictions import check_predictions, load_predictions, object_table
 from .predictions import topology as predictions_topology
 
@@ -153,19 +151,6 @@ def write_json(path: str | Path, rows: dict) -> None:
 
 
 # ------------------------------------------------------------------------------------------ whole evaluations
-
-
-def is_real_data(kind: str | None, obj_names) -> bool:
-    """Whether predictions are of a real data set (its objects the YCB models): by the data set kind
-    where known, else by the objects, real when every one is a YCB object of the catalog."""
-    if kind is not None:
-        return str(kind) in REAL_DATA_KINDS
-    try:
-        for n in obj_names:
-            resolve_name(str(n))
-    except (KeyError, TypeError):
-        return False  # not a catalog object: ObjectTable names it
-    return True
 
 
 def evaluate_checkpoint(checkpoint, pool, data: str | None = None, split: str | None = None,

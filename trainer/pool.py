@@ -489,18 +489,24 @@ class SimPool:
         only when something in it can expire (no worker, or job deadlines on) and at most every
         EXPIRY_CHECK_S: a scan per dispatched batch made dispatching quadratic in the queue's length."""
         o = self.options
+        if now - self._expiry_checked < EXPIRY_CHECK_S:
+            return []
+        # An audit or referee job that no eligible worker took for no_worker_timeout_s (its other workers
+        # left) is dropped: the audit of that label is skipped, nothing fails. (A short queue: a share of
+        # the labels.)
+        if any(now - j.enqueued > o.no_worker_timeout_s for j in self._pending_audit):
+            self._expiry_checked = now
+            keep = collections.deque()
+            for j in self._pending_audit:
+                if now - j.enqueued > o.no_worker_timeout_s:
+                    self._end_internal(j, "skipped")
+                else:
+                    keep.append(j)
+            self._pending_audit = keep
         gpu_less = self._pending_gpu and not any(w.gpu for w in self._workers.values())
-        if ((self._workers and not gpu_less and o.job_deadline_s is None and not self._pending_audit)
-                or now - self._expiry_checked < EXPIRY_CHECK_S):
+        if self._workers and not gpu_less and o.job_deadline_s is None:
             return []
         self._expiry_checked = now
-        # An audit or referee job that no eligible worker took for no_worker_timeout_s (its other workers
-        # left) is dropped: the audit of that label is skipped, nothing fails.
-        keep = [j for j in self._pending_audit if now - j.enqueued <= o.no_worker_timeout_s]
-        for j in self._pending_audit:
-            if now - j.enqueued > o.no_worker_timeout_s:
-                self._end_internal(j, "skipped")
-        self._pending_audit = collections.deque(keep)
         out = []
         for gpu in (False, True):
             queue, keep = self._queue(gpu), []

@@ -149,3 +149,19 @@ def topology(pred: dict[str, np.ndarray]):
 def data_kind(pred: dict) -> str | None:
     """The data set kind a predictions file names (``data_kind``), or None."""
     return str(pred["data_kind"]) if "data_kind" in pred else None
+
+
+def is_real_data(kind: str | None, obj_names) -> bool:
+    """Whether predictions are of a real data set (its objects the YCB models): by the data set kind
+    where known, else by the objects, real when every one is a YCB object of the catalog."""
+    from .config import REAL_DATA_KINDS
+    from .objects.ids import resolve_name
+
+    if kind is not None:
+        return str(kind) in REAL_DATA_KINDS
+    try:
+        for n in obj_names:
+            resolve_name(str(n))
+    except (KeyError, TypeError):
+        return False  # not a catalog object: ObjectTable names it
+    return True

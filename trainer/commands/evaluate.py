@@ -32,27 +32,33 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from .. import evaluate as ev
-
     check_transport(args)
     try:
         if args.checkpoint:
+            import dataclasses
+
+            from ..config import REAL_DATA_KINDS
+            from ..data import open_dataset
             from ..factory import load_trained
 
             tr = load_trained(Path(args.checkpoint), args.device)
             kind = tr.cfg.data.kind
-            ycb_root = scoring_objects(kind in ev.REAL_DATA_KINDS, kind, args.ycb_root or tr.cfg.data.ycb_root,
+            ycb_root = scoring_objects(kind in REAL_DATA_KINDS, kind, args.ycb_root or tr.cfg.data.ycb_root,
                                        args.procedural_objects, args.checkpoint)
+            # The data set must be there before any worker starts (a missing one is a quick usage error).
+            data_cfg = dataclasses.replace(tr.cfg.data, root=args.data or tr.cfg.data.root)
+            open_dataset(data_cfg, args.split or data_cfg.test_split)
         else:
-            from ..predictions import check_objects, data_kind, load_predictions
+            from ..predictions import check_objects, data_kind, is_real_data, load_predictions
 
             pred = load_predictions(args.predictions)
             check_objects(pred, args.predictions)
             kind = data_kind(pred)
-            ycb_root = scoring_objects(ev.is_real_data(kind, pred["obj_name"]), kind, args.ycb_root,
+            ycb_root = scoring_objects(is_real_data(kind, pred["obj_name"]), kind, args.ycb_root,
                                        args.procedural_objects, args.predictions)
     except (FileNotFoundError, ValueError, KeyError) as exc:
         raise CliError(str(exc)) from None
+    from .. import evaluate as ev  # torch: after the checks, so that a usage error is quick
     with open_pool(args) as pool:
         try:
             if args.checkpoint:

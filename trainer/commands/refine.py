@@ -113,7 +113,7 @@ def run(args) -> int:
     out, report_csv, report_json = _outputs(args)
     try:
         pred = load_predictions(args.predictions)
-        from ..evaluate import is_real_data
+        from ..predictions import is_real_data
 
         kind = data_kind(pred)
         ycb_root = scoring_objects(is_real_data(kind, pred["obj_name"]), kind, args.ycb_root, args.procedural_objects,

@@ -12,7 +12,7 @@ from .common import CliError, add_parser, add_transport_args, open_pool
 
 
 def register(sub) -> None:
-    from ..data.synth import TEST_FRACTION, VIEWS
+    from ..data.synth_spec import TEST_FRACTION, VIEWS
 
     p = add_parser(sub, "synth", "generate the synthetic data set (rendered, labelled by the pool)")
     p.add_argument("--out", required=True, metavar="DIR", help="the data set's folder (resumed if it exists)")
@@ -34,14 +34,8 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from tqdm import tqdm
-
-    from protocol import get_profile
-
-    from ..data.synth import DEFAULT_OBJECTS, generate
-    from ..hand import load_hand
+    from ..data.synth_spec import DEFAULT_OBJECTS
     from ..objects import load_object
-    from ..pool import PoolError
 
     if args.num < 1:
         raise CliError("--num must be at least 1")
@@ -54,6 +48,13 @@ def run(args) -> int:
     except KeyError as exc:
         raise CliError(str(exc.args[0])) from None
     import torch
+    from tqdm import tqdm
+
+    from protocol import get_profile
+
+    from ..data.synth import generate
+    from ..hand import load_hand
+    from ..pool import PoolError
 
     torch.set_num_threads(1)  # the simulation workers need the other cores
     hand = load_hand("procedural")

@@ -6,9 +6,17 @@ A new data set is one loader module and one entry here.
 
 from __future__ import annotations
 
-from .dexycb import DexYCB
-from .ho3d import HO3D
-from .sample import HandObjectSample
+import importlib
+
+# The loaders import torch; importing this package does not, so that a command line that only needs the
+# package's constants (``trainer synth --help``, a usage error) starts without it.
+_LAZY = {"DexYCB": ".dexycb", "HO3D": ".ho3d", "HandObjectSample": ".sample"}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name], __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def _synthetic(data, split: str):
@@ -17,11 +25,19 @@ def _synthetic(data, split: str):
     return SyntheticDataset(data.root, split)
 
 
-DATASETS = {
-    "synthetic": _synthetic,
-    "dexycb": lambda data, split: DexYCB(data.root, split, mano_dir=data.mano_dir),
-    "ho3d": lambda data, split: HO3D(data.root, split, mano_dir=data.mano_dir),
-}
+def _dexycb(data, split: str):
+    from .dexycb import DexYCB
+
+    return DexYCB(data.root, split, mano_dir=data.mano_dir)
+
+
+def _ho3d(data, split: str):
+    from .ho3d import HO3D
+
+    return HO3D(data.root, split, mano_dir=data.mano_dir)
+
+
+DATASETS = {"synthetic": _synthetic, "dexycb": _dexycb, "ho3d": _ho3d}
 
 
 def open_dataset(data, split: str):

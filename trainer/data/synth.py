@@ -44,13 +44,9 @@ from .crop import project
 from .grasp import GraspSynthesizer, ObjectSDF
 from .sample import HandObjectSample
 
+from .synth_spec import DEFAULT_OBJECTS, TEST_FRACTION, VIEWS
+
 GENERATOR_VERSION = 1
-TEST_FRACTION = 0.2
-# Objects whose decomposition is quick (convex, or CoACD in about a second) and that a hand can hold.
-DEFAULT_OBJECTS = ["002_master_chef_can", "004_sugar_box", "005_tomato_soup_can", "006_mustard_bottle",
-                   "007_tuna_fish_can", "008_pudding_box", "010_potted_meat_can", "011_banana",
-                   "040_large_marker", "061_foam_brick"]
-VIEWS = ("any", "upright")
 UPRIGHT_ELEVATION_DEG = (0.0, 45.0)  # the camera above the grasp, looking down by this much
 UPRIGHT_ROLL_DEG = 15.0  # the most roll about the optical axis
 SD_HISTOGRAM_EDGES_M = [0.0, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 1.0, float("inf")]
