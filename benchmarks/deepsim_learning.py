@@ -144,7 +144,7 @@ def data_stage(args, out: Path, labels) -> dict:
         say(f"floor ({w} jitters, k = {fl['k']}, n = {fl['n']}): |SD - median of jitters| {fl['floor_mm']:.2f} mm, "
             f"mean |change| {fl['mean_abs_change_mm']:.2f} mm, stable side flipped {fl['flip_pct']:.1f}%")
     t0 = time.perf_counter()
-    spec = bk.BankSpec(grasps_per_chunk=8) if args.quick else bk.BankSpec()
+    spec = QUICK_SPEC if args.quick else bk.BankSpec()
     paths = bk.build_bank(out, labels, hand, table, noise, train_profile, args.grasps, 0, spec, say)
     report["bank"] = {"grasps": args.grasps, "labels": int(sum(len(bk.BankRows.load(p)) for p in paths)),
                       "chunks": len(paths), "spec": vars(spec) if hasattr(spec, "__dict__") else str(spec),
@@ -154,6 +154,10 @@ def data_stage(args, out: Path, labels) -> dict:
     return report
 
 
+# --quick: 25 labels per grasp (16 grasps, 400 labels) in chunks of 8 grasps; fits at 100 and 200 labels
+# and the whole bank
+QUICK_SPEC = bk.BankSpec(noisy=15, noisy_wide=5, perturbed=4, grasps_per_chunk=8)
+QUICK_SIZES = (100, 200)
 PAPER_MAX_LABELS = 30_000  # the paper's MLP reads 8,408 values a row: its features are kept for this many rows
 VALIDATION_SEED = 500  # the validation grasps' generator seed: neither the bank's (0) nor the held-out's (1000)
 
@@ -254,7 +258,7 @@ def fit_stage(args, out: Path, labels, report_path: Path) -> dict:
     train_profile = get_profile(args.train_profile)
     objects = DEFAULT_OBJECTS[:4] if args.quick else DEFAULT_OBJECTS
     hand, table, test, noise, cal = heldout_setup(out, labels, args.test_num, objects, args.sdf_resolution)
-    spec = bk.BankSpec(grasps_per_chunk=8) if args.quick else bk.BankSpec()
+    spec = QUICK_SPEC if args.quick else bk.BankSpec()
     n_chunks = -(-args.grasps // spec.grasps_per_chunk)
     paths = [p for p in (bk.chunk_path(out, 0, spec, c) for c in range(n_chunks)) if p.is_file()]
     bank = bk.load_bank(paths)
@@ -319,7 +323,7 @@ def fit_stage(args, out: Path, labels, report_path: Path) -> dict:
         if variant == "mlp_s":
             paper = DeepSimFeatures(table.geometry, hand.faces, hand.n_verts)
             # the paper's 4V + 4P features, once for the first PAPER_MAX_LABELS rows (1.7 GB in float16)
-            n_paper = min(len(bank), 200 if args.quick else PAPER_MAX_LABELS)
+            n_paper = min(len(bank), QUICK_SIZES[0] if args.quick else PAPER_MAX_LABELS)
             if idx.max() >= n_paper or grasps is not None:
                 raise ValueError(f"the paper's MLP is fitted on the first {n_paper} rows only")
             f_tr = cached_features(fdir / f"paper-first{n_paper}.pt", bank.subset(np.arange(n_paper)), hand, paper,
@@ -357,16 +361,16 @@ def fit_stage(args, out: Path, labels, report_path: Path) -> dict:
         torch.save({"variant": variant, "options": kw, "deepsim": model.state_dict()}, fdir.parent / f"model-{name}.pt")
         return r
 
-    sizes = [s for s in ((200, 400) if args.quick else (10_000, 30_000, 100_000, 300_000, 500_000)) if s <= len(bank)]
+    sizes = [s for s in (QUICK_SIZES if args.quick else (10_000, 30_000, 100_000, 300_000, 500_000)) if s <= len(bank)]
     if len(paths) == n_chunks and len(bank) > (sizes[-1] if sizes else 0) * 1.05:  # the whole bank, once complete
         sizes.append(len(bank))
     for n in sizes:
         run_fit(f"point-{n}", "point", n)
         run_fit(f"summary-{n}", "summary", n)
-    for n in [s for s in sizes if s <= (200 if args.quick else PAPER_MAX_LABELS)]:
+    for n in [s for s in sizes if s <= (QUICK_SIZES[0] if args.quick else PAPER_MAX_LABELS)]:
         run_fit(f"mlp_s-{n}", "mlp_s", n, steps=(10 if args.quick else int(np.clip(4 * n / 512, 400, 1200))))
     # the ablation, at 30k labels: one choice off at a time
-    ab_n = 400 if args.quick else 30_000
+    ab_n = QUICK_SIZES[1] if args.quick else 30_000
     if len(bank) >= ab_n:
         run_fit(f"point-{ab_n}-no-augment", "point", ab_n, augment=False)
         run_fit(f"point-{ab_n}-sd-head", "point", ab_n, heads="sd")
@@ -388,7 +392,7 @@ def fit_stage(args, out: Path, labels, report_path: Path) -> dict:
         if args.long_steps:  # the same bank, more optimisation: is the curve's flattening data or compute?
             run_fit(f"point-{sizes[-1]}-steps{args.long_steps}", "point", sizes[-1], steps=args.long_steps)
     # distinct grasps at a fixed label count
-    fix_n = 200 if args.quick else 30_000
+    fix_n = QUICK_SIZES[0] if args.quick else 30_000
     for g in ((8, 16) if args.quick else (600, 2000, 10000)):
         if bank.grasp.max() + 1 >= g:
             run_fit(f"point-{fix_n}-g{g}", "point", fix_n, grasps=g)

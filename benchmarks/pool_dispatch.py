@@ -108,7 +108,7 @@ def measure(n_workers: int, jobs: list[SimJob], procs: int, batch_size: int, in_
         pool.wait_for_workers(n_workers, 60)
         if advertise:  # the pool reads a new worker's stats in the background: let it
             deadline = time.monotonic() + 10
-            while time.monotonic() < deadline and not all(w.max_batch for w in pool._workers.values()):
+            while time.monotonic() < deadline and not all(w.described for w in pool._workers.values()):
                 time.sleep(0.01)
         rates, cpu = [], []
         for _ in range(repeats + 1):  # the first round warms up (connections, queues): not counted

@@ -230,10 +230,13 @@ def localise(cmd: list[str], mapping: dict[str, str]) -> list[str]:
     return out
 
 
-def run_services(svc: dict, endpoint: str, mapping: dict[str, str], tmp_path: Path):
+def run_services(svc: dict, endpoint: str, mapping: dict[str, str], tmp_path: Path, refine: bool = True):
+    """``refine``: the demo's step 5 too (the secure run skips it: its labels would all come from the
+    plain run's label cache in the shared volume, so it would check nothing of the secure transport)."""
     # The decomposition cache is the test session's (the compose volume shared by worker and trainer):
     # CoACD runs once per object in the session, not once per test.
-    base_env = dict(os.environ, DEEPSIMHO_DEMO_SCALE="0.02", DEEPSIMHO_LOG_LEVEL="WARNING")
+    base_env = dict(os.environ, DEEPSIMHO_DEMO_SCALE="0.02", DEEPSIMHO_LOG_LEVEL="WARNING",
+                    **({} if refine else {"DEEPSIMHO_DEMO_REFINE_BUDGET": "0"}))
 
     def env_of(name):  # the service's environment (its user and password file), made local
         return {**base_env, **{k: localise([str(v)], mapping)[0] for k, v in svc[name].get("environment", {}).items()}}
@@ -252,9 +255,13 @@ def run_services(svc: dict, endpoint: str, mapping: dict[str, str], tmp_path: Pa
                               capture_output=True, text=True, env=env_of("trainer"), timeout=500)
         assert demo.returncode == 0, demo.stderr[-3000:]
         assert "SR (%)" in demo.stdout
-        assert "with DeepSim (MLP+S)" in demo.stdout and "McNemar p = " in demo.stdout  # the refinement's two arms
         out = Path(mapping["/checkpoints"]) / "demo"
-        assert (out / "metrics.json").is_file() and list(out.glob("*.png")) and (out / "refine.json").is_file()
+        assert (out / "metrics.json").is_file() and list(out.glob("*.png"))
+        if refine:  # the refinement's two arms
+            assert "with DeepSim (MLP+S)" in demo.stdout and "McNemar p = " in demo.stdout
+            assert (out / "refine.json").is_file()
+        else:
+            assert "[4/5]" in demo.stderr and "[5/5]" not in demo.stderr
     finally:
         worker.terminate()
         assert worker.wait(60) == 0
@@ -298,6 +305,6 @@ def test_secure_services_run_as_local_processes(tmp_path, volumes):
     try:
         mapping = {"tls/router:7447": ep, "/etc/zenoh/client-tls.json5": str(client), **volumes,
                    "/labels": str(tmp_path / "labels"), "/run/secrets/": f"{secrets}/"}
-        run_services(svc, ep, mapping, tmp_path)
+        run_services(svc, ep, mapping, tmp_path, refine=False)
     finally:
         router.close()

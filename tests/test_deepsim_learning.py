@@ -19,18 +19,17 @@ def test_the_quick_path_makes_a_bank_fits_every_surrogate_and_checks_the_gradien
     assert r.returncode == 0, r.stderr[-3000:]
     report = json.loads((out / "deepsim_learning.json").read_text())
     data, fit = report["data"], report["fit"]
-    assert data["bank"]["labels"] == 16 * 50 and data["floor"]["object"]["n"] > 0
-    assert {"point-400", "point-800", "summary-800", "point-800-sd-head", "mlp_s-200", "point-400-no-augment",
-            "summary-400-sd-head",
-            "point-200-g8", "point-200-g16"} <= set(fit["fits"])
+    assert data["bank"]["labels"] == 16 * 25 and data["floor"]["object"]["n"] > 0
+    assert {"point-200", "point-400", "summary-400", "point-400-sd-head", "mlp_s-100", "point-200-no-augment",
+            "summary-200-sd-head", "point-100-g8", "point-100-g16"} <= set(fit["fits"])
     for v in fit["fits"].values():
         assert v["heldout"]["n"] == fit["n_heldout"] and v["heldout"]["AE_mm"] >= 0
     assert fit["constant"]["auc"] == 0.5 and fit["floor"]["object"]["floor_mm"] >= 0
     grads = fit["gradient"]
-    assert {"point-800", "summary-800", "mlp_s-200"} <= set(grads)  # each variant at its largest size
+    assert {"point-400", "summary-400", "mlp_s-100"} <= set(grads)  # each variant at its largest size
     for g in grads.values():
         assert {"descent", "ascent", "random"} <= set(g) and g["descent"]["n"] > 0
-    assert set(fit["ablation"]) == {f"{v}-400-{o}" for v in ("point", "summary") for o in ("no-augment", "sd-head", "seed1")}
-    assert fit["best"]["fit"] in ("point-800", "summary-800") and Path(fit["best"]["checkpoint"]).is_file()
+    assert set(fit["ablation"]) == {f"{v}-200-{o}" for v in ("point", "summary") for o in ("no-augment", "sd-head", "seed1")}
+    assert fit["best"]["fit"] in ("point-400", "summary-400") and Path(fit["best"]["checkpoint"]).is_file()
     assert (out / "deepsim_learning.png").stat().st_size > 10_000
     assert "| one constant" in (out / "deepsim_learning_table.md").read_text()

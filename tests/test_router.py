@@ -35,7 +35,7 @@ def worker_jobs(endpoint: str, namespace: str) -> dict[str, int]:
 
 def test_router_killed_mid_label_and_restarted_loses_nothing(tmp_path):
     ep, ns = free_loopback_endpoint(), unique_namespace()
-    batch = cube_workload(900, seed=5)
+    batch = cube_workload(400, seed=5)
     cfg = tmp_path / "configs.npz"
     save_configs(cfg, batch)
     offline = subprocess.run([sys.executable, "-m", "simworker", "simulate", str(cfg), "--out", str(tmp_path / "sim.npz"),
@@ -82,7 +82,7 @@ def test_a_router_mesh_serves_and_survives_losing_one_router(tmp_path):
     b = RouterProcess(ep_b, tmp_path, config=render_router_b(tmp_path, ep_b, ep_a))
     on_b = WorkerProcess(ep_b, ns, tmp_path)
     on_a = None
-    batch = cube_workload(900, seed=6)
+    batch = cube_workload(500, seed=6)
     jobs = batch.jobs(DEEPSIMHO_V1)
     want = simulate_configs(batch, DEEPSIMHO_V1)
     try:

@@ -51,6 +51,7 @@ def test_two_iterations_of_algorithm_1_end_to_end(tiny_synth, tmp_path, pool):
             assert np.isfinite(r[k]), (k, r)
         assert r["mask_fraction"] * 4 in (0, 1, 2, 3, 4)  # a share of the batch's 4 samples
         assert 0.0 <= r["waited_fraction"] <= 1.0
+        assert r["audit_quarantined"] == 0 and r["audit_disagreed"] == 0 and r["audit_cost_pct"] >= 0  # the audit
     # the stability loss reached the base network (the gate is off): some sample passed the mask
     assert any(r["mask_fraction"] > 0 and np.isfinite(r.get("stab_grad_norm", np.nan)) for r in rows)
     after = tr.run.deepsim.state_dict()

@@ -152,6 +152,7 @@ class _Worker:
     max_in_flight: int | None = None
     backend: str = "mujoco"  # from its stats; until they arrive it counts as a CPU worker
     host: str = ""  # from its stats ("" until they arrive)
+    described: bool = False  # its stats have been read (host, backend, capacity)
     quarantined: bool = False  # by the audit: it gets no jobs and its answers are dropped
 
     @property
@@ -424,11 +425,11 @@ class SimPool:
                 w = self._workers.get(wid)
                 if w is None:
                     return
-                w.host = book.host
+                w.host, w.described = book.host, True
                 try:
                     batch, in_flight = int(d["max_batch"]), int(d["max_in_flight"])
                 except (KeyError, TypeError, ValueError):
-                    return
+                    batch = in_flight = 0  # an old worker: the pool's defaults
                 if backend != "mujoco" and batch > 0 and in_flight > 0:
                     w.max_batch, w.max_in_flight, w.backend = batch, in_flight, backend
                 self._cond.notify_all()
