@@ -18,16 +18,25 @@ def _isolated_cache(tmp_path_factory, monkeypatch):
 
 
 @pytest.fixture(scope="session")
-def tiny_synth(tmp_path_factory):
-    """A small synthetic data set, labelled by two real local workers (built once per test session)."""
+def shared_pool(tmp_path_factory):
+    """Two real local workers for the tests that only need labels from a pool (starting and stopping a
+    pool's workers costs about 2 s; the tests about the pool itself start their own)."""
     os.environ.setdefault("DEEPSIMHO_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "deepsimho-cache"))
+    from trainer.pool import PoolOptions, SimPool
+
+    with SimPool(PoolOptions(local_workers=2)) as pool:
+        pool.wait_for_workers(2, 60)
+        yield pool
+
+
+@pytest.fixture(scope="session")
+def tiny_synth(tmp_path_factory, shared_pool):
+    """A small synthetic data set, labelled by two real local workers (built once per test session)."""
     from protocol import DEEPSIMHO_V1
     from trainer.data.synth import generate
     from trainer.hand import load_hand
-    from trainer.pool import PoolOptions, SimPool
 
     out = tmp_path_factory.mktemp("synth")
-    with SimPool(PoolOptions(local_workers=2)) as pool:
-        manifest = generate(out, 24, 0, 64, pool, load_hand(), DEEPSIMHO_V1,
-                            objects=["005_tomato_soup_can", "004_sugar_box", "061_foam_brick"])
+    manifest = generate(out, 24, 0, 64, shared_pool, load_hand(), DEEPSIMHO_V1,
+                        objects=["005_tomato_soup_can", "004_sugar_box", "061_foam_brick"])
     return out, manifest

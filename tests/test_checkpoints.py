@@ -75,21 +75,19 @@ def test_the_refinement_cache_loads_with_weights_only(tmp_path, monkeypatch):
         warm_up_states(setup, [rc], tmp_path)
 
 
-def test_a_real_checkpoint_loads_with_weights_only_and_train_refuses_an_unsafe_one(tiny_synth, tmp_path,
+def test_a_real_checkpoint_loads_with_weights_only_and_train_refuses_an_unsafe_one(tiny_synth, shared_pool, tmp_path,
                                                                                    monkeypatch, capsys):
     """A tiny run stopped with a batch in flight (its labels packed as bytes): weights_only=True reads
     everything. The same checkpoint with an object in it: `trainer train` (resuming) exits 2."""
     from test_train import tiny_overrides
     from trainer.cli import main
     from trainer.config import load_config
-    from trainer.pool import PoolOptions, SimPool
     from trainer.train import train
 
     monkeypatch.delenv(UNSAFE_ENV, raising=False)
     root, _ = tiny_synth
     over = tiny_overrides(root, tmp_path / "run")
-    with SimPool(PoolOptions(local_workers=2)) as pool:
-        tr = train(load_config("synthetic-cpu", over), resume=False, until=1, pool=pool)
+    tr = train(load_config("synthetic-cpu", over), resume=False, until=1, pool=shared_pool)
     d = torch.load(tr.checkpoint, weights_only=True, map_location="cpu")
     assert d["step"] == 1 and d["pending"], "the run should stop with a batch in flight"
     assert all(isinstance(r, bytes) for r in d["pending"][0]["results"]) and d["pending"][0]["results"]

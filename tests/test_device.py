@@ -24,11 +24,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
-def pool():
-    from trainer.pool import PoolOptions, SimPool
-
-    with SimPool(PoolOptions(local_workers=2)) as p:
-        yield p
+def pool(shared_pool):
+    return shared_pool
 
 
 def run_cli(*args, env=None):

@@ -54,12 +54,8 @@ def predictions(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def pool():
-    from trainer.pool import PoolOptions, SimPool
-
-    with SimPool(PoolOptions(local_workers=2)) as p:
-        p.wait_for_workers(2, 60)
-        yield p
+def pool(shared_pool):
+    return shared_pool
 
 
 def test_moves_turn_the_object_about_its_centre_and_the_hand_rigidly_about_its_root():

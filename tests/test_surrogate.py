@@ -22,11 +22,8 @@ OBJECTS = ["061_foam_brick", "005_tomato_soup_can", "025_mug"]
 
 
 @pytest.fixture(scope="module")
-def pool():
-    from trainer.pool import PoolOptions, SimPool
-
-    with SimPool(PoolOptions(local_workers=2)) as p:
-        yield p
+def pool(shared_pool):
+    return shared_pool
 
 
 @pytest.fixture(scope="module")

@@ -18,12 +18,8 @@ pytestmark = pytest.mark.timeout(600)
 
 
 @pytest.fixture(scope="module")
-def pool():
-    """Two real local workers shared by this module's runs (starting workers per run costs seconds)."""
-    from trainer.pool import PoolOptions, SimPool
-
-    with SimPool(PoolOptions(local_workers=2)) as p:
-        yield p
+def pool(shared_pool):
+    return shared_pool
 
 
 def tiny_overrides(root, out, *over) -> list[str]:
