@@ -90,3 +90,17 @@ def fake_result(job: SimJob, i: int, simulator: str, status: str = "ok") -> SimR
     return SimResult(job_id=job.job_id, status=status, displacement_m=float(i), stable=i % 2 == 0,
                      trajectory=np.full((5, 3), float(i)), profile=job.profile, profile_hash=job.profile_hash,
                      simulator=simulator)
+
+
+def run_trainer(capsys, *args):
+    """``trainer ARGS`` in this process, as the command line runs it: (returncode, stdout, stderr). A new
+    interpreter would spend seconds importing torch, which the test process has imported already; a test
+    about the process itself (a signal, its imports) starts one instead."""
+    from types import SimpleNamespace
+
+    from trainer.cli import main
+
+    capsys.readouterr()
+    code = main([str(a) for a in args])
+    out = capsys.readouterr()
+    return SimpleNamespace(returncode=code, stdout=out.out, stderr=out.err)

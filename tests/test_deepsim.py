@@ -85,9 +85,11 @@ def test_every_variant_learns_a_small_set(scene, variant):
     targets = SimTargets(sd, sd[:, None] * direction, torch.eye(3).expand(16, 3, 3),
                          (sd[:, None] * direction / 10)[:, None].expand(16, 10, 3))
     net = make_deepsim(variant, f.shape[1], hidden=[256, 256, 256, 128, 64, 32])
-    opt = torch.optim.Adam(net.parameters(), lr=3e-4)
+    # The recurrent variant learns slowest, as in the paper: a larger step (300 steps at 3e-4 reached 3.5 mm
+    # in 7 s, these 150 at 1e-3 5.8 mm in 3 s)
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3 if variant == "lstm_t" else 3e-4)
     first = net.loss(f, targets).item()
-    for _ in range(300 if variant == "lstm_t" else 150):  # the recurrent variant learns slowest, as in the paper
+    for _ in range(150):
         opt.zero_grad()
         loss = net.loss(f, targets)
         loss.backward()

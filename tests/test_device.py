@@ -3,12 +3,12 @@ another device setting and through the DataLoader, model.init_checkpoint, ImageN
 torchvision's cache, the paper configurations' schedule in epochs. (A GPU run and its resume on the CPU
 are benchmarks/gpu_check.sh's: this machine has no GPU.)"""
 
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
+from helpers import run_trainer
+from test_train import tiny_config
 
 from trainer.batches import Batcher
 from trainer.config import ConfigError, load_config
@@ -16,8 +16,6 @@ from trainer.device import resolve_device
 from trainer.factory import build_run, load_trained
 from trainer.loader import BatchStream
 from trainer.train import train
-
-from test_train import tiny_config
 
 pytestmark = pytest.mark.timeout(600)
 ROOT = Path(__file__).resolve().parents[1]
@@ -28,9 +26,6 @@ def pool(shared_pool):
     return shared_pool
 
 
-def run_cli(*args, env=None):
-    return subprocess.run([sys.executable, "-m", "trainer", *args], capture_output=True, text=True, cwd=ROOT,
-                          timeout=300, env=env)
 
 
 def test_cpu_and_auto_pick_the_cpu_without_cuda():
@@ -44,8 +39,8 @@ def test_cpu_and_auto_pick_the_cpu_without_cuda():
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="a CUDA machine has CUDA")
-def test_asking_for_cuda_without_it_exits_2_with_one_line(tmp_path):
-    r = run_cli("train", "--config", "synthetic-cpu", f"out_dir={tmp_path}", "train.device=cuda")
+def test_asking_for_cuda_without_it_exits_2_with_one_line(tmp_path, capsys):
+    r = run_trainer(capsys, "train", "--config", "synthetic-cpu", f"out_dir={tmp_path}", "train.device=cuda")
     assert r.returncode == 2, r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and "torch sees no CUDA device" in r.stderr
 
@@ -106,8 +101,8 @@ def test_init_checkpoint_loads_a_base_network_and_refuses_one_that_does_not_fit(
         build_run(tiny_config(root, tmp_path / "none", f"model.init_checkpoint={tmp_path / 'missing.pt'}"))
 
 
-def test_the_paper_configuration_needs_a_base_network(tmp_path):
-    r = run_cli("train", "--config", "dexycb", f"out_dir={tmp_path}", "train.device=cpu")
+def test_the_paper_configuration_needs_a_base_network(tmp_path, capsys):
+    r = run_trainer(capsys, "train", "--config", "dexycb", f"out_dir={tmp_path}", "train.device=cpu")
     assert r.returncode == 2, r.stderr
     line = r.stderr.strip()
     assert len(line.splitlines()) == 1 and "model.init_checkpoint=FILE" in line and "train.base_epochs=N" in line

@@ -1,20 +1,17 @@
 """`trainer evaluate --predictions` against real YCB models (a fixture root) or, by choice, the procedural
-look-alikes; real-data predictions need one or the other."""
+look-alikes; real-data predictions need one or the other. The command runs in this process (helpers.run_trainer)."""
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import trimesh
+from helpers import run_trainer, write_ycb_obj
 
-from helpers import write_ycb_obj
 from trainer.hand import load_hand
 from trainer.objects import load_object
 
-ROOT = Path(__file__).resolve().parents[1]
 OBJECT = "061_foam_brick"  # procedural: a 5 x 5 x 7.5 cm box
 FIXTURE_M = (0.03, 0.04, 0.06)  # the fixture's "real" model: a 3 x 4 x 6 cm box about its origin
 N = 2
@@ -52,9 +49,8 @@ def files(tmp_path_factory):
     return tmp, real, unnamed, synthetic
 
 
-def evaluate(*args):
-    return subprocess.run([sys.executable, "-m", "trainer", "evaluate", *map(str, args)], capture_output=True,
-                          text=True, cwd=ROOT, timeout=240)
+def evaluate(capsys, *args):
+    return run_trainer(capsys, "evaluate", *args)
 
 
 def _table(p, path):
@@ -62,9 +58,9 @@ def _table(p, path):
     return next(iter(json.loads(Path(path).read_text()).values()))
 
 
-def test_real_data_is_scored_against_the_models_under_ycb_root(files):
+def test_real_data_is_scored_against_the_models_under_ycb_root(files, capsys):
     tmp, real, _, _ = files
-    p = evaluate("--predictions", real, "--ycb-root", tmp / "ycb", "--local-workers", 1, "--json", tmp / "ycb.json")
+    p = evaluate(capsys, "--predictions", real, "--ycb-root", tmp / "ycb", "--local-workers", 1, "--json", tmp / "ycb.json")
     m = _table(p, tmp / "ycb.json")
     assert "procedural" not in p.stderr
     fixture = load_object(OBJECT, tmp / "ycb")
@@ -73,7 +69,7 @@ def test_real_data_is_scored_against_the_models_under_ycb_root(files):
     assert m["MJE_cm"] == pytest.approx(0.0) and m["n"] == N and m["SR_pct"] == 0.0  # nothing holds it
 
     # The same file against the procedural look-alike, by choice: its larger box gives a larger MCE.
-    p = evaluate("--predictions", real, "--procedural-objects", "--local-workers", 1, "--json", tmp / "proc.json")
+    p = evaluate(capsys, "--predictions", real, "--procedural-objects", "--local-workers", 1, "--json", tmp / "proc.json")
     m_proc = _table(p, tmp / "proc.json")
     warning = [line for line in p.stderr.splitlines() if "procedural look-alike" in line]
     assert len(warning) == 1 and "not the real YCB meshes" in warning[0]
@@ -81,22 +77,22 @@ def test_real_data_is_scored_against_the_models_under_ycb_root(files):
 
 
 @pytest.mark.parametrize("which", ["real", "unnamed"])
-def test_real_data_without_ycb_root_or_procedural_objects_exits_2_with_one_line(files, which):
+def test_real_data_without_ycb_root_or_procedural_objects_exits_2_with_one_line(files, which, capsys):
     tmp, real, unnamed, _ = files
-    p = evaluate("--predictions", {"real": real, "unnamed": unnamed}[which], "--local-workers", 1)
+    p = evaluate(capsys, "--predictions", {"real": real, "unnamed": unnamed}[which], "--local-workers", 1)
     assert p.returncode == 2 and p.stdout == ""
     assert len(p.stderr.strip().splitlines()) == 1
     assert "--ycb-root" in p.stderr and "--procedural-objects" in p.stderr
     assert ("dexycb" if which == "real" else "no data_kind") in p.stderr
 
 
-def test_synthetic_predictions_need_no_flag_and_a_missing_root_is_one_line(files):
+def test_synthetic_predictions_need_no_flag_and_a_missing_root_is_one_line(files, capsys):
     tmp, _, _, synthetic = files
-    p = evaluate("--predictions", synthetic, "--local-workers", 1, "--json", tmp / "synth.json")
+    p = evaluate(capsys, "--predictions", synthetic, "--local-workers", 1, "--json", tmp / "synth.json")
     m = _table(p, tmp / "synth.json")
     assert "procedural" not in p.stderr
     assert m["MCE_cm"] == pytest.approx(100 * np.hypot(0.05, 0.05))
-    p = evaluate("--predictions", synthetic, "--ycb-root", tmp / "nope", "--local-workers", 1)
+    p = evaluate(capsys, "--predictions", synthetic, "--ycb-root", tmp / "nope", "--local-workers", 1)
     assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "no such folder" in p.stderr
 
 
@@ -118,13 +114,13 @@ def dexycb_checkpoint(tmp_path_factory):
     return path
 
 
-def test_a_real_data_checkpoint_needs_a_ycb_root_or_procedural_objects(dexycb_checkpoint, files):
+def test_a_real_data_checkpoint_needs_a_ycb_root_or_procedural_objects(dexycb_checkpoint, files, capsys):
     tmp = files[0]
-    p = evaluate("--checkpoint", dexycb_checkpoint, "--local-workers", 1)
+    p = evaluate(capsys, "--checkpoint", dexycb_checkpoint, "--local-workers", 1)
     assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1
     assert "dexycb data needs --ycb-root DIR" in p.stderr and "--procedural-objects" in p.stderr
     # Past the choice, both stop at the data set, which this test does not have.
     for choice in (["--procedural-objects"], ["--ycb-root", tmp / "ycb"]):
-        p = evaluate("--checkpoint", dexycb_checkpoint, *choice, "--local-workers", 1)
+        p = evaluate(capsys, "--checkpoint", dexycb_checkpoint, *choice, "--local-workers", 1)
         assert p.returncode == 2 and "needs --ycb-root" not in p.stderr
         assert ("not the real YCB meshes" in p.stderr) == (choice == ["--procedural-objects"])

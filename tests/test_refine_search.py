@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from helpers import run_trainer
 from scipy.spatial.transform import Rotation
 
 from trainer import bank as bk
@@ -136,13 +137,12 @@ def test_the_hand_search_moves_the_hand_rigidly_and_keeps_the_guarantee(predicti
     np.testing.assert_allclose(1e3 * shift, rep["hand_moved_mm"], atol=1e-6)  # the root moved as reported
 
 
-def test_trainer_refine_writes_predictions_that_trainer_evaluate_scores(predictions, tmp_path):
+def test_trainer_refine_writes_predictions_that_trainer_evaluate_scores(predictions, tmp_path, capsys):
     _, path = predictions
     out = tmp_path / "refined.npz"
-    cmd = [sys.executable, "-m", "trainer", "refine", str(path), "--out", str(out), "--local-workers", "2",
-           "--budget", "8", "--rounds", "2", "--elite", "2", "--profile", "deepsimho-v1-fast",
-           "--score-profile", "deepsimho-v1-fast", "--label-cache", str(tmp_path / "labels.sqlite")]
-    p = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=400)
+    p = run_trainer(capsys, "refine", path, "--out", out, "--local-workers", "2", "--budget", "8", "--rounds", "2",
+                    "--elite", "2", "--profile", "deepsimho-v1-fast", "--score-profile", "deepsimho-v1-fast",
+                    "--label-cache", tmp_path / "labels.sqlite")
     assert p.returncode == 0, p.stderr
     assert "simulations per sample" in p.stdout and "SR" in p.stdout
     refined = load_predictions(out)
@@ -151,8 +151,7 @@ def test_trainer_refine_writes_predictions_that_trainer_evaluate_scores(predicti
     rows = out.with_suffix(".csv").read_text().splitlines()
     assert len(rows) == N + 1 and rows[0].startswith("row,obj_name,sd_before_m")
     assert summary["n"] == N and summary["lost"] == 0
-    p = subprocess.run([sys.executable, "-m", "trainer", "evaluate", "--predictions", str(out), "--local-workers", "1",
-                        "--json", str(tmp_path / "m.json")], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    p = run_trainer(capsys, "evaluate", "--predictions", out, "--local-workers", "1", "--json", tmp_path / "m.json")
     assert p.returncode == 0, p.stderr
     m = next(iter(json.loads((tmp_path / "m.json").read_text()).values()))
     assert m["n"] == N and np.isfinite(m["MJE_cm"]) and np.isfinite(m["SMCE_cm"])
