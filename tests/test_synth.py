@@ -10,11 +10,20 @@ import time
 import numpy as np
 import pytest
 import torch
+from helpers import run_trainer
 
 from protocol import DEEPSIMHO_V1
 from trainer.data.crop import project
-from trainer.data.synth import (UPRIGHT_ELEVATION_DEG, UPRIGHT_ROLL_DEG, SynthGenerator, SyntheticDataset, generate,
-                                 render_scene, sample_path, upright_rotation)
+from trainer.data.synth import (
+    UPRIGHT_ELEVATION_DEG,
+    UPRIGHT_ROLL_DEG,
+    SyntheticDataset,
+    SynthGenerator,
+    generate,
+    render_scene,
+    sample_path,
+    upright_rotation,
+)
 from trainer.hand import load_hand
 from trainer.render import MeshRenderer
 
@@ -172,9 +181,9 @@ def _arrays(path):
         return {k: d[k] for k in d.files}
 
 
-def test_an_interrupted_run_resumed_gives_the_same_data_set(tmp_path):
+def test_an_interrupted_run_resumed_gives_the_same_data_set(tmp_path, capsys):
     full, cut = tmp_path / "full", tmp_path / "cut"
-    subprocess.run(_synth(full, 10), check=True, timeout=300)
+    assert run_trainer(capsys, *_synth(full, 10)[3:]).returncode == 0  # uninterrupted, in this process
     p = subprocess.Popen(_synth(cut, 10))
     deadline = time.monotonic() + 240
     while time.monotonic() < deadline and not list((cut / "samples").glob("0*.npz")) and p.poll() is None:
@@ -196,11 +205,10 @@ def test_an_interrupted_run_resumed_gives_the_same_data_set(tmp_path):
         assert ma[k] == mb[k]
 
 
-def test_show_data_draws_a_contact_sheet(tiny_synth, tmp_path):
+def test_show_data_draws_a_contact_sheet(tiny_synth, tmp_path, capsys):
     root, _ = tiny_synth
     out = tmp_path / "sheet.png"
-    p = subprocess.run([sys.executable, "-m", "trainer", "show-data", str(root), "--out", str(out), "--num", "4"],
-                       capture_output=True, text=True, timeout=120)
+    p = run_trainer(capsys, "show-data", root, "--out", out, "--num", "4")
     assert p.returncode == 0, p.stderr
     from PIL import Image
 
