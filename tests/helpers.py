@@ -96,11 +96,23 @@ def run_trainer(capsys, *args):
     """``trainer ARGS`` in this process, as the command line runs it: (returncode, stdout, stderr). A new
     interpreter would spend seconds importing torch, which the test process has imported already; a test
     about the process itself (a signal, its imports) starts one instead."""
+    import logging
+    import sys
     from types import SimpleNamespace
 
     from trainer.cli import main
 
     capsys.readouterr()
-    code = main([str(a) for a in args])
+    # What a process without logging configured prints (Python's last-resort handler: warnings and
+    # worse, the bare message, on stderr), which pytest's own log handlers would otherwise take.
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setLevel(logging.WARNING)
+    logging.getLogger().addHandler(handler)
+    try:
+        code = main([str(a) for a in args])
+    except SystemExit as exc:  # argparse's usage errors
+        code = exc.code
+    finally:
+        logging.getLogger().removeHandler(handler)
     out = capsys.readouterr()
     return SimpleNamespace(returncode=code, stdout=out.out, stderr=out.err)
