@@ -512,7 +512,7 @@ def table(fit: dict) -> str:
     return "\n".join(lines)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="out/bank")
     ap.add_argument("--docs", default=None)
@@ -527,7 +527,7 @@ def main() -> None:
     ap.add_argument("--long-steps", type=int, default=0,
                     help="also fit the PointNet on the whole bank for this many steps (default 8 passes, at most 4000)")
     ap.add_argument("--quick", action="store_true", help="a tiny run of every stage (the test suite's)")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     if args.quick:
         args.grasps, args.test_num, args.draws, args.jitters, args.sdf_resolution = 16, 16, 2, 2, 24
     out = Path(args.out)

@@ -61,7 +61,7 @@ def tts(setup, labels, cfg, budget: int, seed: int, say, name: str) -> tuple[dic
     return m, rep["stable_after"]
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="out/refine_distill")
     ap.add_argument("--grasps-from", default="out/refine")
@@ -76,7 +76,7 @@ def main() -> None:
     ap.add_argument("--tts-budget", type=int, default=128)
     ap.add_argument("--local-workers", type=int, default=2)
     ap.add_argument("--quick", action="store_true", help="a tiny run (the test suite's)")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     train_num, test_num = (24, 24) if args.quick else (1500, 600)
     if args.quick:
         args.seeds, args.joint_steps, args.batch_size, args.tts_budget = [0], 6, 6, 8

@@ -92,7 +92,7 @@ def noise_multiple_only(args, setup, base_rc, out: Path, say) -> None:
         (d / "refine_gain_x3.json").write_text(json.dumps(report, indent=1, default=float) + "\n")
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="out/refine")
     ap.add_argument("--docs", default=None, help="also write the table, JSON and figure here (e.g. docs)")
@@ -116,7 +116,7 @@ def main() -> None:
                     help="start the main arm's DeepSim from this bank-trained checkpoint (benchmarks/deepsim_learning.py)")
     ap.add_argument("--x3-only", action="store_true",
                     help="only the main pair at --noise-x times the noise (first seed); writes refine_gain_x3.json")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     global MAIN
     MAIN = main_name(args.main_variant, args.deepsim_init)
     if args.quick:
@@ -409,7 +409,7 @@ def test_time_optimisation(setup, r, labels, num, quick, say) -> dict:
         sd = np.array([x.displacement_m if x.status == "ok" else eval_p.sd_cap_m for x in res])
         report[name] = {"SR_pct": 100 * float((sd < eval_p.stable_threshold_m).mean()), "SD_cm": 100 * float(sd.mean()),
                         "moved_mm": 1e3 * float(d[:, :3].norm(dim=1).mean()),
-                        "turned_deg": float(np.degrees(d[:, 3:].norm(dim=1).mean())),
+                        "turned_deg": float(np.degrees(float(d[:, 3:].norm(dim=1).mean()))),
                         "s_per_sample": secs / n}
         say(f"  tto {name}: SR {report[name]['SR_pct']:.1f}%, {report[name]['s_per_sample']:.3f} s per sample")
     t0 = time.perf_counter()

@@ -81,7 +81,7 @@ def table_md(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="out/refine_search")
     ap.add_argument("--grasps-from", default="out/refine", help="a refine_gain.py --out folder whose grasps to reuse")
@@ -94,7 +94,7 @@ def main() -> None:
     ap.add_argument("--search-hand", action="store_true")
     ap.add_argument("--local-workers", type=int, default=2)
     ap.add_argument("--quick", action="store_true", help="a tiny run (the test suite's)")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     if args.quick:
         args.budgets, args.seeds, args.seed_budget, args.test_num = [8], [0, 1], 8, 12
     out = Path(args.out)

@@ -116,3 +116,24 @@ def run_trainer(capsys, *args):
         logging.getLogger().removeHandler(handler)
     out = capsys.readouterr()
     return SimpleNamespace(returncode=code, stdout=out.out, stderr=out.err)
+
+
+def run_benchmark(capsys, name: str, *args):
+    """``python benchmarks/NAME.py ARGS`` in this process (its ``main(argv)``): (returncode, stdout,
+    stderr); an exception is the test's failure, with its traceback."""
+    import importlib.util
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(f"benchmark_{name}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    capsys.readouterr()
+    try:
+        module.main([str(a) for a in args])
+        code = 0
+    except SystemExit as exc:
+        code = exc.code
+    out = capsys.readouterr()
+    return SimpleNamespace(returncode=code, stdout=out.out, stderr=out.err)

@@ -2,20 +2,18 @@
 its figures (the full run is a benchmark: docs/deepsim_learning.md)."""
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from helpers import run_benchmark
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.timeout(600)
-def test_the_quick_path_makes_a_bank_fits_every_surrogate_and_checks_the_gradient(tmp_path):
+def test_the_quick_path_makes_a_bank_fits_every_surrogate_and_checks_the_gradient(tmp_path, capsys):
     out = tmp_path / "bank"
-    r = subprocess.run([sys.executable, "benchmarks/deepsim_learning.py", "--quick", "--out", str(out)], cwd=ROOT,
-                       capture_output=True, text=True, timeout=600)
+    r = run_benchmark(capsys, "deepsim_learning", "--quick", "--out", out)
     assert r.returncode == 0, r.stderr[-3000:]
     report = json.loads((out / "deepsim_learning.json").read_text())
     data, fit = report["data"], report["fit"]

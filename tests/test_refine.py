@@ -1,14 +1,13 @@
 """The refinement benchmark's pieces (trainer/refine/) against known answers, and the benchmark end to end."""
 
 import json
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from helpers import run_benchmark
 
 from trainer import refine as rf
 from trainer.batches import ObjectTable
@@ -86,11 +85,10 @@ def quick_grasps(tmp_path_factory):
 
 
 @pytest.mark.timeout(180)
-def test_the_benchmark_runs_end_to_end_quickly(quick_grasps):
+def test_the_benchmark_runs_end_to_end_quickly(quick_grasps, capsys):
     tmp_path = quick_grasps
     t0 = time.perf_counter()
-    p = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "refine_gain.py"), "--quick", "--out",
-                        str(tmp_path)], capture_output=True, text=True, timeout=170)
+    p = run_benchmark(capsys, "refine_gain", "--quick", "--out", tmp_path)
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
     report = json.loads((tmp_path / "refine_gain.json").read_text())
     arms = report["arms"]
@@ -106,10 +104,9 @@ def test_the_benchmark_runs_end_to_end_quickly(quick_grasps):
 
 
 @pytest.mark.timeout(400)
-def test_the_distillation_benchmark_runs_end_to_end_quickly(tmp_path, quick_grasps):
+def test_the_distillation_benchmark_runs_end_to_end_quickly(tmp_path, quick_grasps, capsys):
     """The distilled refiner's arm and the table beside test-time search (benchmarks/refine_distill.py)."""
-    p = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "refine_distill.py"), "--quick", "--out",
-                        str(tmp_path), "--grasps-from", str(quick_grasps)], capture_output=True, text=True, timeout=390)
+    p = run_benchmark(capsys, "refine_distill", "--quick", "--out", tmp_path, "--grasps-from", quick_grasps)
     assert p.returncode == 0, p.stderr[-3000:]
     report = json.loads((tmp_path / "refine_distill.json").read_text())
     table = report["table"]

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from helpers import run_trainer
+from helpers import run_benchmark, run_trainer
 from scipy.spatial.transform import Rotation
 
 from trainer import bank as bk
@@ -229,9 +229,8 @@ def test_check_predictions_accepts_float32_and_carries_other_keys(predictions):
         check_predictions({**a, "joints3d": a["joints3d"][:, :20]})
 
 
-def test_the_search_benchmark_runs_end_to_end_quickly(tmp_path):
-    p = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "refine_search.py"), "--quick", "--out",
-                        str(tmp_path)], capture_output=True, text=True, cwd=ROOT, timeout=400)
+def test_the_search_benchmark_runs_end_to_end_quickly(tmp_path, capsys):
+    p = run_benchmark(capsys, "refine_search", "--quick", "--out", tmp_path)
     assert p.returncode == 0, p.stderr[-2000:]
     report = json.loads((tmp_path / "refine_search.json").read_text())
     assert [r["seed"] for r in report["runs"]] == [0, 1]
