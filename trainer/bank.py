@@ -226,16 +226,22 @@ def build_bank(out: Path, labels, hand, table, noise, profile: SimProfile, num_g
         return range(lo, min(num_grasps, lo + spec.grasps_per_chunk))
 
     # Grasp synthesis holds the GIL most of the time: in this process it would starve the pool's dispatch
-    # thread (the workers idled at a fifth of a core). One spawned process makes the next chunk's grasps.
+    # thread (the workers idled at a fifth of a core). One spawned process makes the next chunk's grasps;
+    # the first chunk's are made here while that process starts (the workers have nothing to do yet, and
+    # its start, torch's import included, took seconds).
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
     with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as ex:
-        next_grasps = ex.submit(_grasps_job, hand_args, table.names, seed, grasp_range(todo[0]))
+        def grasps_of(k):  # the helper's future of todo[k]'s grasps, or None past the end
+            return ex.submit(_grasps_job, hand_args, table.names, seed, grasp_range(todo[k])) if k < len(todo) else None
+
+        later = grasps_of(1)
         for k, c in enumerate(todo):
-            g = next_grasps.result()
-            if k + 1 < len(todo):
-                next_grasps = ex.submit(_grasps_job, hand_args, table.names, seed, grasp_range(todo[k + 1]))
+            if k == 0:
+                g = _grasps_here(hand_args, table.names, seed, grasp_range(c))
+            else:
+                g, later = later.result(), grasps_of(k + 1)
             cfg, group, grasp, scale = chunk_configs(hand, g, spec, noise, seed, c)
             futures = submit_configs(labels, cfg, objects, topology, profile, f"bank{seed}-{c}", hand)
             if pending is not None:
@@ -260,6 +266,20 @@ def _grasps_job(hand_args: tuple, names: list[str], seed: int, indices) -> dict[
     if key not in _GENERATORS:
         _GENERATORS[key] = SynthGenerator(load_hand(*hand_args), names, seed, image_size=64)
     return grasp_arrays(_GENERATORS[key], indices, names)
+
+
+def _grasps_here(hand_args: tuple, names: list[str], seed: int, indices) -> dict[str, np.ndarray]:
+    """What :func:`_grasps_job` gives, made in this process: a generator of its own (not kept) and one
+    thread, as in the helper, so that the bits do not depend on where a chunk was made."""
+    from .data.synth import SynthGenerator
+    from .hand import load_hand
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return grasp_arrays(SynthGenerator(load_hand(*hand_args), names, seed, image_size=64), indices, names)
+    finally:
+        torch.set_num_threads(threads)
 
 
 def load_bank(paths: list[Path]) -> BankRows:
