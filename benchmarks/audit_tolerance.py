@@ -13,8 +13,8 @@ stable side, and |dSD|.
 
     python benchmarks/audit_tolerance.py --out out/audit_tolerance --num 400
 
-Prints a table and writes ``OUT/audit_tolerance.json``; the simulated results of every variant are kept
-in ``OUT`` (a rerun simulates only the variants it lacks).
+Prints a table and writes ``OUT/audit_tolerance-PROFILE-NUM-seedSEED.json``; the simulated results of every
+variant are kept in ``OUT`` (a rerun simulates only the variants it lacks).
 """
 
 from __future__ import annotations
@@ -183,7 +183,7 @@ def main() -> int:
               f"{f(v['dsd_median_mm']):>10} {f(v['dsd_p95_mm']):>8} {f(v['dsd_p99_mm']):>8} {f(v['dsd_max_mm']):>8} "
               f"{f(v['dsd_max_stable_range_mm']):>10} {f(v['rel_dsd_max']):>8} {v['audit_disagreements']:>5}  "
               + " ".join(str(v["dsd_over_mm"][str(t)]) for t in TOLERANCES_MM))
-    (a.out / "audit_tolerance.json").write_text(json.dumps(report, indent=2) + "\n")
+    (a.out / f"audit_tolerance-{a.profile}-{a.num}-seed{a.seed}.json").write_text(json.dumps(report, indent=2) + "\n")
     return 0
 
 

@@ -92,15 +92,14 @@ def fake_result(job: SimJob, i: int, simulator: str, status: str = "ok") -> SimR
                      simulator=simulator)
 
 
-def run_trainer(capsys, *args):
-    """``trainer ARGS`` in this process, as the command line runs it: (returncode, stdout, stderr). A new
-    interpreter would spend seconds importing torch, which the test process has imported already; a test
-    about the process itself (a signal, its imports) starts one instead."""
+def run_main(capsys, main, *args):
+    """A command line's ``main(ARGS)`` in this process, as its process would run it: (returncode, stdout,
+    stderr). A new interpreter would spend seconds importing torch (or a second on MuJoCo and trimesh),
+    which the test process has imported already; a test about the process itself (a signal, its imports,
+    bytes written by worker processes) starts one instead."""
     import logging
     import sys
     from types import SimpleNamespace
-
-    from trainer.cli import main
 
     capsys.readouterr()
     # What a process without logging configured prints (Python's last-resort handler: warnings and
@@ -116,6 +115,13 @@ def run_trainer(capsys, *args):
         logging.getLogger().removeHandler(handler)
     out = capsys.readouterr()
     return SimpleNamespace(returncode=code, stdout=out.out, stderr=out.err)
+
+
+def run_trainer(capsys, *args):
+    """``trainer ARGS`` in this process (:func:`run_main`)."""
+    from trainer.cli import main
+
+    return run_main(capsys, main, *args)
 
 
 def run_benchmark(capsys, name: str, *args):

@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from helpers import cube_object, pads
+from helpers import cube_object, pads, run_main
 from simworker.configs import ConfigBatch, load_configs, save_configs
 from simworker.results import load_results
 from protocol import HandTopology, get_profile
@@ -19,6 +19,13 @@ def run_cli(*args, check=True):
     if check:
         assert p.returncode == 0, p.stderr
     return p
+
+
+def refused(capsys, *args):
+    """A ``simworker ARGS`` that must stop with a usage error, run in this process (helpers.run_main)."""
+    from simworker.cli import main
+
+    return run_main(capsys, main, *args)
 
 
 def sha(path):
@@ -140,13 +147,13 @@ def _arrays():
         (lambda a: a.update(obj_trans=np.array([{"a": 1}] * 8, dtype=object)), "cannot be read without pickle"),
     ],
 )
-def test_unusable_file_exits_2_with_one_line_and_writes_nothing(tmp_path, change, message):
+def test_unusable_file_exits_2_with_one_line_and_writes_nothing(tmp_path, change, message, capsys):
     arrays = _arrays()
     change(arrays)
     cfg = _write(tmp_path / "c.npz", **arrays)
     out = tmp_path / "r.npz"
     out.write_bytes(b"previous results")
-    p = run_cli("simulate", cfg, "--out", out, check=False)
+    p = refused(capsys, "simulate", cfg, "--out", out)
     assert p.returncode == 2
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("simworker: error: ") and message in lines[0], p.stderr
@@ -155,17 +162,17 @@ def test_unusable_file_exits_2_with_one_line_and_writes_nothing(tmp_path, change
     assert {x.name for x in tmp_path.iterdir()} == {"c.npz", "r.npz"}
 
 
-def test_not_an_npz_and_a_missing_file_exit_2(tmp_path):
+def test_not_an_npz_and_a_missing_file_exit_2(tmp_path, capsys):
     junk = tmp_path / "junk.npz"
     junk.write_bytes(b"not a zip")
     for path, msg in [(junk, "not a readable .npz"), (tmp_path / "none.npz", "no such file")]:
-        p = run_cli("simulate", path, "--out", tmp_path / "r.npz", check=False)
+        p = refused(capsys, "simulate", path, "--out", tmp_path / "r.npz")
         assert p.returncode == 2 and msg in p.stderr
     assert not (tmp_path / "r.npz").exists()
 
 
-def test_unknown_profile_exits_2(configs, tmp_path):
-    p = run_cli("simulate", configs, "--out", tmp_path / "r.npz", "--profile", "nope", check=False)
+def test_unknown_profile_exits_2(configs, tmp_path, capsys):
+    p = refused(capsys, "simulate", configs, "--out", tmp_path / "r.npz", "--profile", "nope")
     assert p.returncode == 2 and "unknown simulation profile 'nope'" in p.stderr
 
 
@@ -198,8 +205,8 @@ def test_export_scene_opens_in_mujoco_and_reproduces_the_run(configs, tmp_path):
         assert np.linalg.norm(data.qpos[:3] - start) == pytest.approx(r["displacement"][index], abs=1e-9)
 
 
-def test_export_scene_refuses_a_bad_index(configs, tmp_path):
-    p = run_cli("export-scene", configs, "--index", 99, "--out", tmp_path / "s", check=False)
+def test_export_scene_refuses_a_bad_index(configs, tmp_path, capsys):
+    p = refused(capsys, "export-scene", configs, "--index", 99, "--out", tmp_path / "s")
     assert p.returncode == 2 and "out of range" in p.stderr
 
 
