@@ -9,7 +9,7 @@
    ground-truth grasps at the paper's error level, trained without and with DeepSim) at a small budget
    (``trainer.refine.two_arm_table``; ``benchmarks/refine_gain.py`` is the full benchmark)
 
-The default budget takes about 15 minutes on a 2-core machine (18 with the install from scratch);
+The default budget takes about 15 minutes on a 2-core machine (17 with the install from scratch);
 ``--scale`` multiplies every step count and the data set size.
 """
 
