@@ -33,6 +33,7 @@ import torch
 from protocol import STATUS_OK, SimProfile
 
 from .algorithm import perturb, step_generator
+from .device import torch_threads
 from .hand.lbs import axis_angle_to_matrix
 
 GROUPS = ("gt", "noisy", "noisy_wide", "perturbed")
@@ -238,8 +239,9 @@ def build_bank(out: Path, labels, hand, table, noise, profile: SimProfile, num_g
 
         later = grasps_of(1)
         for k, c in enumerate(todo):
-            if k == 0:
-                g = _grasps_here(hand_args, table.names, seed, grasp_range(c))
+            if k == 0:  # here, with one thread as in the helper: the bits do not depend on where it ran
+                with torch_threads(1):
+                    g = _grasps_job(hand_args, table.names, seed, grasp_range(c))
             else:
                 g, later = later.result(), grasps_of(k + 1)
             cfg, group, grasp, scale = chunk_configs(hand, g, spec, noise, seed, c)
@@ -255,7 +257,8 @@ _GENERATORS: dict = {}
 
 
 def _grasps_job(hand_args: tuple, names: list[str], seed: int, indices) -> dict[str, np.ndarray]:
-    """grasp_arrays in a helper process, its generator kept between calls. The hand is loaded there from
+    """grasp_arrays in a helper process (or, for the first chunk, in this one), its generator kept between
+    calls; one torch thread. The hand is loaded there from
     ``load_hand(*hand_args)``: pickling the model itself would move its tensors to shared memory, under
     the numpy views the caller holds (its topology's arrays)."""
     from .data.synth import SynthGenerator
@@ -266,20 +269,6 @@ def _grasps_job(hand_args: tuple, names: list[str], seed: int, indices) -> dict[
     if key not in _GENERATORS:
         _GENERATORS[key] = SynthGenerator(load_hand(*hand_args), names, seed, image_size=64)
     return grasp_arrays(_GENERATORS[key], indices, names)
-
-
-def _grasps_here(hand_args: tuple, names: list[str], seed: int, indices) -> dict[str, np.ndarray]:
-    """What :func:`_grasps_job` gives, made in this process: a generator of its own (not kept) and one
-    thread, as in the helper, so that the bits do not depend on where a chunk was made."""
-    from .data.synth import SynthGenerator
-    from .hand import load_hand
-
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        return grasp_arrays(SynthGenerator(load_hand(*hand_args), names, seed, image_size=64), indices, names)
-    finally:
-        torch.set_num_threads(threads)
 
 
 def load_bank(paths: list[Path]) -> BankRows:

@@ -27,13 +27,12 @@ def run_demo(out: Path, data: Path, pool, num: int = 240, image_size: int = 96, 
              label_cache: str | None = None, seed: int = 0, log=print, refine_budget: float | None = None) -> dict:
     """The demo's five steps (the module docstring); ``refine_budget`` scales step 5 (default: ``scale``;
     0 skips it)."""
-    import torch
-
     from protocol import DEFAULT_PROFILE_NAME, get_profile
 
     from .config import load_config
     from .data.sheet import contact_sheet
     from .data.synth import SyntheticDataset, generate
+    from .device import torch_threads
     from .evaluate import evaluate_checkpoint, format_table, write_json
     from .hand import load_hand
     from .plots import plot_history, plot_sd_histograms
@@ -45,13 +44,9 @@ def run_demo(out: Path, data: Path, pool, num: int = 240, image_size: int = 96, 
     profile = get_profile(DEFAULT_PROFILE_NAME)
     n = max(24, int(num * scale))  # the floors keep a smoke run (tests: --scale 0.02) meaningful
     log(f"[1/5] synthetic data set: {n} samples in {data}")
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # while generating, the cores belong to the renderer and the workers
-    try:
-        with tqdm(total=n, unit="sample", desc="synth", leave=False, disable=None) as bar:
-            manifest = generate(data, n, seed, image_size, pool, load_hand(), profile, progress=bar.update)
-    finally:
-        torch.set_num_threads(threads)
+    # while generating, the cores belong to the renderer and the workers
+    with torch_threads(1), tqdm(total=n, unit="sample", desc="synth", leave=False, disable=None) as bar:
+        manifest = generate(data, n, seed, image_size, pool, load_hand(), profile, progress=bar.update)
     log(f"      stable {manifest['stable_fraction']:.1%}, train {len(manifest['splits']['train'])}, "
         f"test {len(manifest['splits']['test'])} ({time.perf_counter() - t0:.0f} s)")
     steps = lambda k: max(2, int(k * scale))  # noqa: E731

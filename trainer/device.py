@@ -1,5 +1,5 @@
 """Where the trainer's tensors live: ``train.device`` resolved to a ``torch.device``, its name for the
-logs, and the mixed-precision context of the base network.
+logs, the mixed-precision context of the base network, and a block with a set number of CPU threads.
 
 ``auto`` picks CUDA when torch sees a CUDA device, else Apple's MPS, else the CPU. Asking for a device
 that is not there (``cuda`` on a machine without one) is a configuration error, not a silent fallback.
@@ -49,6 +49,18 @@ def device_name(device: torch.device) -> str:
         return f"Apple MPS ({platform.machine()})"
     cpu = platform.processor() or platform.machine()
     return f"CPU {cpu} ({torch.get_num_threads()} threads of {os.cpu_count()})"
+
+
+@contextlib.contextmanager
+def torch_threads(n: int):
+    """torch computes with ``n`` threads inside the block, and with as many as before after it (e.g. one
+    while simulation workers or a renderer need the other cores)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def autocast(device: torch.device, enabled: bool):

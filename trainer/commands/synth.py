@@ -47,29 +47,25 @@ def run(args) -> int:
             load_object(name)
     except KeyError as exc:
         raise CliError(str(exc.args[0])) from None
-    import torch
     from tqdm import tqdm
 
     from protocol import get_profile
 
     from ..data.synth import generate
+    from ..device import torch_threads
     from ..hand import load_hand
     from ..pool import PoolError
 
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # the simulation workers need the other cores (given back at the end)
     hand = load_hand("procedural")
     t0 = time.perf_counter()
-    try:
-        with open_pool(args) as pool, tqdm(total=args.num, unit="sample", desc="synth", file=sys.stderr,
-                                           disable=args.quiet or None) as bar:
+    try:  # one torch thread: the simulation workers need the other cores
+        with torch_threads(1), open_pool(args) as pool, tqdm(total=args.num, unit="sample", desc="synth",
+                                                            file=sys.stderr, disable=args.quiet or None) as bar:
             m = generate(Path(args.out), args.num, args.seed, args.image_size, pool, hand, get_profile(args.profile),
                          objects, chunk=args.chunk, progress=bar.update, test_fraction=args.test_fraction,
                          views=args.views)
     except (PoolError, ValueError) as exc:
         raise CliError(str(exc)) from None
-    finally:
-        torch.set_num_threads(threads)
     if not args.quiet:
         hist = " ".join(f"<{e}:{c}" for e, c in zip(m["sd_histogram"]["edges_m"][1:], m["sd_histogram"]["counts"]))
         print(f"{args.num} samples in {args.out} ({m['last_run']['generated']} generated in "
