@@ -246,12 +246,13 @@ def test_trainer_label_without_router_fails_in_one_line(tmp_path):
 
 def test_trainer_status_shows_the_live_pool(endpoint, namespace, workers):
     batch = cube_workload(12)
-    with make_pool(endpoint, namespace) as pool:
+    with make_pool(endpoint, namespace, audit_fraction=0.5, audit_seed=0) as pool:
         pool.add_assets(batch.topology, batch.object)
         workers(endpoint, namespace)
         workers(endpoint, namespace)
         pool.wait_for_workers(2, 60)
         pool.map(batch.jobs(DEEPSIMHO_V1))
+        assert pool.drain_audit(60)  # the audit's second answers are in too
         p = subprocess.run([sys.executable, "-m", "trainer", "status", "--connect", endpoint, "--namespace", namespace],
                            capture_output=True, text=True, timeout=60)
         pj = subprocess.run([sys.executable, "-m", "trainer", "status", "--connect", endpoint, "--namespace",
@@ -261,10 +262,11 @@ def test_trainer_status_shows_the_live_pool(endpoint, namespace, workers):
     assert f"deepsimho/{namespace}: 2 workers, 1 pool clients" in p.stdout
     assert client_id in p.stdout
     data = json.loads(pj.stdout)
-    assert sum(w["jobs"] for w in data["workers"]) == 12
+    (c,) = data["clients"]
+    # every label once, and every audit's second answer
+    assert c["audit"]["extra_sims"] > 0 and sum(w["jobs"] for w in data["workers"]) == 12 + c["audit"]["extra_sims"]
     for w in data["workers"]:
         assert {"labels_per_s", "latency_p50_s", "latency_p95_s", "asset_hits", "uptime_s", "errors"} <= set(w)
-    (c,) = data["clients"]
     assert c["done"] == 12 and c["workers"] == 2 and c["queue_depth"] == 0
 
 
