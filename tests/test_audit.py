@@ -226,13 +226,13 @@ def test_an_audit_goes_to_another_host_when_the_pool_has_one():
 
     from trainer.pool import SimPool, _Job, _Worker
 
-    def pool_of(*workers):
+    def pool_of(*workers):  # (worker id, host)
         pool = SimPool.__new__(SimPool)
         pool.options = PoolOptions(audit_fraction=1.0)
         pool.audit = AuditBook(1.0, seed=0)
-        pool._workers = {w.worker_id: w for w in workers}
-        for w in workers:
-            pool.audit.worker(w.worker_id).host = w.host
+        pool._workers = {wid: _Worker(wid, book=pool.audit.worker(wid)) for wid, _ in workers}
+        for wid, host in workers:
+            pool.audit.worker(wid).host = host
         pool._pending, pool._pending_gpu, pool._pending_audit = (collections.deque() for _ in range(3))
         pool._seq, pool._label_seq = iter(range(10**6)), iter(range(10**6))
         pool._audit_work = 0
@@ -241,20 +241,20 @@ def test_an_audit_goes_to_another_host_when_the_pool_has_one():
     batch = cube_workload(1)
     job = batch.job(0, DEEPSIMHO_V1, "j0")
     label = _Job("0", job, job.to_wire(), Future(), 0.0)
-    a1, a2, b1 = _Worker("a1", host="a"), _Worker("a2", host="a"), _Worker("b1", host="b")
-    pool = pool_of(a1, a2, b1)
+    pool = pool_of(("a1", "a"), ("a2", "a"), ("b1", "b"))
+    a1, a2, b1 = (pool._workers[w] for w in ("a1", "a2", "b1"))
     pool._label_returned(a1, label, result(0.002))
     (audit,) = pool._pending_audit
     assert audit.role == "audit" and audit.exclude == {"a1"} and audit.avoid_host == "a"
     assert pool._audits_for(a1, 4) == [] and pool._audits_for(a2, 4) == [] and pool._audits_for(b1, 4) == [audit]
     # no other host: any other worker; a quarantined one is never a candidate
-    a2.quarantined = True
-    pool = pool_of(a1, a2, _Worker("a3", host="a"))
-    pool._workers["a2"].quarantined = True
+    pool = pool_of(("a1", "a"), ("a2", "a"), ("a3", "a"))
+    a1 = pool._workers["a1"]
+    pool.audit.worker("a2").quarantined = True
     pool._label_returned(a1, label, result(0.002))
     (audit,) = pool._pending_audit
     assert audit.avoid_host == "" and [w for w in ("a1", "a3") if pool._audits_for(pool._workers[w], 4)] == ["a3"]
     # alone: the audit is skipped, counted
-    pool = pool_of(_Worker("solo", host="a"))
+    pool = pool_of(("solo", "a"))
     pool._label_returned(pool._workers["solo"], label, result(0.002))
     assert not pool._pending_audit and pool.audit.counts["skipped"] == 1

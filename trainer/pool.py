@@ -63,6 +63,7 @@ from .audit import (
     DEFAULT_WINDOW,
     AuditBook,
     AuditCase,
+    WorkerAudit,
 )
 
 log = logging.getLogger("trainer.pool")
@@ -151,14 +152,23 @@ class _Worker:
     max_batch: int | None = None
     max_in_flight: int | None = None
     backend: str = "mujoco"  # from its stats; until they arrive it counts as a CPU worker
-    host: str = ""  # from its stats ("" until they arrive)
     described: bool = False  # its stats have been read (host, backend, capacity)
-    quarantined: bool = False  # by the audit: it gets no jobs and its answers are dropped
+    book: WorkerAudit | None = None  # the audit's ledger of it (what its stats say, its audits)
 
     @property
     def gpu(self) -> bool:
         """A GPU worker: the only kind that runs a MuJoCo Warp profile's jobs."""
         return self.backend != "mujoco"
+
+    @property
+    def host(self) -> str:
+        """Its host, from its stats ("" until they arrive)."""
+        return self.book.host if self.book is not None else ""
+
+    @property
+    def quarantined(self) -> bool:
+        """Quarantined by the audit: it gets no jobs and its answers are dropped."""
+        return self.book is not None and self.book.quarantined
 
 
 @dataclass
@@ -396,8 +406,7 @@ class SimPool:
         with self._cond:
             if sample.kind == self._zenoh.SampleKind.PUT:
                 if wid not in self._workers:
-                    book = self.audit.workers.get(wid)
-                    self._workers[wid] = _Worker(wid, quarantined=book is not None and book.quarantined)
+                    self._workers[wid] = _Worker(wid, book=self.audit.worker(wid))
                     self._ask_capacity(wid)
                 self._last_worker_seen = time.monotonic()
             else:
@@ -425,7 +434,7 @@ class SimPool:
                 w = self._workers.get(wid)
                 if w is None:
                     return
-                w.host, w.described = book.host, True
+                w.described = True
                 try:
                     batch, in_flight = int(d["max_batch"]), int(d["max_in_flight"])
                 except (KeyError, TypeError, ValueError):
@@ -817,10 +826,7 @@ class SimPool:
 
     def _quarantine(self, wid: str) -> None:
         book = self.audit.worker(wid)
-        jobs = self.audit.quarantine(wid)
-        w = self._workers.get(wid)
-        if w is not None:
-            w.quarantined = True
+        jobs = self.audit.quarantine(wid)  # marks it: its _Worker reads the same book
         log.warning("audit: worker %s (host %s, CPU %s, %s) quarantined: %d of its last %d audits went against it; "
                     "%d labels it returned since its last passed audit are simulated again elsewhere%s",
                     wid, book.host or "?", book.cpu_model or "?", book.simulator or "?", book.charged_recently(),
