@@ -68,7 +68,13 @@ def heldout_setup(out: Path, labels, test_num: int, objects, sdf_resolution: int
     test.names = table.names
     test = test.subset(np.flatnonzero(test.gt_stable))
     gt = rf.Config.of_grasps(test, hand)
-    noise, cal = rf.calibrate(rf.Noise(), hand, table, gt, rf.PAPER_MJE_CM, rf.PAPER_SMCE_CM, rf.NOISE_SEED)
+    cal_path = out / f"calibration-{test_num}.json"  # the bisection takes minutes: done once per folder
+    if cal_path.is_file():
+        cal = json.loads(cal_path.read_text())
+        noise = rf.Noise(**cal.pop("noise"))
+    else:
+        noise, cal = rf.calibrate(rf.Noise(), hand, table, gt, rf.PAPER_MJE_CM, rf.PAPER_SMCE_CM, rf.NOISE_SEED)
+        cal_path.write_text(json.dumps({**cal, "noise": noise.to_dict()}))
     return hand, table, test, noise, cal
 
 

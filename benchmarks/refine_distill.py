@@ -52,8 +52,10 @@ KEYS = ("MJE_cm", "SMCE_cm", "CP_pct", "PD_cm", "SD_cm", "SR_pct")
 def tts(setup, labels, cfg, budget: int, seed: int, say, name: str) -> tuple[dict, np.ndarray]:
     """Test-time search from configurations ``cfg``: the row's figures and the per-sample stable flags."""
     pred = rx.predictions_of(setup, cfg, setup.gt_test)
-    opts = SearchOptions(budget=budget, rounds=2 if budget <= 16 else 4, seed=seed)
-    refined, rep, s = refine_predictions(pred, labels, setup.table, opts)
+    # ``budget``: driving simulations, the input and 4 finalists scored on top (the table's figures)
+    opts = SearchOptions(budget=budget + 1 + 4, finalists=4, rounds=2 if budget <= 16 else 4, seed=seed)
+    res = refine_predictions(pred, labels, setup.table, opts)
+    refined, rep, s = res.predictions, res.report, res.summary
     m = evaluate_predictions(refined, labels, "deepsimho-v1")  # the exact profile's answers: from the label cache
     m.update(accuracy_metrics(refined, setup.table))
     m.update(tts_simulations=s["simulations_per_sample"], tts_s_per_sample=s["s_per_sample"], n=s["n"])

@@ -46,11 +46,12 @@ CORES = (8, 32, 128)
 
 def run_one(setup, labels, pred, opts, workers: int, say) -> dict:
     before = accuracy_metrics(pred, setup.table)
-    refined, rep, s = refine_predictions(pred, labels, setup.table, opts)
+    res = refine_predictions(pred, labels, setup.table, opts)
+    refined, rep, s = res.predictions, res.report, res.summary
     after = accuracy_metrics(refined, setup.table)
     st = rx.mcnemar(rep["stable_before"], rep["stable_after"])
     sims = float(rep["simulations"].mean())
-    row = {"budget": opts.budget, "seed": opts.seed, "n": s["n"], "SR_before_pct": s["SR_before_pct"],
+    row = {"budget": opts.drive, "seed": opts.seed, "n": s["n"], "SR_before_pct": s["SR_before_pct"],
            "SR_after_pct": s["SR_after_pct"], "SR_gain_pts": s["SR_after_pct"] - s["SR_before_pct"],
            "SD_before_cm": s["SD_before_cm"], "SD_after_cm": s["SD_after_cm"], "MJE_before_cm": before["MJE_cm"],
            "MJE_after_cm": after["MJE_cm"], "SMCE_before_cm": before["SMCE_cm"], "SMCE_after_cm": after["SMCE_cm"],
@@ -123,7 +124,10 @@ def main(argv: list[str] | None = None) -> None:
             if seed not in preds:
                 gt, noisy = rx.held_out_inputs(setup.test, setup.hand, setup.noise, rx.NOISE_SEED + seed)
                 preds[seed] = rx.predictions_of(setup, noisy, gt)
-            opts = SearchOptions(budget=budget, rounds=2 if budget <= 16 else 4, hand=args.search_hand, seed=seed)
+            # ``budget`` here counts the driving simulations (the table's figures): the input and 4 finalists
+            # scored come on top
+            opts = SearchOptions(budget=budget + 1 + 4, finalists=4, rounds=2 if budget <= 16 else 4,
+                                 moves="object+root" if args.search_hand else "object", seed=seed)
             rows.append(run_one(setup, labels, preds[seed], opts, args.local_workers, say))
             write(args, out, rows, t0)
     write(args, out, rows, t0, final=True)

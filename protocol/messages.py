@@ -11,6 +11,7 @@ are not a protocol error: the worker answers them with ``status="invalid"`` for 
 
 from __future__ import annotations
 
+import functools
 import hashlib
 from dataclasses import dataclass, field
 
@@ -131,8 +132,9 @@ class ObjectMesh:
         object.__setattr__(self, "verts", np.ascontiguousarray(self.verts, dtype=np.float64))
         object.__setattr__(self, "faces", np.ascontiguousarray(self.faces, dtype=np.int64))
 
-    @property
+    @functools.cached_property
     def hash(self) -> str:
+        """Computed once: an asset is immutable (a job of thousands names it by this hash)."""
         return content_hash("object-mesh-v1", self.verts, self.faces.astype(np.int32))
 
     def to_wire(self) -> dict:
@@ -168,8 +170,9 @@ class HandTopology:
     def n_verts(self) -> int:
         return len(self.parts)
 
-    @property
+    @functools.cached_property
     def hash(self) -> str:
+        """Computed once (hashing 60 kB per job held the GIL of a client submitting thousands)."""
         arrays = [self.faces.astype(np.int32), self.parts.astype(np.int32)]
         if self.rest_verts is not None:
             arrays.append(self.rest_verts)

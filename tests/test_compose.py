@@ -257,9 +257,10 @@ def run_services(svc: dict, endpoint: str, mapping: dict[str, str], tmp_path: Pa
         assert "SR (%)" in demo.stdout
         out = Path(mapping["/checkpoints"]) / "demo"
         assert (out / "metrics.json").is_file() and list(out.glob("*.png"))
-        if refine:  # the refinement's two arms
-            assert "with DeepSim (MLP+S)" in demo.stdout and "McNemar p = " in demo.stdout
-            assert (out / "refine.json").is_file()
+        if refine:  # the test predictions refined, and what the full benchmarks found
+            assert "simulations per sample" in demo.stdout and "surrogate default screened" in demo.stdout
+            assert "On the full benchmarks" in demo.stdout
+            assert (out / "refined.json").is_file() and (out / "refined.npz").is_file()
         else:
             assert "[4/5]" in demo.stderr and "[5/5]" not in demo.stderr
     finally:

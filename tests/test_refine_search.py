@@ -80,11 +80,11 @@ def test_moves_turn_the_object_about_its_centre_and_the_hand_rigidly_about_its_r
     v6, j6, _, _ = rows.moved(np.arange(3), d[:, :6])
     assert np.array_equal(v6, verts) and np.array_equal(j6, joints)
     # proximity: a 1 cm move costs 1 cm, a 0.2 rad turn at the 5 cm lever sweeps 1 cm and costs 1 cm
-    opts = SearchOptions(hand=True)
+    opts = SearchOptions(moves="object+root")
     one = np.zeros((4, 12))
     one[0, 0], one[1, 3], one[2, 8], one[3, 11] = 0.01, 0.2, 0.01, 0.2
     np.testing.assert_allclose(proximity_cm(one, opts), 1.0)
-    np.testing.assert_allclose(proximity_cm(0.3 * one, SearchOptions(hand=True, proximity_weight=2.0)), 2 * 0.09)
+    np.testing.assert_allclose(proximity_cm(0.3 * one, SearchOptions(moves="object+root", proximity_weight=2.0)), 2 * 0.09)
 
 
 def test_the_search_never_returns_worse_gains_stability_and_is_independent_of_chunking(predictions, pool, tmp_path):
@@ -97,13 +97,14 @@ def test_the_search_never_returns_worse_gains_stability_and_is_independent_of_ch
     table = object_table(pred, None)
     labels = CachedLabeller(pool, LabelCache(tmp_path / "labels.sqlite"))
     opts = SearchOptions(**QUICK, chunk=5)
-    refined, rep, s = refine_predictions(pred, labels, table, opts)
+    r = refine_predictions(pred, labels, table, opts)
+    refined, rep, s = r.predictions, r.report, r.summary
     print(f"\nsearch on {N} noisy inputs: SR {s['SR_before_pct']:.0f}% -> {s['SR_after_pct']:.0f}%, gained {s['gained']}, "
           f"lost {s['lost']}, kept {s['kept_input']}, moved {s['obj_moved_mm']:.1f} mm")
     # the objective (SD + proximity, under the scoring profile) is never worse than the input's
     assert (rep["cost_after_cm"] <= rep["cost_before_cm"] + 1e-9).all()
     assert s["lost"] == 0 and s["gained"] >= 1 and s["SR_after_pct"] > s["SR_before_pct"]
-    assert (rep["simulations"] == 16 + 1 + 4).all()  # the budget, then the input and 4 finalists scored
+    assert (rep["simulations"] == 16).all()  # the budget: 11 driving, then the input and 4 finalists scored
     # the object 50 cm away falls whatever the move: returned bit for bit
     assert rep["kept_input"][-1] or rep["obj_moved_mm"][-1] == 0.0
     for k in ("hand_verts", "obj_rot", "obj_trans", "joints3d"):
@@ -111,7 +112,8 @@ def test_the_search_never_returns_worse_gains_stability_and_is_independent_of_ch
     # unmoved rows are the input; the hand does not move in the 6-D search
     assert np.array_equal(refined["hand_verts"], pred["hand_verts"])
     # other chunks, another number of chunks in flight: the same answers (the label cache answers them)
-    again, rep2, _ = refine_predictions(pred, labels, table, SearchOptions(**QUICK, chunk=16, parallel_chunks=1))
+    r2 = refine_predictions(pred, labels, table, SearchOptions(**QUICK, chunk=16, parallel_chunks=1))
+    again, rep2 = r2.predictions, r2.report
     for k in ("obj_rot", "obj_trans"):
         assert np.array_equal(again[k], refined[k])
     assert np.array_equal(rep2["stable_after"], rep["stable_after"])
@@ -127,7 +129,8 @@ def test_the_hand_search_moves_the_hand_rigidly_and_keeps_the_guarantee(predicti
     pred, _ = predictions
     sub = {k: (v[:6] if k in ("hand_verts", "joints3d", "obj_name", "obj_rot", "obj_trans", "gt_joints3d",
                               "gt_obj_rot", "gt_obj_trans") else v) for k, v in pred.items()}
-    refined, rep, s = refine_predictions(sub, pool, object_table(sub, None), SearchOptions(**{**QUICK, "hand": True}))
+    r = refine_predictions(sub, pool, object_table(sub, None), SearchOptions(**{**QUICK, "moves": "object+root"}))
+    refined, rep, s = r.predictions, r.report, r.summary
     assert (rep["cost_after_cm"] <= rep["cost_before_cm"] + 1e-9).all() and s["lost"] == 0
     moved = rep["hand_moved_mm"] > 0
     assert moved.any() and (rep["hand_moved_mm"][rep["kept_input"]] == 0).all()
@@ -140,13 +143,13 @@ def test_the_hand_search_moves_the_hand_rigidly_and_keeps_the_guarantee(predicti
 def test_trainer_refine_writes_predictions_that_trainer_evaluate_scores(predictions, tmp_path, capsys):
     _, path = predictions
     out = tmp_path / "refined.npz"
-    p = run_trainer(capsys, "refine", path, "--out", out, "--local-workers", "2", "--budget", "8", "--rounds", "2",
+    p = run_trainer(capsys, "refine", path, "--out", out, "--local-workers", "2", "--budget", "12", "--rounds", "2",
                     "--elite", "2", "--profile", "deepsimho-v1-fast", "--score-profile", "deepsimho-v1-fast",
                     "--label-cache", tmp_path / "labels.sqlite")
     assert p.returncode == 0, p.stderr
     assert "simulations per sample" in p.stdout and "SR" in p.stdout
     refined = load_predictions(out)
-    assert refined["refine_simulations"].tolist() == [8 + 1 + 4] * N
+    assert refined["refine_simulations"].tolist() == [12] * N  # 9 driving, the input and 2 finalists scored
     summary = json.loads(out.with_suffix(".json").read_text())
     rows = out.with_suffix(".csv").read_text().splitlines()
     assert len(rows) == N + 1 and rows[0].startswith("row,obj_name,sd_before_m")
@@ -247,3 +250,20 @@ def test_trainer_refine_loads_the_search_and_nothing_of_the_benchmark():
             "'trainer.algorithm') if m in sys.modules]; assert not bad, bad")
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert p.returncode == 0, p.stderr
+
+
+def test_the_budget_benchmark_runs_end_to_end_quickly(tmp_path, capsys):
+    p = run_benchmark(capsys, "refine_budget", "--quick", "--out", tmp_path, "--bank", tmp_path)
+    assert p.returncode == 0, p.stderr[-2000:]
+    entries = json.loads((tmp_path / "refine_budget.json").read_text())
+    keys = {"moves", "surrogate", "sims_per_sample", "n", "SR_before_pct", "SR_after_pct", "MJE_before_cm",
+            "MJE_after_cm", "SMCE_before_cm", "SMCE_after_cm", "gained", "lost", "s_per_sample"}
+    assert len(entries) == 4 and all(set(e) == keys for e in entries)
+    assert {(e["moves"], e["surrogate"]) for e in entries} == {(m, s) for m in ("object", "object+root+fingers")
+                                                                 for s in (False, True)}
+    for e in entries:
+        assert e["sims_per_sample"] == 8 and e["lost"] == 0 and e["SR_after_pct"] >= e["SR_before_pct"]
+    # a second run resumes: nothing is redone
+    p = run_benchmark(capsys, "refine_budget", "--quick", "--out", tmp_path, "--bank", tmp_path)
+    assert p.returncode == 0 and "sims: SR" not in p.stdout
+    assert (tmp_path / "refine_budget_table.md").read_text().startswith("| noise |")

@@ -25,6 +25,7 @@ class ObjectTable:
 
     def __init__(self, names: list[str], ycb_root: str | None = None, sdf_resolution: int = 48):
         self.names = sorted(set(names))
+        self.sdf_resolution = sdf_resolution
         self.index = {n: i for i, n in enumerate(self.names)}
         self.models: list[ObjectModel] = [load_object(n, ycb_root) for n in self.names]
         self.geometry = [ObjectGeometry(m.name, torch.tensor(m.surface_points, dtype=torch.float32),

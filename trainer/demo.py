@@ -5,9 +5,9 @@
 3. evaluate on the test split: the paper's table, printed and written as JSON
 4. pictures: a contact sheet of the data, the training curves, the SD histogram of the test
    predictions, and renders of a stable and an unstable test prediction before and after simulation
-5. DeepSim's effect where it can be measured: the refinement benchmark's two arms (a refiner of noisy
-   ground-truth grasps at the paper's error level, trained without and with DeepSim) at a small budget
-   (``trainer.refine.two_arm_table``; ``benchmarks/refine_gain.py`` is the full benchmark)
+5. the test predictions refined as ``trainer refine --surrogate default --budget 16`` refines them (the
+   default DeepSim surrogate screens the search's candidates, the simulator decides): SR before and after,
+   simulations per sample; then what the full benchmarks found, on 3 x 348 held-out inputs
 
 The default budget takes about 15 minutes on a 2-core machine (17 with the install from scratch);
 ``--scale`` multiplies every step count and the data set size.
@@ -24,9 +24,9 @@ from tqdm import tqdm
 
 
 def run_demo(out: Path, data: Path, pool, num: int = 240, image_size: int = 96, scale: float = 1.0,
-             label_cache: str | None = None, seed: int = 0, log=print, refine_budget: float | None = None) -> dict:
-    """The demo's five steps (the module docstring); ``refine_budget`` scales step 5 (default: ``scale``;
-    0 skips it)."""
+             label_cache: str | None = None, seed: int = 0, log=print, refine_budget: int = 16) -> dict:
+    """The demo's five steps (the module docstring); ``refine_budget``: simulations per sample of step 5
+    (0 skips it)."""
     from protocol import DEFAULT_PROFILE_NAME, get_profile
 
     from .config import load_config
@@ -39,7 +39,6 @@ def run_demo(out: Path, data: Path, pool, num: int = 240, image_size: int = 96, 
     from .train import train
 
     out.mkdir(parents=True, exist_ok=True)
-    refine_budget = scale if refine_budget is None else refine_budget
     t0 = time.perf_counter()
     profile = get_profile(DEFAULT_PROFILE_NAME)
     n = max(24, int(num * scale))  # the floors keep a smoke run (tests: --scale 0.02) meaningful
@@ -61,7 +60,7 @@ def run_demo(out: Path, data: Path, pool, num: int = 240, image_size: int = 96, 
     waited = tr.state.waited_fraction
     log(f"      done ({time.perf_counter() - t0:.0f} s); waited for labels {waited:.1%} of the training time")
     log("[3/5] evaluation on the test split")
-    metrics, pred = evaluate_checkpoint(tr.checkpoint, pool)
+    metrics, pred = evaluate_checkpoint(tr.checkpoint, pool, save_predictions=str(out / "predictions.npz"))
     table = {"ours (DeepSim, MLP+S)": metrics}
     write_json(out / "metrics.json", table)
     log("[4/5] pictures")
@@ -75,28 +74,46 @@ def run_demo(out: Path, data: Path, pool, num: int = 240, image_size: int = 96, 
     print(format_table(table))
     refine = None
     if refine_budget > 0:
-        from .label_cache import CachedLabeller, LabelCache
-        from .refine import format_rows, two_arm_table
-
-        log("[5/5] DeepSim's effect on a refiner of noisy ground-truth grasps at the paper's error level")
-        t5 = time.perf_counter()
-        k = refine_budget
-        refine = two_arm_table(out / "refine", CachedLabeller(pool, LabelCache(out / "refine" / "labels.sqlite")),
-                               lambda m: log("      " + m), train_num=max(24, int(300 * k)),
-                               test_num=max(24, int(200 * k)), warmup_steps=max(2, int(150 * k)),
-                               joint_steps=max(2, int(150 * k)))
-        print(format_rows(refine["rows"]))
-        t = refine["mcnemar"]
-        print(f"with DeepSim against w/o DeepSim: {t['gained']} samples became stable, {t['lost']} unstable "
-              f"(McNemar p = {t['p_value']:.3g}); {time.perf_counter() - t5:.0f} s")
-        refine = {name: {k2: v for k2, v in m.items() if k2 not in ("stable", "sd_m")}
-                  for name, m in refine["rows"].items()} | {"mcnemar": t}
-        write_json(out / "refine.json", refine)
+        log("[5/5] the test predictions refined through the simulator, the default DeepSim surrogate screening "
+            "the candidates")
+        refine = refine_demo(out, pool, refine_budget, log)
     summary = {"metrics": metrics, "seconds": round(time.perf_counter() - t0, 1), "waited_fraction": waited,
                "pictures": [str(p) for p in pictures], "samples": n, "refine": refine}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     log(f"wrote {out / 'metrics.json'} and {len(pictures)} pictures in {out} ({summary['seconds']:.0f} s in all)")
     return summary
+
+
+# What the full benchmarks found (docs/refine_budget.md, docs/refine_gain.md), printed beside the demo's own
+# small run so that a newcomer reads both: the demo's predictions are far from the paper's error level.
+BENCHMARK_GAIN_16 = "+?"  # filled from docs/refine_budget.json, object moves with the surrogate at 16
+BENCHMARK_VERDICT = (
+    "On the full benchmarks (3 noise draws x 348 held-out noisy grasps at the paper's error level, MJE 1.12 cm, "
+    "SMCE 1.70 cm): trainer refine --surrogate default --budget 16 raises SR by {gain16} points (docs/"
+    "refine_budget.md); training DeepSim into a refiner's weights (Algorithm 1, MLP+S) lost 3.07 points against the "
+    "same refiner without it (p = 0.033, docs/refine_gain.md).")
+
+
+def refine_demo(out: Path, pool, budget: int, log=print) -> dict:
+    """Step 5: ``out``/predictions.npz refined through ``pool`` with the default surrogate, written as
+    ``out``/refined.npz (and .csv, .json); the summary."""
+    from .label_cache import CachedLabeller, LabelCache
+    from .predictions import load_predictions, object_table
+    from .refine.search import SearchOptions, format_summary, refine_predictions, save_refined
+
+    t0 = time.perf_counter()
+    pred = load_predictions(out / "predictions.npz")
+    labels = CachedLabeller(pool, LabelCache(out / "refine" / "labels.sqlite"))
+    result = refine_predictions(pred, labels, object_table(pred, None), SearchOptions(budget=budget),
+                                surrogate="default")
+    save_refined(result, out / "refined.npz")
+    print(format_summary(result.summary))
+    print(f"the same from the command line: trainer refine {out / 'predictions.npz'} --out {out / 'refined.npz'} "
+          f"--surrogate default --budget {budget} --local-workers 2 ({time.perf_counter() - t0:.0f} s)")
+    print(BENCHMARK_VERDICT.format(gain16=BENCHMARK_GAIN_16))
+    s = result.summary
+    return {k: s[k] for k in ("n", "SR_before_pct", "SR_after_pct", "gained", "lost", "simulations_per_sample",
+                              "s_per_sample")}
 
 
 def render_examples(out: Path, pred: dict, run, threshold_m: float) -> list[Path]:

@@ -52,17 +52,27 @@ def predict(net, samples, table: ObjectTable, image_size: int, batch_size: int =
     device), as numpy arrays."""
     net.eval()
     dev = next(net.parameters()).device
-    out = {k: [] for k in ("hand_verts", "joints3d", "root", "obj_rot", "obj_trans")}
+    from scipy.spatial.transform import Rotation
+
+    out = {k: [] for k in ("hand_verts", "joints3d", "root", "obj_rot", "obj_trans", "hand_pose", "hand_betas",
+                           "hand_trans")}
     with torch.no_grad(), _bar(len(samples), "predict", "img") as bar:
         for start in range(0, len(samples), batch_size):
             idx = list(range(start, min(start + batch_size, len(samples))))
             b = make_batch(samples, idx, table, image_size, 0.0, None).to(dev)
             o = net(b.images, b.K)
+            # the hand's articulation: the IK network's rotations as axis-angle, and the translation that
+            # puts the model's mesh where the prediction is (hand(pose, betas, trans).verts == verts)
+            untranslated = net.hand(o.hand_rot, o.betas).verts
+            pose = Rotation.from_matrix(o.hand_rot.double().cpu().numpy().reshape(-1, 3, 3)).as_rotvec()
             for k, v in (("hand_verts", o.verts), ("joints3d", o.joints), ("root", o.root), ("obj_rot", o.obj_rot),
-                         ("obj_trans", o.obj_trans)):
+                         ("obj_trans", o.obj_trans), ("hand_betas", o.betas),
+                         ("hand_trans", (o.verts - untranslated).mean(1))):
                 out[k].append(v.double().cpu().numpy())
+            out["hand_pose"].append(pose.reshape(len(idx), 16, 3))
             bar.update(len(idx))
     pred = {k: np.concatenate(v) for k, v in out.items()}
+    pred["hand_model"] = np.array(net.hand.name)
     pred["obj_name"] = np.array([s.obj_name for s in samples])
     pred["gt_joints3d"] = np.stack([s.joints3d for s in samples])
     pred["gt_obj_rot"] = np.stack([s.obj_rot for s in samples])

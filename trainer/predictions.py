@@ -5,7 +5,11 @@ Arrays, camera frame, metres: ``hand_verts`` (N, V, 3), ``hand_faces`` (F, 3) in
 ``hand_parts`` (V,), ``obj_name`` (N,) strings, ``obj_rot`` (N, 3, 3) rotations, ``obj_trans`` (N, 3);
 optional ``joints3d`` (N, 21, 3), ``hand_rest_verts`` (V, 3) (the hand's rest pose, from which the fast
 rigid-part profile compiles its part shapes), the ground truth ``gt_joints3d`` (N, 21, 3), ``gt_obj_rot`` (N, 3, 3),
-``gt_obj_trans`` (N, 3), and ``data_kind`` (a string). Anything else in the file is carried along.
+``gt_obj_trans`` (N, 3), ``data_kind`` (a string), and the hand's articulation, all four or none:
+``hand_model`` (a string: procedural, mano-right, mano-left), ``hand_pose`` (N, 16, 3) axis-angle per joint
+(joint 0 the global rotation about the root), ``hand_betas`` (N, S) and ``hand_trans`` (N, 3), such that
+the hand model's mesh of them is ``hand_verts`` (what ``trainer refine --moves ...fingers`` bends the fingers
+through). Anything else in the file is carried along.
 
 :func:`load_predictions` raises :class:`PredictionsError` (a ValueError) with one line that names the
 file, the key and, for a bad value, the first row that has it: a file numpy cannot read as an npz, a
@@ -23,7 +27,9 @@ import numpy as np
 REQUIRED = ("hand_verts", "hand_faces", "hand_parts", "obj_name", "obj_rot", "obj_trans")
 # per-row arrays: key -> shape after the row axis (V: the topology's vertex count)
 PER_ROW = {"hand_verts": ("V", 3), "obj_rot": (3, 3), "obj_trans": (3,), "joints3d": (21, 3),
-           "gt_joints3d": (21, 3), "gt_obj_rot": (3, 3), "gt_obj_trans": (3,)}
+           "gt_joints3d": (21, 3), "gt_obj_rot": (3, 3), "gt_obj_trans": (3,), "hand_pose": (16, 3),
+           "hand_betas": ("S",), "hand_trans": (3,)}
+ARTICULATION = ("hand_model", "hand_pose", "hand_betas", "hand_trans")  # all four or none
 ROTATION_TOL = 1e-3  # |R^T R - I| and |det R - 1|: float32 round trips stay far below, a wrong layout far above
 
 
@@ -73,11 +79,19 @@ def check_predictions(pred: dict[str, np.ndarray], where: str = "predictions") -
         raise PredictionsError(f"{where}: no predictions ('obj_name' is empty)")
     if "gt_joints3d" in pred and "joints3d" not in pred:
         raise PredictionsError(f"{where}: 'gt_joints3d' without 'joints3d' (the predicted joints MJE compares)")
+    have = [k for k in ARTICULATION if k in pred]
+    if have and len(have) < len(ARTICULATION):
+        missing = [k for k in ARTICULATION if k not in pred]
+        raise PredictionsError(f"{where}: the hand's articulation is {', '.join(ARTICULATION)} together; "
+                               f"{', '.join(map(repr, missing))} missing")
+    if have and (pred["hand_model"].ndim != 0 or pred["hand_model"].dtype.kind not in "US"):
+        raise PredictionsError(f"{where}: 'hand_model' must be one string (procedural, mano-right, mano-left)")
     for k, tail in PER_ROW.items():
         if k not in pred:
             continue
         a = pred[k]
-        want = (n, *(n_verts if t == "V" else t for t in tail))
+        n_shape = a.shape[1] if a.ndim == 2 else -1
+        want = (n, *(n_verts if t == "V" else n_shape if t == "S" else t for t in tail))
         if a.shape != want:
             hint = (f" (the topology has {n_verts} vertices)" if k == "hand_verts" and a.ndim == 3
                     and a.shape[0] == n and a.shape[2] == 3 else "")

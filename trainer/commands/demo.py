@@ -19,18 +19,18 @@ def register(sub) -> None:
     p.add_argument("--image-size", type=int, default=96, help="image side in pixels")
     p.add_argument("--scale", type=float, default=float(os.environ.get(SCALE_ENV, "1")),
                    help=f"multiplies the data set size and every step count (default: ${SCALE_ENV} or 1)")
-    p.add_argument("--refine-budget", type=float, default=_env_float(REFINE_BUDGET_ENV),
-                   help=f"multiplies the budget of step 5, the refinement's two arms; 0 skips it (default: "
-                        f"${REFINE_BUDGET_ENV} or the scale)")
+    p.add_argument("--refine-budget", type=int, default=_env_int(REFINE_BUDGET_ENV, 16), metavar="N",
+                   help=f"simulations per sample of step 5, the test predictions refined (trainer refine "
+                        f"--surrogate default); 0 skips it (default: ${REFINE_BUDGET_ENV} or 16)")
     p.add_argument("--seed", type=int, default=0, help="data and training seed")
     p.add_argument("--label-cache", default=None, metavar="FILE", help="label cache (default: OUT/labels.sqlite)")
     add_transport_args(p)
     p.set_defaults(func=run)
 
 
-def _env_float(name: str) -> float | None:
+def _env_int(name: str, default: int) -> int:
     v = os.environ.get(name)
-    return None if v in (None, "") else float(v)
+    return default if v in (None, "") else int(v)
 
 
 def run(args) -> int:
@@ -39,8 +39,8 @@ def run(args) -> int:
 
     if args.scale <= 0:
         raise CliError(f"--scale must be positive, got {args.scale:g}")
-    if args.refine_budget is not None and args.refine_budget < 0:
-        raise CliError(f"--refine-budget must be >= 0, got {args.refine_budget:g}")
+    if args.refine_budget < 0:
+        raise CliError(f"--refine-budget must be >= 0, got {args.refine_budget}")
     with open_pool(args) as pool:
         try:
             run_demo(Path(args.out), Path(args.data), pool, args.num, args.image_size, args.scale, args.label_cache,

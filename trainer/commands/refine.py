@@ -3,8 +3,6 @@ search through the simulator (trainer/refine/search.py, docs/refine.md)."""
 
 from __future__ import annotations
 
-import csv
-import json
 import sys
 import time
 from pathlib import Path
@@ -15,7 +13,7 @@ from .common import CliError, add_parser, add_transport_args, check_transport, o
 
 
 def register(sub) -> None:
-    from ..refine.search import SearchOptions
+    from ..refine.search import MOVES, SearchOptions
 
     d = SearchOptions()
     p = add_parser(sub, "refine", "make predictions more stable by searching their poses through the simulator",
@@ -29,15 +27,29 @@ def register(sub) -> None:
                    help="the per-sample report (default: REFINED.csv beside --out); the summary goes to FILE.json")
     add_transport_args(p)
     p.add_argument("--budget", type=int, default=d.budget, metavar="N",
-                   help="simulations per sample under the driving profile, the input's own included")
-    p.add_argument("--rounds", type=int, default=d.rounds, help="rounds of the cross-entropy method")
+                   help="simulations per sample in all, both profiles: the input's score, the search's, the finalists'")
+    p.add_argument("--moves", choices=MOVES, default=None,
+                   help="what the search may move: the object, the hand's root, each finger's curl (through the hand "
+                        f"model) (default: {d.moves})")
+    p.add_argument("--search-hand", action="store_true", help="the same as --moves object+root")
+    p.add_argument("--surrogate", metavar="FILE|default", default=None,
+                   help="a DeepSim surrogate screens the candidates and only the most promising are simulated "
+                        "('default': the one that ships, for the procedural hand and deepsimho-v1-fast)")
+    p.add_argument("--screen", type=int, default=d.screen, metavar="M",
+                   help="with --surrogate: candidates it scores per round, of which the best are simulated")
+    p.add_argument("--rounds", type=int, default=None,
+                   help="rounds of the cross-entropy method (default: 1 under 32 driving simulations, else up to 4)")
     p.add_argument("--elite", type=int, default=None,
                    help="candidates each round's next mean comes from (default: 3/16 of a round's, at least 2)")
-    p.add_argument("--finalists", type=int, default=d.finalists, metavar="K",
-                   help="the driving profile's best candidates that the scoring profile simulates to pick the answer")
-    p.add_argument("--search-hand", action="store_true", help="also move the hand's root and global rotation")
+    p.add_argument("--finalists", type=int, default=None, metavar="K",
+                   help="the driving profile's best candidates that the scoring profile simulates to pick the answer "
+                        "(default: 4, 2 under a budget of 16)")
     p.add_argument("--proximity-weight", type=float, default=d.proximity_weight, metavar="W",
                    help="cm of SD that a 1 cm move costs (the cost grows with the move squared)")
+    p.add_argument("--finger-weight", type=float, default=d.finger_weight, metavar="W",
+                   help="cm of SD that the fingers' moves cost per cm^2 of mean squared keypoint move")
+    p.add_argument("--mano-dir", metavar="DIR", default=None,
+                   help="the MANO model, for finger moves of predictions whose 'hand_model' is mano")
     p.add_argument("--lever", type=float, default=d.lever_m, metavar="M",
                    help="a turn costs as the arc it sweeps at this radius (m)")
     p.add_argument("--profile", default="auto", choices=["auto", *profile_names()],
@@ -57,13 +69,22 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
+def _moves(args) -> str:
+    from ..refine.search import SearchOptions
+
+    if args.search_hand and args.moves not in (None, "object+root"):
+        raise CliError(f"--search-hand is --moves object+root; it contradicts --moves {args.moves}")
+    return "object+root" if args.search_hand else args.moves or SearchOptions.moves
+
+
 def _options(args, profile: str):
     from ..refine.search import SearchOptions
 
     try:
-        return SearchOptions(budget=args.budget, rounds=args.rounds, elite=args.elite, hand=args.search_hand,
-                             proximity_weight=args.proximity_weight, lever_m=args.lever, profile=profile,
-                             score_profile=args.score_profile, finalists=args.finalists, seed=args.seed)
+        return SearchOptions(budget=args.budget, moves=_moves(args), rounds=args.rounds, elite=args.elite,
+                             finalists=args.finalists, proximity_weight=args.proximity_weight,
+                             finger_weight=args.finger_weight, lever_m=args.lever, screen=args.screen, profile=profile,
+                             score_profile=args.score_profile, seed=args.seed)
     except ValueError as exc:
         raise CliError(str(exc).replace("search: ", "--")) from None
 
@@ -86,6 +107,26 @@ def _driving_profile(args, pred) -> str:
     return profile
 
 
+def _hand_and_surrogate(args, pred, opts):
+    """The hand model finger moves go through (None without them) and the surrogate (None without one),
+    each checked against the predictions before any worker starts."""
+    from ..predictions import topology
+    from ..refine.search import hand_for_fingers
+    from ..surrogates import SurrogateError, load_surrogate
+
+    hand = surrogate = None
+    try:
+        if opts.layout.fingers:
+            hand = hand_for_fingers(pred, None, args.mano_dir)
+        if args.surrogate:
+            surrogate = load_surrogate(args.surrogate)
+            topo = topology(pred)
+            surrogate.check(topo.faces, topo.parts, opts.profile)
+    except (SurrogateError, ValueError, FileNotFoundError) as exc:
+        raise CliError(str(exc).splitlines()[0]) from None
+    return hand, surrogate
+
+
 def _outputs(args) -> tuple[Path, Path, Path]:
     out = Path(args.out)
     if out.suffix != ".npz":
@@ -101,12 +142,11 @@ def _outputs(args) -> tuple[Path, Path, Path]:
 
 
 def run(args) -> int:
-    import numpy as np
     from tqdm import tqdm
 
     from ..pool import PoolError
     from ..predictions import PredictionsError, data_kind, load_predictions, object_table
-    from ..refine.search import REPORT_KEYS, SearchOptions, format_summary, refine_predictions
+    from ..refine.search import SearchOptions, format_summary, refine_predictions, save_refined
 
     check_transport(args)
     _options(args, SearchOptions.profile)  # the options' own checks first, before reading anything
@@ -122,6 +162,7 @@ def run(args) -> int:
     except PredictionsError as exc:
         raise CliError(str(exc)) from None
     opts = _options(args, _driving_profile(args, pred))
+    hand, surrogate = _hand_and_surrogate(args, pred, opts)
     n = len(pred["obj_name"])
     t0 = time.perf_counter()
     with open_pool(args) as pool:
@@ -132,31 +173,16 @@ def run(args) -> int:
             labels = CachedLabeller(pool, LabelCache(args.label_cache))
         if args.local_workers:  # spread the work over all of them, not over the first one up
             pool.wait_for_workers(args.local_workers, 60)
-        total = n * (opts.rounds * opts.per_round + 1 + opts.finalists)
-        with tqdm(total=total, unit="sim", desc="refine", file=sys.stderr, disable=args.quiet or None) as bar:
+        with tqdm(total=n * opts.budget, unit="sim", desc="refine", file=sys.stderr, disable=args.quiet or None) as bar:
             try:
-                refined, report, summary = refine_predictions(pred, labels, table, opts, progress=bar.update)
+                result = refine_predictions(pred, labels, table, opts, progress=bar.update, surrogate=surrogate,
+                                            hand=hand)
             except PoolError as exc:
                 raise CliError(str(exc)) from None
+        summary = result.summary
         summary["workers"] = pool.stats()["workers"]
-    np.savez(out, **refined, **{f"refine_{k}": report[k] for k in REPORT_KEYS})
-    with open(report_csv, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(["row", "obj_name", *REPORT_KEYS])
-        for i in range(n):
-            w.writerow([i, pred["obj_name"][i], *(_cell(report[k][i]) for k in REPORT_KEYS)])
     summary["wall_s"] = time.perf_counter() - t0
-    report_json.write_text(json.dumps(summary, indent=2) + "\n")
+    save_refined(result, out, report_csv, report_json)
     print(format_summary(summary))
     say(f"wrote {out}, {report_csv} and {report_json}")
     return 0
-
-
-def _cell(v):
-    import numpy as np
-
-    if isinstance(v, (bool, np.bool_)):
-        return int(v)
-    if isinstance(v, (int, np.integer)):
-        return int(v)
-    return f"{float(v):.6g}"

@@ -41,7 +41,7 @@ from torch import nn
 
 from protocol import DEEPSIMHO_V1
 
-from ..geometry import vertex_normals
+from ..geometry import vertex_faces
 from .deepsim import SD_CLAMP_M, SD_SOFTPLUS_BETA, DeepSimBase, ObjectGeometry, SimTargets, object_sdf_at
 
 POSITION_SCALE = 10.0  # metres -> decimetres: a hand spans about +-1
@@ -95,6 +95,12 @@ class NearFieldFeatures:
         self.k_hand, self.k_obj = k_hand, k_obj
         self.normals = [object_normals(g) for g in objects]
         self.descriptors = torch.stack([object_descriptor(g) for g in objects])  # (n_objects, 4)
+        # the objects' samples stacked once, when they are of one size (the procedural and YCB tables):
+        # a batch of thousands of candidates indexes them instead of stacking per row
+        same = len({len(g.points) for g in objects}) == 1
+        self._points = torch.stack([g.points for g in objects]) if same else None
+        self._normals = torch.stack(self.normals) if same else None
+        self.vert_faces = vertex_faces(hand_faces, n_hand_verts)  # (V, degree), -1 padded
 
     @property
     def n_points(self) -> int:
@@ -108,18 +114,37 @@ class NearFieldFeatures:
         self.normals = [n.to(device) for n in self.normals]
         self.descriptors = self.descriptors.to(device)
         self.hand_faces = self.hand_faces.to(device)
+        self.vert_faces = self.vert_faces.to(device)
+        if self._points is not None:
+            self._points, self._normals = self._points.to(device), self._normals.to(device)
         return self
+
+    def _object_samples(self, obj_index, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, P, 3) surface points and their normals of each row's object, in its own frame."""
+        if self._points is not None:
+            i = obj_index.to(self._points.device).long()
+            return self._points[i].to(like), self._normals[i].to(like)
+        return (torch.stack([self.objects[int(i)].points.to(like) for i in obj_index]),
+                torch.stack([self.normals[int(i)].to(like) for i in obj_index]))
+
+    def _hand_normals(self, hand_verts: torch.Tensor, ih: torch.Tensor) -> torch.Tensor:
+        """(B, k, 3) area-weighted vertex normals of the hand vertices ``ih`` (B, k) alone: the faces
+        around each, as geometry.vertex_normals sums them over the whole mesh."""
+        vf = self.vert_faces.to(ih.device)[ih]  # (B, k, degree)
+        tri = self.hand_faces.to(ih.device)[vf.clamp(min=0)]  # (B, k, degree, 3) vertex indices
+        b = hand_verts.shape[0]
+        corners = hand_verts.gather(1, tri.reshape(b, -1, 1).expand(-1, -1, 3)).reshape(*tri.shape, 3)
+        fn = torch.cross(corners[..., 1, :] - corners[..., 0, :], corners[..., 2, :] - corners[..., 0, :], dim=-1)
+        return F.normalize((fn * (vf >= 0)[..., None]).sum(2), dim=-1)
 
     def __call__(self, hand_verts, root, obj_rot, obj_trans, obj_index) -> torch.Tensor:
         b = hand_verts.shape[0]
         dev = hand_verts.device
-        points = torch.stack([self.objects[int(i)].points.to(hand_verts) for i in obj_index])  # (B, P, 3)
-        normals = torch.stack([self.normals[int(i)].to(hand_verts) for i in obj_index])
+        points, normals = self._object_samples(obj_index, hand_verts)  # (B, P, 3) each
         obj_posed = points @ obj_rot.transpose(1, 2) + obj_trans[:, None]
         obj_n = normals @ obj_rot.transpose(1, 2)
         # hand side: the object's signed distance at every vertex, the k nearest kept
         sd_h = object_sdf_at(hand_verts, obj_rot, obj_trans, obj_index, self.objects)  # (B, V)
-        hand_n = vertex_normals(hand_verts, self.hand_faces)
         # the hand vertices nearest the object, nearest first: the first k_hand are the hand's points, the
         # first NEAR_CANDIDATES what the object side measures against (an object point near the hand is
         # near one of those)
@@ -127,7 +152,7 @@ class NearFieldFeatures:
                                    largest=False).indices
         ih = order[:, :self.k_hand]
         take = lambda x, i: x.gather(1, i[..., None].expand(-1, -1, x.shape[-1]))  # noqa: E731
-        h_pos, h_d, h_n = take(hand_verts, ih), sd_h.gather(1, ih), take(hand_n, ih)
+        h_pos, h_d, h_n = take(hand_verts, ih), sd_h.gather(1, ih), self._hand_normals(hand_verts, ih)
         # object side: each surface point's distance to the nearest candidate, the k_obj nearest kept
         cand = take(hand_verts, order[:, :NEAR_CANDIDATES])
         with torch.no_grad():  # which candidate is nearest: |q|^2 - 2 q.c + |c|^2 by one batched product

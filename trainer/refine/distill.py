@@ -77,16 +77,17 @@ def search_targets(r, step: int, sub: Config, rows: Rows) -> dict:
     """The search around the predictions ``rows``; the rows it made stable, with their searched object
     poses (the rows whose prediction was stable already, or stayed unstable, are left out)."""
     rc, k = r.rc, len(sub)
-    opts = SearchOptions(budget=rc.distill_budget, rounds=rc.distill_rounds, elite=rc.distill_elite,
+    sizes = [rc.distill_budget // rc.distill_rounds] * rc.distill_rounds  # driving simulations only, no finalists
+    opts = SearchOptions(budget=sum(sizes) + 2, rounds=rc.distill_rounds, elite=rc.distill_elite, finalists=1,
                          profile=r.profile.name, seed=rc.seed * 1_000_003 + step, chunk=k, parallel_chunks=1)
-    found = cem(Simulator(r.labels, rows, r.topology), np.arange(k), opts)
+    found = cem(Simulator(r.labels, rows, r.topology), np.arange(k), opts, sizes=sizes, include_input=True)
     unstable_input = found["drive_input_cost"] >= 100 * r.profile.stable_threshold_m  # cm: the input's SD alone
     made = found["drive_stable"] & unstable_input & (np.abs(found["d"]).sum(1) > 0)
     _, _, rot, trans = rows.moved(np.arange(k), found["d"])
     keep = np.flatnonzero(made)
     return {"noisy": sub.select(torch.from_numpy(keep)), "rot": torch.tensor(rot[keep], dtype=torch.float32),
             "trans": torch.tensor(trans[keep], dtype=torch.float32), "searched": k, "made_stable": len(keep),
-            "labels": k * opts.rounds * opts.per_round}
+            "labels": k * sum(sizes)}
 
 
 def step_searches(r, step: int, noisy: Config, inputs, last: bool) -> None:

@@ -1,0 +1,340 @@
+"""The refinement's budget curve: SR after, and the gain, against simulations per sample, for each thing
+the search may move, without and with the default surrogate screening its candidates.
+
+    python benchmarks/refine_budget.py [--out out/refine_budget] [--bank out/bank] [--docs docs]
+        [--budgets 8 16 32 64 128 256] [--seeds 0 1 2] [--moves object object+root object+root+fingers]
+        [--noise-scale 1] [--quick]
+
+1. The refinement benchmark's held-out inputs: its 348 ground-truth-stable held-out grasps (seed 1000;
+   read from ``--bank``, the DeepSim bank's data stage, which made them, else made here), the noise
+   calibrated to the paper's DexYCB base network (MJE 1.12 cm, SMCE 1.70 cm), one draw per ``--seeds``
+   (2000 + seed, the draws benchmarks/refine_search.py uses), as PREDICTIONS with the hand's articulation.
+2. Every setting: ``trainer.refine.search.refine_predictions`` at each budget (simulations per sample in
+   all, both profiles: deepsimho-v1-fast drives, deepsimho-v1 scores the input and the finalists), for
+   each move set, without a surrogate and with ``--surrogate`` (default: the shipped one).
+3. Per run: SR, MJE and SMCE before and after, gained and lost, wall seconds and core-seconds per sample
+   on ``--local-workers`` local workers (the surrogate's features and forward included: they run in this
+   process, beside the workers).
+
+Each run is kept as it finishes (``--out``/runs.jsonl) and not redone: the benchmark resumes where it was
+stopped, and the label cache (``--out``/labels.sqlite) answers what a cut-short run had simulated. Writes
+``refine_budget.json`` (the named keys per run, noise x1), ``refine_budget_x<k>.json`` for other noise
+scales, ``refine_budget_runs.json`` (every figure), ``refine_budget_table.md`` and ``refine_budget.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import trainer  # noqa: E402,F401  (sets MUJOCO_GL before MuJoCo loads)
+from protocol import get_profile  # noqa: E402
+from trainer.batches import ObjectTable  # noqa: E402
+from trainer.data.synth import DEFAULT_OBJECTS  # noqa: E402
+from trainer.evaluate import accuracy_metrics  # noqa: E402
+from trainer.hand import load_hand  # noqa: E402
+from trainer.label_cache import CachedLabeller, LabelCache  # noqa: E402
+from trainer.pool import PoolOptions, SimPool  # noqa: E402
+from trainer.refine import configs as rc  # noqa: E402
+from trainer.refine import experiment as rx  # noqa: E402
+from trainer.refine.noise import Noise, calibrate  # noqa: E402
+from trainer.refine.search import SearchOptions, refine_predictions  # noqa: E402
+
+KEYS = ("moves", "surrogate", "sims_per_sample", "n", "SR_before_pct", "SR_after_pct", "MJE_before_cm", "MJE_after_cm",
+        "SMCE_before_cm", "SMCE_after_cm", "gained", "lost", "s_per_sample")
+
+
+def aggregate(runs: list[dict]) -> list[dict]:
+    """One row per (noise scale, moves, surrogate, budget): means over the noise draws, gained and lost
+    summed, the gain's spread over draws."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in runs:
+        groups.setdefault((r["noise_scale"], r["moves"], r["surrogate"], r["sims_per_sample"]), []).append(r)
+    rows = []
+    for (scale, moves, sur, sims), rs in sorted(groups.items(), key=lambda kv: (kv[0][0], MOVE_ORDER.index(kv[0][1])
+                                                                                if kv[0][1] in MOVE_ORDER else 9,
+                                                                                kv[0][2], kv[0][3])):
+        m = lambda k: float(np.mean([r[k] for r in rs]))  # noqa: E731
+        gains = [r["SR_after_pct"] - r["SR_before_pct"] for r in rs]
+        rows.append({"noise_scale": scale, "moves": moves, "surrogate": sur, "sims_per_sample": sims, "draws": len(rs),
+                     "n": sum(r["n"] for r in rs), **{k: m(k) for k in KEYS[4:10]}, "gain_pts": float(np.mean(gains)),
+                     "gain_sd": float(np.std(gains, ddof=1)) if len(rs) > 1 else None,
+                     "gained": sum(r["gained"] for r in rs), "lost": sum(r["lost"] for r in rs),
+                     "s_per_sample": m("s_per_sample"), "core_s_per_sample": m("core_s_per_sample")})
+    return rows
+
+
+MOVE_ORDER = ("object", "object+root", "object+fingers", "object+root+fingers")
+
+
+def table_md(rows: list[dict]) -> str:
+    head = ("| noise | moves | surrogate | sims/sample | draws x n | SR before | SR after | gain (pts) | gained / lost | "
+            "MJE (cm) | SMCE (cm) | s/sample | core-s/sample |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for r in rows:
+        sd = f" (sd {r['gain_sd']:.1f})" if r["gain_sd"] is not None else ""
+        lines.append(f"| x{r['noise_scale']:g} | {r['moves']} | {'yes' if r['surrogate'] else 'no'} | {r['sims_per_sample']:.0f} "
+                     f"| {r['draws']} x {r['n'] // r['draws']} | {r['SR_before_pct']:.1f} | {r['SR_after_pct']:.1f} | "
+                     f"{r['gain_pts']:+.1f}{sd} | {r['gained']} / {r['lost']} | {r['MJE_before_cm']:.3f} -> "
+                     f"{r['MJE_after_cm']:.3f} | {r['SMCE_before_cm']:.3f} -> {r['SMCE_after_cm']:.3f} | "
+                     f"{r['s_per_sample']:.3f} | {r['core_s_per_sample']:.3f} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scales = sorted({r["noise_scale"] for r in rows})
+    fig, axes = plt.subplots(1, len(scales), figsize=(7 * len(scales), 4.8), squeeze=False)
+    for ax, scale in zip(axes[0], scales):
+        for c, moves in enumerate(MOVE_ORDER):
+            for sur in (False, True):
+                rs = [r for r in rows if r["noise_scale"] == scale and r["moves"] == moves and r["surrogate"] == sur]
+                if not rs:
+                    continue
+                ax.plot([r["sims_per_sample"] for r in rs], [r["SR_after_pct"] for r in rs], "o-" if sur else "s--",
+                        color=f"C{c}", label=f"{moves}{', surrogate' if sur else ''}")
+        before = [r["SR_before_pct"] for r in rows if r["noise_scale"] == scale]
+        if before:
+            ax.axhline(np.mean(before), color="k", lw=1, ls=":", label="the input")
+        ax.set(xscale="log", xlabel="simulations per sample (both profiles)", ylabel="SR after (%)",
+               title=f"trainer refine on 348 held-out noisy inputs, noise x{scale:g}")
+        ax.set_xticks([8, 16, 32, 64, 128, 256], ["8", "16", "32", "64", "128", "256"])
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_reports(runs: list[dict], dirs: list[Path], plot_it: bool = False) -> None:
+    rows = aggregate(runs)
+    for d in dirs:
+        d.mkdir(parents=True, exist_ok=True)
+        for scale in sorted({r["noise_scale"] for r in runs}):
+            name = "refine_budget.json" if scale == 1 else f"refine_budget_x{scale:g}.json"
+            entries = [{k: r[k] for k in KEYS} for r in runs if r["noise_scale"] == scale]
+            (d / name).write_text(json.dumps(entries, indent=1, default=float) + "\n")
+        (d / "refine_budget_runs.json").write_text(json.dumps({"runs": runs, "table": rows}, indent=1, default=float) + "\n")
+        (d / "refine_budget_table.md").write_text(table_md(rows))
+        if plot_it and rows:
+            plot(rows, d / "refine_budget.png")
+
+
+def say(m: str) -> None:
+    print(m, flush=True)
+
+
+def held_out(out: Path, bank: Path, labels, quick: bool):
+    """(hand, table, ground-truth-stable held-out grasps, calibrated noise)."""
+    hand = load_hand("procedural")
+    objects = DEFAULT_OBJECTS[:4] if quick else DEFAULT_OBJECTS
+    num = 12 if quick else 600
+    name = f"grasps-test-{num}-seed{rx.HELDOUT_SEED_OFFSET}.npz"
+    path = bank / name if (bank / name).is_file() else out / name
+    if not path.is_file():
+        rc.make_grasps(num, rx.HELDOUT_SEED_OFFSET, objects, hand, labels, get_profile("deepsimho-v1")).save(path)
+    test = rc.GraspSet.load(path)
+    table = ObjectTable(objects, None, 24 if quick else 48)
+    test.obj_index = np.array([table.names.index(test.names[i]) for i in test.obj_index])
+    test.names = table.names
+    test = test.subset(np.flatnonzero(test.gt_stable))
+    noise_path, bank_cal = out / "noise.json", bank / f"calibration-{num}.json"
+    if noise_path.is_file():
+        noise = Noise(**json.loads(noise_path.read_text()))
+    elif bank_cal.is_file():  # the bank's data stage calibrated it on the same grasps
+        noise = Noise(**json.loads(bank_cal.read_text())["noise"])
+        noise_path.write_text(json.dumps(noise.to_dict()))
+    else:  # calibrated once (it takes minutes), as experiment.prepare calibrates it
+        gt = rc.Config.of_grasps(test, hand)
+        noise, _ = calibrate(Noise(), hand, table, gt, rx.PAPER_MJE_CM, rx.PAPER_SMCE_CM, rx.NOISE_SEED)
+        noise_path.write_text(json.dumps(noise.to_dict()))
+    return hand, table, test, noise
+
+
+def predictions(hand, table, test, noise: Noise, seed: int) -> dict:
+    """The noisy inputs of one draw as a PREDICTIONS dict with the ground truth and the articulation."""
+    from scipy.spatial.transform import Rotation
+
+    gt, noisy = rx.held_out_inputs(test, hand, noise, rx.NOISE_SEED + seed)
+    setup = type("S", (), {"hand": hand, "table": table})
+    pred = rx.predictions_of(setup, noisy, gt)
+    n = len(noisy)
+    pred["hand_model"] = np.array(hand.name)
+    pred["hand_pose"] = Rotation.from_matrix(noisy.rot.double().numpy().reshape(-1, 3, 3)).as_rotvec().reshape(n, 16, 3)
+    pred["hand_betas"], pred["hand_trans"] = noisy.betas.double().numpy(), noisy.trans.double().numpy()
+    return pred
+
+
+def run_key(r: dict) -> tuple:
+    return (r["noise_scale"], r["noise_draw"], r["moves"], r["surrogate"], r["sims_per_sample"])
+
+
+def run_one(pred: dict, labels, table, opts: SearchOptions, surrogate) -> dict:
+    before = accuracy_metrics(pred, table)
+    t0, c0 = time.perf_counter(), _cpu_s()
+    res = refine_predictions(pred, labels, table, opts, surrogate=surrogate)
+    wall, cpu = time.perf_counter() - t0, _cpu_s() - c0
+    after = accuracy_metrics(res.predictions, table)
+    s, rep = res.summary, res.report
+    st = rx.mcnemar(rep["stable_before"], rep["stable_after"])
+    n = s["n"]
+    return {"moves": opts.moves, "surrogate": surrogate is not None, "sims_per_sample": float(rep["simulations"].mean()),
+            "n": n, "SR_before_pct": s["SR_before_pct"], "SR_after_pct": s["SR_after_pct"],
+            "MJE_before_cm": before["MJE_cm"], "MJE_after_cm": after["MJE_cm"], "SMCE_before_cm": before["SMCE_cm"],
+            "SMCE_after_cm": after["SMCE_cm"], "gained": st["gained"], "lost": st["lost"], "s_per_sample": wall / n,
+            # beyond the named keys (refine_budget_runs.json): the paired test, the cores, what moved
+            "p_value": st["p_value"], "core_s_per_sample": cpu / n, "obj_moved_mm": s["obj_moved_mm"],
+            "hand_moved_mm": s["hand_moved_mm"], "joints_moved_mm": s["joints_moved_mm"],
+            "fingers_curl_deg": s["fingers_curl_deg"], "kept_input": s["kept_input"],
+            "profiles_disagree_pct": s["profiles_disagree_pct"], "surrogate_stats": s["surrogate"],
+            "options": s["options"]}
+
+
+def _cpu_s() -> float:
+    """CPU seconds so far of this process and every process under it (the local workers), from /proc:
+    what a run costs in core-seconds, the surrogate's features and forward included."""
+    tick = os.sysconf("SC_CLK_TCK")
+    stats = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                f = (d / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            stats[int(d.name)] = (int(f[1]), (int(f[11]) + int(f[12])) / tick)  # ppid, utime + stime
+    tree, total, frontier = {os.getpid()}, 0.0, [os.getpid()]
+    while frontier:
+        p = frontier.pop()
+        total += stats.get(p, (0, 0.0))[1]
+        kids = [c for c, (pp, _) in stats.items() if pp == p and c not in tree]
+        tree.update(kids)
+        frontier += kids
+    return total
+
+
+# The allocation study (--design): which choices matter, on the first third of the first draw's inputs
+DESIGN = [  # (name, budget, surrogate?, options)
+    ("one round, random", 16, False, {}),
+    ("two rounds, random", 16, False, {"rounds": 2, "elite": 2}),
+    ("screen 32", 16, True, {"screen": 32}),
+    ("screen 128", 16, True, {"screen": 128}),
+    ("screen 512", 16, True, {"screen": 512}),
+    ("screen 128, spread x1.5", 16, True, {"screen": 128, "screen_spread": 1.5}),
+    ("screen 128, spread x2", 16, True, {"screen": 128, "screen_spread": 2.0}),
+    ("screen 128, class head", 16, True, {"screen": 128, "screen_by": "stable"}),
+    ("screen 512, class head", 16, True, {"screen": 512, "screen_by": "stable"}),
+    ("one round, random", 32, False, {}),
+    ("two rounds, random", 32, False, {"rounds": 2}),
+    ("screen 128, one round", 32, True, {}),
+    ("screen 128, two rounds", 32, True, {"rounds": 2}),
+]
+
+
+def design_study(out: Path, pred: dict, labels, table, surrogate, n: int, docs: Path | None) -> None:
+    path = out / "design.jsonl"
+    rows = [json.loads(line) for line in path.read_text().splitlines()] if path.is_file() else []
+    done = {(r["name"], r["budget"]) for r in rows}
+    sub = {k: (v[:n] if isinstance(v, np.ndarray) and v.ndim and len(v) == len(pred["obj_name"]) else v)
+           for k, v in pred.items()}
+    for name, budget, sur, kw in DESIGN:
+        if (name, budget) in done:
+            continue
+        r = run_one(sub, labels, table, SearchOptions(budget=budget, seed=0, **kw), surrogate if sur else None)
+        r.update(name=name, budget=budget)
+        rows.append(r)
+        with open(path, "a") as f:
+            f.write(json.dumps(r, default=float) + "\n")
+        say(f"  design {name:<28} {budget:>3} sims: SR {r['SR_before_pct']:.1f} -> {r['SR_after_pct']:.1f}% "
+            f"({r['gained']} gained, {r['lost']} lost), {r['s_per_sample']:.3f} s per sample")
+    head = "| budget | setting | n | SR before | SR after | gain (pts) | gained / lost | surrogate AE on the simulated (mm) | simulated fast-stable | s/sample |"
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for r in sorted(rows, key=lambda r: (r["budget"], [d[0] for d in DESIGN].index(r["name"]))):
+        st = r["surrogate_stats"] or {}
+        lines.append(f"| {r['budget']} | {r['name']} | {r['n']} | {r['SR_before_pct']:.1f} | {r['SR_after_pct']:.1f} | "
+                     f"{r['SR_after_pct'] - r['SR_before_pct']:+.1f} | {r['gained']} / {r['lost']} | "
+                     f"{st.get('AE_mm', float('nan')):.1f} | {st.get('simulated_stable_pct', float('nan')):.1f}% | "
+                     f"{r['s_per_sample']:.3f} |")
+    md = "\n".join(lines) + "\n"
+    print(md)
+    for d in [out] + ([docs] if docs else []):
+        (d / "refine_budget_design.md").write_text(md)
+        (d / "refine_budget_design.json").write_text(json.dumps(rows, indent=1, default=float) + "\n")
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--out", default="out/refine_budget")
+    ap.add_argument("--bank", default="out/bank", help="the DeepSim bank's folder, whose held-out grasps to reuse")
+    ap.add_argument("--docs", default=None)
+    ap.add_argument("--budgets", type=int, nargs="+", default=[8, 16, 32, 64, 128, 256])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--moves", nargs="+", default=["object", "object+root", "object+root+fingers"])
+    ap.add_argument("--surrogate", default="default")
+    ap.add_argument("--noise-scale", type=float, default=1.0)
+    ap.add_argument("--local-workers", type=int, default=2)
+    ap.add_argument("--design", type=int, default=0, metavar="N",
+                    help="instead of the curve: the allocation study on the first N inputs of the first draw")
+    ap.add_argument("--quick", action="store_true", help="a tiny run (the test suite's)")
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.budgets, args.seeds, args.moves = [8], [0], ["object", "object+root+fingers"]
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    runs_path = out / "runs.jsonl"
+    runs = [json.loads(line) for line in runs_path.read_text().splitlines()] if runs_path.is_file() else []
+    done = {run_key(r) for r in runs}
+    from trainer.surrogates import load_surrogate
+
+    surrogate = load_surrogate(args.surrogate)
+    with SimPool(PoolOptions(local_workers=args.local_workers)) as pool:
+        pool.wait_for_workers(args.local_workers, 60)
+        labels = CachedLabeller(pool, LabelCache(out / "labels.sqlite"))
+        hand, table, test, noise = held_out(out, Path(args.bank), labels, args.quick)
+        noise = noise.scaled(args.noise_scale, args.noise_scale)
+        say(f"{len(test)} held-out ground-truth-stable grasps; noise x{args.noise_scale:g}: {json.dumps(noise.to_dict())}")
+        if args.design:
+            design_study(out, predictions(hand, table, test, noise, args.seeds[0]), labels, table, surrogate,
+                         args.design, Path(args.docs) if args.docs else None)
+            return
+        # cheap settings first: every setting at a budget before the next budget, the first draw first
+        for seed in args.seeds:
+            pred = predictions(hand, table, test, noise, seed)
+            for budget in args.budgets:
+                for moves in args.moves:
+                    for sur in (None, surrogate):
+                        key = (args.noise_scale, seed, moves, sur is not None, float(budget))
+                        if key in done:
+                            continue
+                        opts = SearchOptions(budget=budget, moves=moves, seed=seed)
+                        r = run_one(pred, labels, table, opts, sur)
+                        r.update(noise_scale=args.noise_scale, noise_draw=seed)
+                        runs.append(r)
+                        with open(runs_path, "a") as f:
+                            f.write(json.dumps(r, default=float) + "\n")
+                        say(f"  x{args.noise_scale:g} draw {seed} {moves:<20} surrogate {str(sur is not None):<5} "
+                            f"{budget:>3} sims: SR {r['SR_before_pct']:.1f} -> {r['SR_after_pct']:.1f}% "
+                            f"(+{r['SR_after_pct'] - r['SR_before_pct']:.1f}; {r['gained']} gained, {r['lost']} lost), "
+                            f"MJE {r['MJE_before_cm']:.3f} -> {r['MJE_after_cm']:.3f}, SMCE {r['SMCE_before_cm']:.3f} -> "
+                            f"{r['SMCE_after_cm']:.3f} cm, {r['s_per_sample']:.3f} s per sample")
+                        write(args, out, runs)
+    write(args, out, runs, final=True)
+
+
+def write(args, out: Path, runs: list[dict], final: bool = False) -> None:
+    """The files so far (after every run: a stopped benchmark keeps what it measured)."""
+    write_reports(runs, [out] + ([Path(args.docs)] if args.docs and final else []), plot_it=final)
+
+
+if __name__ == "__main__":
+    main()

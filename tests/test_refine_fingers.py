@@ -1,0 +1,187 @@
+"""The search's wider reach (trainer/refine/fingers.py, trainer/surrogates): fingers that curl through the
+hand model and stay within its limits, the hand's parameters fitted where a file has only vertices, a
+surrogate that screens candidates without breaking the guarantee, and surrogates refused for another
+hand or profile."""
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+from helpers import run_trainer
+from scipy.spatial.transform import Rotation
+
+from trainer import bank as bk
+from trainer.hand import load_hand
+from trainer.predictions import PredictionsError, check_predictions, object_table
+from trainer.refine.fingers import FINGER_JOINTS, FINGERS, Articulation, fit_articulation, flexion_axes, palm_frame
+from trainer.refine.noise import Noise
+from trainer.refine.search import Layout, Rows, SearchOptions, refine_predictions
+from trainer.surrogates import SurrogateError, load_surrogate
+
+OBJECTS = ["061_foam_brick", "005_tomato_soup_can", "025_mug"]
+N = 10
+FAST = dict(profile="deepsimho-v1-fast", score_profile="deepsimho-v1-fast")
+pytestmark = pytest.mark.timeout(600)
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return load_hand("procedural")
+
+
+@pytest.fixture(scope="module")
+def predictions(hand, tmp_path_factory):
+    """N noisy synthetic grasps (the refinement benchmark's noise) as a PREDICTIONS dict with the hand's
+    articulation, and its file."""
+    from trainer.data.synth import SynthGenerator
+
+    gen = SynthGenerator(copy.deepcopy(hand), OBJECTS, 12, image_size=64)
+    g = bk.grasp_arrays(gen, range(N), sorted(OBJECTS))
+    cfg, *_ = bk.chunk_configs(hand, g, bk.BankSpec(noisy=1, noisy_wide=0, perturbed=0), Noise(), 12, 0)
+    gt, noisy = cfg.select(slice(0, N)), cfg.select(slice(N, None))
+    with torch.no_grad():
+        out, gt_out = hand(noisy.rot, noisy.betas, noisy.trans), hand(gt.rot, gt.betas, gt.trans)
+    pose = Rotation.from_matrix(noisy.rot.double().numpy().reshape(-1, 3, 3)).as_rotvec().reshape(N, 16, 3)
+    pred = dict(hand_verts=out.verts.double().numpy(), joints3d=out.joints.double().numpy(),
+                hand_faces=hand.faces.numpy(), hand_parts=hand.parts.numpy(),
+                obj_name=np.array(sorted(OBJECTS))[noisy.obj_index.numpy()], obj_rot=noisy.obj_rot.double().numpy(),
+                obj_trans=noisy.obj_trans.double().numpy(), gt_joints3d=gt_out.joints.double().numpy(),
+                gt_obj_rot=gt.obj_rot.double().numpy(), gt_obj_trans=gt.obj_trans.double().numpy(),
+                hand_rest_verts=hand.topology().rest_verts, hand_model=np.array("procedural"), hand_pose=pose,
+                hand_betas=noisy.betas.double().numpy(), hand_trans=noisy.trans.double().numpy(),
+                data_kind=np.array("synthetic"))
+    path = tmp_path_factory.mktemp("fingers") / "pred.npz"
+    np.savez(path, **pred)
+    return check_predictions(pred), path
+
+
+def _within(pose_aa: np.ndarray, hand) -> bool:
+    lim = hand.joint_limits.double().numpy()
+    f = pose_aa.reshape(-1, 16, 3)[:, 1:]
+    return bool(((f >= lim[..., 0] - 1e-9) & (f <= lim[..., 1] + 1e-9)).all())
+
+
+def test_the_fingers_curl_towards_the_palm_about_their_flexion_axes(hand):
+    axes = flexion_axes(hand)
+    # the four fingers bend about the model's +z (bone along +x, the palm facing +y: procedural.py)
+    four = [j - 1 for f in FINGERS[1:] for j in FINGER_JOINTS[f]]
+    assert (axes[four, 2] > 0.95).all()
+    # curling a flat hand's finger by 0.3 rad moves its tip towards the palm (+y) and nothing else
+    art = Articulation(hand, np.zeros((5, 16, 3)), np.zeros((5, hand.n_shape)), np.zeros((5, 3)), np.zeros(5))
+    curl = 0.3 * np.eye(5)
+    dv, dj = art.displacement(np.arange(5), curl)
+    tips = [4, 8, 12, 16, 20]  # the 21 keypoints' fingertips: thumb, index, middle, ring, little
+    for f in range(5):
+        moved = np.linalg.norm(dj[f], axis=-1) > 1e-6
+        assert moved[tips[f]] and moved.sum() <= 4  # its own joints and tip, no other finger's
+        if f > 0:
+            assert dj[f, tips[f], 1] > 0.01  # at least 1 cm towards the palm
+    # the thumb turns towards the grasp centre in front of the palm
+    _, centre = palm_frame(hand)
+    with torch.no_grad():
+        tip = hand.rest().joints[0, 4].double().numpy()
+    assert np.linalg.norm(tip + dj[0, 4] - centre) < np.linalg.norm(tip - centre) - 0.005
+    # no move is no change at all
+    dv0, dj0 = art.displacement(np.arange(5), np.zeros((5, 5)))
+    assert not dv0.any() and not dj0.any()
+
+
+def test_curled_fingers_stay_within_the_joint_limits(hand):
+    g = torch.Generator().manual_seed(3)
+    pose = hand.axis_angle(hand.random_pose(16, g)).double().numpy()  # within the limits by construction
+    assert _within(pose, hand)
+    art = Articulation(hand, pose, np.zeros((16, hand.n_shape)), np.zeros((16, 3)), np.zeros(16))
+    for c in (1.5, -1.5):
+        assert _within(art.curled(np.arange(16), np.full((16, 5), c)).numpy(), hand)
+    # a joint the input had outside its limits goes no further out
+    out = pose.copy()
+    out[:, 2, 2] = hand.joint_limits[1, 2, 1].item() + 0.3  # index PIP flexed past its limit
+    art = Articulation(hand, out, np.zeros((16, hand.n_shape)), np.zeros((16, 3)), np.zeros(16))
+    bent = art.curled(np.arange(16), np.full((16, 5), 1.0)).numpy()
+    assert np.allclose(bent[:, 2, 2], out[:, 2, 2])
+
+
+def test_the_hand_model_is_fitted_to_vertices_alone(hand):
+    g = torch.Generator().manual_seed(5)
+    pose = hand.random_pose(6, g)
+    pose[:, :3] *= 0.5
+    betas, trans = torch.randn(6, hand.n_shape, generator=g), torch.randn(6, 3, generator=g) * 0.1
+    with torch.no_grad():
+        verts = hand(pose, betas, trans).verts.double().numpy()
+    art = fit_articulation(hand, verts)
+    assert art.fit_error_mm.max() < 4.0, art.fit_error_mm  # mm, mean over the vertices
+    v, _ = art.base()
+    assert 1e3 * np.linalg.norm(v - verts, axis=-1).mean() < 4.0
+
+
+def test_finger_moves_go_through_the_hand_model_and_keep_the_guarantee(hand, predictions, shared_pool):
+    pred, _ = predictions
+    table = object_table(pred, None)
+    res = refine_predictions(pred, shared_pool, table, SearchOptions(budget=16, moves="object+root+fingers", **FAST))
+    rep, out = res.report, res.predictions
+    assert (rep["cost_after_cm"] <= rep["cost_before_cm"] + 1e-9).all() and res.summary["lost"] == 0
+    assert (rep["simulations"] == 16).all()
+    assert (rep["fingers_curl_deg"] > 0).any() and (rep["joints_moved_mm"][rep["kept_input"]] == 0).all()
+    # the refined file's parameters reproduce its mesh through the model, within the limits
+    with torch.no_grad():
+        v = hand(torch.tensor(out["hand_pose"]).float(), torch.tensor(out["hand_betas"]).float(),
+                 torch.tensor(out["hand_trans"]).float()).verts.double().numpy()
+    assert np.abs(v - out["hand_verts"]).max() < 1e-5
+    moved_fingers = rep["fingers_curl_deg"] > 0
+    assert _within(out["hand_pose"][moved_fingers], hand) or not _within(pred["hand_pose"][moved_fingers], hand)
+    # a file with vertices alone: the articulation is fitted, and a zero move is still the input exactly
+    bare = {k: v for k, v in pred.items() if k not in ("hand_model", "hand_pose", "hand_betas", "hand_trans")}
+    from trainer.refine.fingers import articulation_of
+
+    art = articulation_of(bare, hand)
+    rows = Rows.of(bare["hand_verts"], bare["joints3d"], bare["obj_rot"], bare["obj_trans"],
+                   [table.model_of(n) for n in bare["obj_name"]], articulation=art)
+    m = rows.move(np.arange(N), np.zeros((N, 17)), Layout(root=True, fingers=True))
+    assert np.array_equal(m.verts, bare["hand_verts"]) and np.array_equal(m.joints, bare["joints3d"])
+
+
+def test_the_default_surrogate_screens_and_never_makes_an_output_worse(predictions, shared_pool):
+    pred, _ = predictions
+    table = object_table(pred, None)
+    sur = load_surrogate("default")
+    res = refine_predictions(pred, shared_pool, table, SearchOptions(budget=16, screen=64), surrogate=sur)
+    rep, s = res.report, res.summary
+    assert (rep["cost_after_cm"] <= rep["cost_before_cm"] + 1e-9).all() and s["lost"] == 0
+    assert (rep["simulations"] == 16).all()  # screening costs no simulation
+    st = s["surrogate"]
+    assert st["screened_per_sample"] == 64 and st["simulated"] == N * 11 and np.isfinite(st["AE_mm"])
+    # the card says what it was trained for and how well it does, beside a constant and the floor
+    card = sur.card
+    assert card["hand_model"] == "procedural" and card["profile"] == "deepsimho-v1-fast"
+    assert card["heldout"]["AE_mm"] < card["constant"]["AE_mm"] and card["floor"]["object"]["floor_mm"] > 0
+
+
+def test_a_surrogate_for_another_hand_or_profile_is_refused_with_one_line(predictions, tmp_path, capsys):
+    pred, path = predictions
+    sur = load_surrogate("default")
+    parts = pred["hand_parts"].copy()
+    parts[:5] = (parts[:5] + 1) % 16  # another topology
+    with pytest.raises(SurrogateError, match="trained for the procedural hand"):
+        sur.check(pred["hand_faces"], parts, "deepsimho-v1-fast")
+    with pytest.raises(SurrogateError, match="trained on deepsimho-v1-fast labels"):
+        sur.check(pred["hand_faces"], pred["hand_parts"], "deepsimho-v1")
+    other = {k: v for k, v in np.load(path).items()}
+    other["hand_parts"] = parts
+    np.savez(tmp_path / "other.npz", **other)
+    for args, msg in (([str(tmp_path / "other.npz")], "trained for the procedural hand"),
+                      ([str(path), "--profile", "deepsimho-v1"], "trained on deepsimho-v1-fast labels"),
+                      ([str(path), "--surrogate", str(tmp_path / "none.pt")], "no such file")):
+        extra = [] if "--surrogate" in args else ["--surrogate", "default"]
+        p = run_trainer(capsys, "refine", *args, "--out", tmp_path / "r.npz", "--local-workers", "1", *extra)
+        err = p.stderr.strip().splitlines()
+        assert p.returncode == 2 and len(err) == 1 and msg in err[0], err
+    assert not (tmp_path / "r.npz").exists()
+
+
+def test_the_articulation_keys_come_together(predictions):
+    pred, _ = predictions
+    with pytest.raises(PredictionsError, match="'hand_betas', 'hand_trans' missing"):
+        check_predictions({k: v for k, v in pred.items() if k not in ("hand_betas", "hand_trans")})
+    with pytest.raises(PredictionsError, match="'hand_pose' has shape"):
+        check_predictions({**pred, "hand_pose": pred["hand_pose"][:, :15]})
