@@ -238,6 +238,10 @@ DESIGN = [  # (name, budget, surrogate?, options)
     ("two rounds, random", 32, False, {"rounds": 2}),
     ("screen 128, one round", 32, True, {}),
     ("screen 128, two rounds", 32, True, {"rounds": 2}),
+    ("one round, random", 64, False, {"rounds": 1}),
+    ("three rounds, random", 64, False, {"rounds": 3}),
+    ("screen 128, one round", 64, True, {"rounds": 1}),
+    ("screen 128, three rounds", 64, True, {"rounds": 3}),
 ]
 
 

@@ -141,11 +141,14 @@ def test_finger_moves_go_through_the_hand_model_and_keep_the_guarantee(hand, pre
     assert np.array_equal(m.verts, bare["hand_verts"]) and np.array_equal(m.joints, bare["joints3d"])
 
 
-def test_the_default_surrogate_screens_and_never_makes_an_output_worse(predictions, shared_pool):
+def test_the_default_surrogate_screens_and_never_makes_an_output_worse(predictions, tmp_path):
+    from trainer.service import LabelService
+
     pred, _ = predictions
     table = object_table(pred, None)
     sur = load_surrogate("default")
-    res = refine_predictions(pred, shared_pool, table, SearchOptions(budget=16, screen=64), surrogate=sur)
+    with LabelService(local_workers=2, label_cache=tmp_path / "labels.sqlite") as service:  # the Python API's way in
+        res = refine_predictions(pred, service, table, SearchOptions(budget=16, screen=64), surrogate=sur)
     rep, s = res.report, res.summary
     assert (rep["cost_after_cm"] <= rep["cost_before_cm"] + 1e-9).all() and s["lost"] == 0
     assert (rep["simulations"] == 16).all()  # screening costs no simulation

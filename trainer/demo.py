@@ -5,9 +5,10 @@
 3. evaluate on the test split: the paper's table, printed and written as JSON
 4. pictures: a contact sheet of the data, the training curves, the SD histogram of the test
    predictions, and renders of a stable and an unstable test prediction before and after simulation
-5. the test predictions refined as ``trainer refine --surrogate default --budget 16`` refines them (the
-   default DeepSim surrogate screens the search's candidates, the simulator decides): SR before and after,
-   simulations per sample; then what the full benchmarks found, on 3 x 348 held-out inputs
+5. the test predictions refined as ``trainer refine --surrogate default --moves object+root --budget 16``
+   refines them (the default DeepSim surrogate screens the search's candidates, the simulator decides): SR
+   before and after, simulations per sample; then what the full benchmarks found on held-out inputs at the
+   paper's error level
 
 The default budget takes about 15 minutes on a 2-core machine (17 with the install from scratch);
 ``--scale`` multiplies every step count and the data set size.
@@ -86,12 +87,13 @@ def run_demo(out: Path, data: Path, pool, num: int = 240, image_size: int = 96, 
 
 # What the full benchmarks found (docs/refine_budget.md, docs/refine_gain.md), printed beside the demo's own
 # small run so that a newcomer reads both: the demo's predictions are far from the paper's error level.
-BENCHMARK_GAIN_16 = "+?"  # filled from docs/refine_budget.json, object moves with the surrogate at 16
+DEMO_MOVES = "object+root"  # the best setting of the budget curve at 16 simulations (docs/refine.md)
 BENCHMARK_VERDICT = (
-    "On the full benchmarks (3 noise draws x 348 held-out noisy grasps at the paper's error level, MJE 1.12 cm, "
-    "SMCE 1.70 cm): trainer refine --surrogate default --budget 16 raises SR by {gain16} points (docs/"
-    "refine_budget.md); training DeepSim into a refiner's weights (Algorithm 1, MLP+S) lost 3.07 points against the "
+    "On the full benchmarks (held-out noisy grasps at the paper's error level, MJE 1.12 cm, SMCE 1.70 cm): "
+    "trainer refine --surrogate default --moves object+root --budget 16 raises SR by {gain16} (docs/refine.md); "
+    "training DeepSim into a refiner's weights (Algorithm 1, MLP+S, 3 x 348 inputs) lost 3.07 points against the "
     "same refiner without it (p = 0.033, docs/refine_gain.md).")
+BENCHMARK_GAIN_16 = "+34.3 points on 3 x 348 inputs, none lost"  # docs/refine_budget.json: object+root, surrogate, 16
 
 
 def refine_demo(out: Path, pool, budget: int, log=print) -> dict:
@@ -104,12 +106,13 @@ def refine_demo(out: Path, pool, budget: int, log=print) -> dict:
     t0 = time.perf_counter()
     pred = load_predictions(out / "predictions.npz")
     labels = CachedLabeller(pool, LabelCache(out / "refine" / "labels.sqlite"))
-    result = refine_predictions(pred, labels, object_table(pred, None), SearchOptions(budget=budget),
+    result = refine_predictions(pred, labels, object_table(pred, None), SearchOptions(budget=budget, moves=DEMO_MOVES),
                                 surrogate="default")
     save_refined(result, out / "refined.npz")
     print(format_summary(result.summary))
     print(f"the same from the command line: trainer refine {out / 'predictions.npz'} --out {out / 'refined.npz'} "
-          f"--surrogate default --budget {budget} --local-workers 2 ({time.perf_counter() - t0:.0f} s)")
+          f"--surrogate default --moves {DEMO_MOVES} --budget {budget} --local-workers 2 "
+          f"({time.perf_counter() - t0:.0f} s)")
     print(BENCHMARK_VERDICT.format(gain16=BENCHMARK_GAIN_16))
     s = result.summary
     return {k: s[k] for k in ("n", "SR_before_pct", "SR_after_pct", "gained", "lost", "simulations_per_sample",

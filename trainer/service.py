@@ -153,6 +153,13 @@ class LabelService:
         return self.submit(hand_verts, hand_faces, hand_parts, obj_verts, obj_faces, obj_rot, obj_trans,
                            gravity_mps2).result()
 
+    @property
+    def labeller(self):
+        """What the service labels through (its pool behind its label cache): ``submit_many`` and
+        ``add_assets`` of SimJobs, for code that builds its own jobs (``trainer.refine.search.refine_predictions``
+        takes the service itself)."""
+        return self._labels
+
     def close(self) -> None:
         self.pool.close()
         if self._labels.cache is not None:

@@ -17,10 +17,12 @@ def register(sub) -> None:
 
     d = SearchOptions()
     p = add_parser(sub, "refine", "make predictions more stable by searching their poses through the simulator",
-                   "For every prediction of PREDICTIONS.npz, a cross-entropy search over the object's pose (and, "
-                   "with --search-hand, the hand's root and global rotation) that minimises the simulated SD plus a "
-                   "proximity cost, keeping the best candidate seen: no output scores worse than its input. Writes "
-                   "a PREDICTIONS file that trainer evaluate scores, and a per-sample report (docs/refine.md).")
+                   "For every prediction of PREDICTIONS.npz, a search over the object's pose (with --moves, also the "
+                   "hand's root and each finger's curl) that minimises the simulated SD plus a proximity cost; with "
+                   "--surrogate, a DeepSim surrogate screens the candidates and only the most promising are "
+                   "simulated. The exact profile scores the input and the finalists: no output scores worse than its "
+                   "input. Writes a PREDICTIONS file that trainer evaluate scores, and a per-sample report "
+                   "(docs/refine.md).")
     p.add_argument("predictions", metavar="PREDICTIONS.npz", help="the predictions (docs/protocol.md)")
     p.add_argument("--out", required=True, metavar="REFINED.npz", help="where the refined predictions go")
     p.add_argument("--report", metavar="FILE.csv", default=None,
@@ -38,7 +40,7 @@ def register(sub) -> None:
     p.add_argument("--screen", type=int, default=d.screen, metavar="M",
                    help="with --surrogate: candidates it scores per round, of which the best are simulated")
     p.add_argument("--rounds", type=int, default=None,
-                   help="rounds of the cross-entropy method (default: 1 under 32 driving simulations, else up to 4)")
+                   help="rounds of the cross-entropy method (default: 1 under 128 driving simulations, else up to 4)")
     p.add_argument("--elite", type=int, default=None,
                    help="candidates each round's next mean comes from (default: 3/16 of a round's, at least 2)")
     p.add_argument("--finalists", type=int, default=None, metavar="K",

@@ -15,8 +15,8 @@ move 0.09 cm: small moves are nearly free, large ones only pay where they stop a
 
 ``budget`` counts every simulation of a sample under both profiles: the scoring profile's of the input
 and of the ``finalists`` (4; 2 below a budget of 16), and the driving profile's of the search, in
-``rounds`` (one round below 32 driving simulations, where rounds of a few candidates waste them; else up to
-4 of at least 16). The search is the cross-entropy method: each round's candidates are Gaussian about the
+``rounds`` (one round below 128 driving simulations: at 16 to 64 simulations, rounds that narrow the search
+found fewer stable answers than one wide round, whose finalists differ more; else up to 4 of at least 16). The search is the cross-entropy method: each round's candidates are Gaussian about the
 elite mean (the first round's about the input); the elite of a round is drawn from its candidates and the
 best one seen so far. With a surrogate (``screen``), every round draws ``screen`` candidates (128), the
 surrogate scores them all in batched forwards (its predicted SD plus the proximity cost), and only the
@@ -52,7 +52,7 @@ N_FINGER_DIMS = 5  # one curl per finger (trainer/refine/fingers.py)
 SMALL_BUDGET = 16  # below it, 2 finalists instead of 4
 SCREEN_BY = ("sd", "stable")
 UNSTABLE_COST_CM = 2.0  # screen_by="stable": what a candidate predicted unstable is expected to cost (the noisy inputs' median SD)
-ONE_ROUND_BELOW = 32  # driving simulations under which the search is one round: rounds of a few waste them
+ONE_ROUND_BELOW = 128  # driving simulations under which the search is one round (docs/refine.md: rounds lost at 16-64)
 
 
 @dataclass(frozen=True)
@@ -87,13 +87,13 @@ class SearchOptions:
     elite: int | None = None  # candidates the next round's mean and spread come from (None: 3/16 of a round's, >= 2)
     finalists: int | None = None  # the driving profile's best the scoring profile simulates (None: 4; 2 below 16)
     proximity_weight: float = 1.0  # SD centimetres per centimetre squared of move (see the module docstring)
-    finger_weight: float = 1.0  # SD centimetres per cm^2 of the mean squared keypoint move the fingers make
+    finger_weight: float = 2.0  # SD centimetres per cm^2 of the mean squared keypoint move the fingers make
     lever_m: float = 0.05
     obj_trans_sigma_m: float = 0.003  # the first round's spread
     obj_rot_sigma_rad: float = 0.05
     hand_trans_sigma_m: float = 0.003
     hand_rot_sigma_rad: float = 0.03
-    finger_sigma_rad: float = 0.08
+    finger_sigma_rad: float = 0.05  # a 0.05 rad curl moves a fingertip about 7 mm
     screen: int = 128  # with a surrogate: candidates it scores per round, of which the best are simulated
     screen_spread: float = 1.0  # with a surrogate: the screened candidates' spread, times the round's
     screen_by: str = "sd"  # with a surrogate: rank by its SD head ("sd") or by its class head ("stable")
