@@ -204,7 +204,7 @@ def test_a_bad_predictions_file_is_one_line_exit_2_and_nothing_written(predictio
 
 def test_wrong_search_options_are_one_line_exit_2(predictions, tmp_path, capsys):
     _, path = predictions
-    for extra, msg in ((["--budget", "3"], "cannot fill"), (["--elite", "40"], "elite"),
+    for extra, msg in ((["--budget", "3"], "cannot fill"), (["--elite", "40", "--rounds", "4"], "elite"),
                        (["--proximity-weight", "-1"], "proximity_weight"), (["--out", str(tmp_path / "x.txt")], ".npz")):
         args = ["refine", str(path), "--out", str(tmp_path / "r.npz"), "--local-workers", "1", *extra]
         assert trainer_main(args) == 2
