@@ -555,7 +555,7 @@ def refine_predictions(pred: dict, labels, table, opts: SearchOptions | None = N
                                                            m.obj_trans.astype(pred["obj_trans"].dtype))
     if m.joints is not None:
         out["joints3d"] = m.joints.astype(pred["joints3d"].dtype)
-    if art is not None and "hand_pose" in pred or lay.root and "hand_pose" in pred:
+    if "hand_pose" in pred and (lay.fingers or lay.root):  # the file's parameters follow the hand's moves
         from .fingers import articulation_of
 
         out.update(_moved_parameters(pred, art or articulation_of(pred, hand_for_fingers(pred, hand, mano_dir)),
