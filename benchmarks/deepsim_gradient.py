@@ -26,7 +26,7 @@ from protocol import get_profile  # noqa: E402
 from trainer import evaluate as ev  # noqa: E402
 from trainer.factory import load_samples, load_trained, object_table  # noqa: E402
 from trainer.pool import PoolOptions, SimPool  # noqa: E402
-from trainer.surrogate_fit import gradient_moves  # noqa: E402
+from trainer.deepsim.fit import gradient_moves  # noqa: E402
 
 
 def main() -> None:

@@ -13,7 +13,7 @@ Stages (each resumable: the label cache and the chunk files in ``--out``):
    first draw with ``--jitters`` small moves of the object (N(0, 1 mm) per axis, N(0, 0.01 rad) per
    rotation axis) and, separately, of the hand root (the whole hand moved and turned by as much): |SD -
    median of the jitters| and the rate at which a jitter flips the stable side. The bank
-   (trainer/bank.py): ``--grasps`` training grasps of seed 0, 50 labels each (ground truth, 30 noisy at
+   (trainer/deepsim/bank.py): ``--grasps`` training grasps of seed 0, 50 labels each (ground truth, 30 noisy at
    the calibrated level, 10 at 0.5-2x, 9 perturbed as the reference does).
 2. ``fit``. Each surrogate (trainer/models/surrogate.py and the paper's MLP+S) trained on growing
    subsets of the bank, scored on the held-out inputs beside the constant and the floor; the ablation;
@@ -35,7 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import trainer  # noqa: E402,F401  (sets MUJOCO_GL before MuJoCo loads)
 from protocol import get_profile  # noqa: E402
-from trainer import bank as bk  # noqa: E402
+from trainer.deepsim import bank as bk  # noqa: E402
 from trainer import refine as rf  # noqa: E402
 from trainer.batches import ObjectTable  # noqa: E402
 from trainer.data.synth import DEFAULT_OBJECTS  # noqa: E402
@@ -193,7 +193,7 @@ def cached_features(path: Path, rows, hand, features, say) -> torch.Tensor:
     if path.is_file():
         return torch.load(path, weights_only=True)
     t0 = time.perf_counter()
-    from trainer.surrogate_fit import bank_features
+    from trainer.deepsim.fit import bank_features
 
     f = bank_features(rows, hand, features)
     torch.save(f, path)
@@ -204,7 +204,7 @@ def cached_features(path: Path, rows, hand, features, say) -> torch.Tensor:
 def gradient_check(name: str, path: Path, hand, table, rows, labels, profile, step_m: float, quick: bool) -> dict:
     """Move each input's object ``step_m`` down a fitted surrogate's gradient of SD (with respect to the
     object's position), up it and in a random direction; simulate each; the fraction whose SD drops."""
-    from trainer import surrogate_fit as sf
+    from trainer.deepsim import fit as sf
     from trainer.models.surrogate import build_deepsim, deepsim_features
 
     d = torch.load(path, weights_only=True)
@@ -256,7 +256,7 @@ def paired_ae_difference(pred_a: np.ndarray, pred_b: np.ndarray, sd_m: np.ndarra
 def fit_stage(args, out: Path, labels, report_path: Path) -> dict:
     """Learning curves, the ablation and the gradient check (see the module's docstring); each fit's
     result is kept in ``fits.json`` and not redone."""
-    from trainer import surrogate_fit as sf
+    from trainer.deepsim import fit as sf
     from trainer.models.deepsim import DeepSimFeatures, feature_dim, make_deepsim
     from trainer.models.surrogate import K_HAND, K_OBJ, NearFieldFeatures, make_surrogate
 

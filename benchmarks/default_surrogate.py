@@ -1,8 +1,8 @@
-"""The surrogate that ships (trainer/surrogates/default.pt): fitted on a label bank, scored on held-out
+"""The surrogate that ships (trainer/deepsim/surrogates/default.pt): fitted on a label bank, scored on held-out
 grasps beside a constant and the jitter floor, written with its card.
 
     python benchmarks/deepsim_learning.py --out out/bank --stage data --grasps 2000   # the bank (resumable)
-    python benchmarks/default_surrogate.py --bank out/bank [--steps 4000] [--out trainer/surrogates]
+    python benchmarks/default_surrogate.py --bank out/bank [--steps 4000] [--out trainer/deepsim/surrogates]
 
 1. The bank's rows (``--bank``: the data stage's folder: chunks, held-out inputs, the floor) and their
    near-field features (cached in ``--bank``/features, as deepsim_learning.py's fit stage caches them).
@@ -29,13 +29,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import trainer  # noqa: E402,F401  (sets MUJOCO_GL before MuJoCo loads)
 from protocol import get_profile  # noqa: E402
-from trainer import bank as bk  # noqa: E402
-from trainer import surrogate_fit as sf  # noqa: E402
+from trainer.deepsim import bank as bk  # noqa: E402
+from trainer.deepsim import fit as sf  # noqa: E402
 from trainer.batches import ObjectTable  # noqa: E402
 from trainer.data.synth import DEFAULT_OBJECTS  # noqa: E402
 from trainer.hand import load_hand  # noqa: E402
 from trainer.models.surrogate import K_HAND, K_OBJ, NearFieldFeatures, make_surrogate  # noqa: E402
-from trainer.surrogates import DEFAULT_NAME, topology_key  # noqa: E402
+from trainer.deepsim.surrogates import DEFAULT_NAME, topology_key  # noqa: E402
 
 VARIANT = "point"
 
@@ -60,7 +60,7 @@ def card_markdown(card: dict) -> str:
     b = card["bank"]
     return f"""# The default surrogate: `{card['variant']}` near-field PointNet
 
-`trainer refine --surrogate default` and `trainer.surrogates.load_surrogate("default")` load it.
+`trainer refine --surrogate default` and `trainer.deepsim.surrogates.load_surrogate("default")` load it.
 
 - **For**: the {card['hand_model']} hand ({card['hand_verts']} vertices, topology `{card['hand_topology'][:16]}`), labels of
   `{card['profile']}` (hash `{card['profile_hash']}`, {card['simulator']}); another hand topology or driving
@@ -105,7 +105,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--steps", type=int, default=4000)
     ap.add_argument("--batch", type=int, default=512)
     ap.add_argument("--lr", type=float, default=1e-3)
-    ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "trainer" / "surrogates"))
+    ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "trainer" / "deepsim" / "surrogates"))
     ap.add_argument("--name", default=DEFAULT_NAME)
     ap.add_argument("--local-workers", type=int, default=2, help="for the validation labels, if not made yet")
     ap.add_argument("--quick", action="store_true", help="a tiny run on deepsim_learning.py --quick's bank")

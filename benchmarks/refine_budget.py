@@ -298,7 +298,7 @@ def main(argv: list[str] | None = None) -> None:
     runs_path = out / "runs.jsonl"
     runs = [json.loads(line) for line in runs_path.read_text().splitlines()] if runs_path.is_file() else []
     done = {run_key(r) for r in runs}
-    from trainer.surrogates import load_surrogate
+    from trainer.deepsim.surrogates import load_surrogate
 
     surrogate = load_surrogate(args.surrogate)
     with SimPool(PoolOptions(local_workers=args.local_workers)) as pool:

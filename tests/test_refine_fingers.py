@@ -1,4 +1,4 @@
-"""The search's wider reach (trainer/refine/fingers.py, trainer/surrogates): fingers that curl through the
+"""The search's wider reach (trainer/refine/fingers.py, trainer/deepsim/surrogates): fingers that curl through the
 hand model and stay within its limits, the hand's parameters fitted where a file has only vertices, a
 surrogate that screens candidates without breaking the guarantee, and surrogates refused for another
 hand or profile."""
@@ -11,13 +11,13 @@ import torch
 from helpers import run_trainer
 from scipy.spatial.transform import Rotation
 
-from trainer import bank as bk
+from trainer.deepsim import bank as bk
 from trainer.hand import load_hand
 from trainer.predictions import PredictionsError, check_predictions, object_table
 from trainer.refine.fingers import FINGER_JOINTS, FINGERS, Articulation, fit_articulation, flexion_axes, palm_frame
 from trainer.refine.noise import Noise
 from trainer.refine.search import Layout, Rows, SearchOptions, refine_predictions
-from trainer.surrogates import SurrogateError, load_surrogate
+from trainer.deepsim.surrogates import SurrogateError, load_surrogate
 
 OBJECTS = ["061_foam_brick", "005_tomato_soup_can", "025_mug"]
 N = 10

@@ -14,7 +14,7 @@ import torch
 from helpers import run_benchmark, run_trainer
 from scipy.spatial.transform import Rotation
 
-from trainer import bank as bk
+from trainer.deepsim import bank as bk
 from trainer.cli import main as trainer_main
 from trainer.hand import load_hand
 from trainer.predictions import PredictionsError, check_predictions, load_predictions

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from trainer import bank as bk
+from trainer.deepsim import bank as bk
 from trainer import refine as rf
 from trainer.batches import ObjectTable
 from trainer.hand import load_hand
@@ -147,7 +147,7 @@ def test_forward_and_gradient_are_finite_on_extreme_inputs(world, variant, heads
 def test_a_bank_trained_surrogate_starts_the_refinement_and_the_image_trainer(world, tmp_path, tiny_synth):
     from trainer.config import ConfigError, load_config
     from trainer.factory import build_run
-    from trainer.surrogate_fit import fit, save_surrogate
+    from trainer.deepsim.fit import fit, save_surrogate
 
     hand, table, noisy = world
     nf = NearFieldFeatures(table.geometry, hand.faces, hand.n_verts, K_HAND, K_OBJ)

@@ -26,8 +26,9 @@ def say(message: str) -> None:
     tqdm.write(message, file=sys.stderr)
 
 
-def add_transport_args(p: argparse.ArgumentParser, local: bool = True) -> None:
-    g = p.add_mutually_exclusive_group(required=local)
+def add_transport_args(p: argparse.ArgumentParser, local: bool = True, required: bool | None = None) -> None:
+    """--connect or (with ``local``) --local-workers, one of them ``required`` (default: with ``local``)."""
+    g = p.add_mutually_exclusive_group(required=local if required is None else required)
     g.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="Zenoh router endpoint the workers are connected to, e.g. tcp/10.0.0.5:7447 (repeatable)")
     if local:

@@ -114,7 +114,7 @@ def _hand_and_surrogate(args, pred, opts):
     each checked against the predictions before any worker starts."""
     from ..predictions import topology
     from ..refine.search import hand_for_fingers
-    from ..surrogates import SurrogateError, load_surrogate
+    from ..deepsim.surrogates import SurrogateError, load_surrogate
 
     hand = surrogate = None
     try:

@@ -354,7 +354,7 @@ def deepsim_features(variant: str, objects: list[ObjectGeometry], hand_faces: to
 
 def load_deepsim_weights(model: DeepSimBase, path, variant: str) -> dict:
     """Put the DeepSim of a checkpoint into ``model``: a bank-trained surrogate
-    (trainer.surrogate_fit.save_surrogate) or a ``trainer train`` checkpoint. The variant must match;
+    (trainer.deepsim.fit.save_surrogate) or a ``trainer train`` checkpoint. The variant must match;
     anything else is a ConfigError naming the file. Returns the checkpoint's ``meta``."""
     from ..checkpoint_io import load_checkpoint_file
     from ..config import ConfigError

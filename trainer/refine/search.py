@@ -310,7 +310,7 @@ class Screen:
     """A surrogate scoring candidates before any is simulated: its predicted SD (cm, capped at the driving
     profile's free fall) of moved rows. Counts what it scored and the seconds it took."""
 
-    surrogate: object  # trainer.surrogates.Surrogate
+    surrogate: object  # trainer.deepsim.surrogates.Surrogate
     features: object  # its NearFieldFeatures for the rows' objects
     obj_index: np.ndarray  # (N,) the rows' objects in the features' table
     cap_cm: float
@@ -485,7 +485,7 @@ def hand_for_fingers(pred: dict, hand=None, mano_dir=None):
 def make_screen(surrogate, pred: dict, table, topology: HandTopology, opts: SearchOptions) -> Screen:
     """The surrogate (a name, a file or a loaded Surrogate) as a Screen of these predictions' candidates,
     after checking it was trained for this hand and the driving profile (SurrogateError otherwise)."""
-    from ..surrogates import Surrogate, load_surrogate
+    from ..deepsim.surrogates import Surrogate, load_surrogate
 
     s = surrogate if isinstance(surrogate, Surrogate) else load_surrogate(surrogate)
     s.check(topology.faces, topology.parts, opts.profile)
@@ -523,7 +523,7 @@ def refine_predictions(pred: dict, labels, table, opts: SearchOptions | None = N
     through ``labels``: a :class:`~trainer.service.LabelService`, a SimPool or a CachedLabeller around one.
     ``table``: the predictions' ObjectTable (:func:`trainer.predictions.object_table`). ``surrogate``: a
     DeepSim surrogate that screens the candidates (``"default"``, a checkpoint file, or a loaded
-    :class:`~trainer.surrogates.Surrogate`); None searches without one. ``hand``: the hand model finger
+    :class:`~trainer.deepsim.surrogates.Surrogate`); None searches without one. ``hand``: the hand model finger
     moves go through (default: :func:`hand_for_fingers`). The refined dict is the input's with
     ``hand_verts``, ``joints3d``, ``obj_rot``, ``obj_trans`` (and, where the file has them, ``hand_pose``
     and ``hand_trans``) replaced: a PREDICTIONS file of its own."""

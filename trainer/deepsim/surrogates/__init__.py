@@ -3,7 +3,7 @@
 ``load_surrogate("default")`` is the near-field PointNet fitted on a label bank of the procedural hand
 (its card, ``default.md`` beside it and ``card`` in the checkpoint, says on what, how well, and how to
 make it again); ``load_surrogate(PATH)`` reads a checkpoint written by
-:func:`trainer.surrogate_fit.save_surrogate`. A :class:`Surrogate` answers for one hand topology and the
+:func:`trainer.deepsim.fit.save_surrogate`. A :class:`Surrogate` answers for one hand topology and the
 profile its labels came from: :meth:`Surrogate.check` refuses anything else with one line.
 
 :meth:`Surrogate.predict` scores many configurations in batched forwards, without gradient: the
@@ -55,31 +55,42 @@ class Surrogate:
     def profile(self) -> str:
         return self.card["profile"]
 
+    @property
+    def threshold_m(self) -> float:
+        """The stable side's threshold of the profile its labels came from."""
+        from protocol import get_profile
+
+        return get_profile(self.profile).stable_threshold_m
+
     def check(self, topology_faces: np.ndarray, topology_parts: np.ndarray, profile: str) -> None:
         """SurrogateError unless this surrogate was trained for this hand topology and on this profile's
         labels."""
+        self.check_topology(topology_faces, topology_parts)
+        if profile != self.profile:
+            raise SurrogateError(f"surrogate {self.name}: trained on {self.profile} labels, but the search is driven "
+                                 f"by {profile}; drive it with --profile {self.profile}")
+
+    def check_topology(self, topology_faces: np.ndarray, topology_parts: np.ndarray) -> None:
+        """SurrogateError unless this surrogate was trained for this hand topology."""
         want = self.card.get("hand_topology")
         got = topology_key(topology_faces, topology_parts)
         if want != got:
             raise SurrogateError(f"surrogate {self.name}: trained for the {self.card.get('hand_model', '?')} hand "
                                  f"({self.card.get('hand_verts', '?')} vertices, topology {str(want)[:12]}), not this "
                                  f"one ({len(topology_parts)} vertices, topology {got[:12]})")
-        if profile != self.profile:
-            raise SurrogateError(f"surrogate {self.name}: trained on {self.profile} labels, but the search is driven "
-                                 f"by {profile}; drive it with --profile {self.profile}")
 
     def features(self, table, hand_faces: np.ndarray, n_verts: int):
         """The near-field features for ``table``'s objects (an ObjectTable), at the SDF resolution the
         surrogate was trained with; built once per table."""
-        from ..models.deepsim import ObjectGeometry
-        from ..models.surrogate import NearFieldFeatures
+        from ...models.deepsim import ObjectGeometry
+        from ...models.surrogate import NearFieldFeatures
 
         key = id(table)
         if key not in self._features:
             res = int(self.card.get("sdf_resolution", 48))
             geometry = table.geometry
             if getattr(table, "sdf_resolution", res) != res:
-                from ..geometry import SDFGrid
+                from ...geometry import SDFGrid
 
                 geometry = [ObjectGeometry(m.name, torch.tensor(m.surface_points, dtype=torch.float32),
                                            SDFGrid.from_mesh(m.verts, m.faces, res)) for m in table.models]
@@ -106,7 +117,7 @@ class Surrogate:
 
 def load_surrogate(name_or_path: str | Path) -> Surrogate:
     """A surrogate by name (``default``) or checkpoint file; SurrogateError names what is wrong."""
-    from ..models.surrogate import make_surrogate
+    from ...models.surrogate import make_surrogate
 
     path = surrogate_path(name_or_path)
     if not path.is_file():
@@ -117,7 +128,7 @@ def load_surrogate(name_or_path: str | Path) -> Surrogate:
         raise SurrogateError(f"surrogate {name_or_path}: not a surrogate checkpoint ({exc.__class__.__name__})") from None
     if not isinstance(d, dict) or d.get("kind") != "deepsim-surrogate" or "card" not in d.get("meta", {}):
         raise SurrogateError(f"surrogate {name_or_path}: not a surrogate checkpoint with a card "
-                             "(trainer.surrogate_fit.save_surrogate writes them)")
+                             "(trainer.deepsim.fit.save_surrogate writes them)")
     card = d["meta"]["card"]
     try:
         model = make_surrogate(d["variant"], **card.get("model_options", {}))

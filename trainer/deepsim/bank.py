@@ -32,9 +32,9 @@ import torch
 
 from protocol import STATUS_OK, SimProfile
 
-from .algorithm import perturb, step_generator
-from .device import torch_threads
-from .hand.lbs import axis_angle_to_matrix
+from ..algorithm import perturb, step_generator
+from ..device import torch_threads
+from ..hand.lbs import axis_angle_to_matrix
 
 GROUPS = ("gt", "noisy", "noisy_wide", "perturbed")
 WIDE_NOISE_RANGE = (0.5, 2.0)
@@ -82,7 +82,7 @@ class BankRows:
 
     def config(self, idx=None):
         """The rows ``idx`` as a refinement :class:`~trainer.refine.Config` of tensors."""
-        from .refine import Config
+        from ..refine import Config
 
         idx = slice(None) if idx is None else idx
         t = lambda a: torch.as_tensor(a[idx])  # noqa: E731
@@ -119,7 +119,7 @@ def grasp_arrays(gen, indices, names: list[str]) -> dict[str, np.ndarray]:
 
 def chunk_configs(hand, g: dict[str, np.ndarray], spec: BankSpec, noise, seed: int, chunk: int):
     """Every row of one chunk: (Config, group, grasp, noise_scale), drawn from (seed, chunk) alone."""
-    from .refine import Config
+    from ..refine import Config
 
     n = len(g["pose"])
     t = lambda a: torch.tensor(a, dtype=torch.float32)  # noqa: E731
@@ -161,7 +161,7 @@ def _scale_noise(base, noisy, k: torch.Tensor):
     its axis-angle, the translations linearly (the noise is Gaussian in these coordinates)."""
     from scipy.spatial.transform import Rotation
 
-    from .refine import Config
+    from ..refine import Config
 
     def log(m: torch.Tensor) -> torch.Tensor:
         return torch.tensor(Rotation.from_matrix(m.double().numpy()).as_rotvec(), dtype=m.dtype)
@@ -206,7 +206,7 @@ def build_bank(out: Path, labels, hand, table, noise, profile: SimProfile, num_g
     todo = [c for c, p in enumerate(paths) if not p.is_file()]
     if not todo:
         return paths
-    from .refine import submit_configs
+    from ..refine import submit_configs
 
     paths[0].parent.mkdir(parents=True, exist_ok=True)
     objects, topology = table.assets(), hand.topology()
@@ -261,8 +261,8 @@ def _grasps_job(hand_args: tuple, names: list[str], seed: int, indices) -> dict[
     calls; one torch thread. The hand is loaded there from
     ``load_hand(*hand_args)``: pickling the model itself would move its tensors to shared memory, under
     the numpy views the caller holds (its topology's arrays)."""
-    from .data.synth import SynthGenerator
-    from .hand import load_hand
+    from ..data.synth import SynthGenerator
+    from ..hand import load_hand
 
     torch.set_num_threads(1)
     key = (hand_args, tuple(names), seed)
@@ -273,3 +273,52 @@ def _grasps_job(hand_args: tuple, names: list[str], seed: int, indices) -> dict[
 
 def load_bank(paths: list[Path]) -> BankRows:
     return BankRows.concat([BankRows.load(p) for p in paths])
+
+
+# ------------------------------------------------------------------------------------------ a bank's folder
+
+MANIFEST = "bank.json"
+# The refinement benchmark's noise calibrated on the procedural hand's held-out grasps to the paper's MJE
+# 1.12 cm and SMCE 1.70 cm (benchmarks/refine_gain.py's calibration; the shipped surrogate's bank used it).
+CALIBRATED_NOISE = {"hand_rot_rad": 0.0640163, "finger_rad": 0.1280326, "root_m": 0.0085200, "obj_rot_rad": 0.0993997,
+                    "obj_trans_m": 0.0085200}
+
+
+@dataclass
+class BankManifest:
+    """What a bank folder holds, written by ``trainer bank`` and read by ``trainer fit-surrogate``: the
+    hand (``load_hand(hand, mano_dir)``), the objects, the profile its labels came from, the generator's
+    seed, the spec, the noise and how many grasps were asked for."""
+
+    hand: str
+    mano_dir: str | None
+    objects: list[str]
+    profile: str
+    seed: int
+    spec: dict
+    noise: dict
+    grasps: int
+    sdf_resolution: int = 48
+
+    def save(self, folder: Path) -> None:
+        import json
+
+        (Path(folder) / MANIFEST).write_text(json.dumps(self.__dict__, indent=1) + "\n")
+
+    @classmethod
+    def load(cls, folder: Path) -> "BankManifest":
+        import json
+
+        path = Path(folder) / MANIFEST
+        if not path.is_file():
+            raise FileNotFoundError(f"{folder}: no {MANIFEST} (a folder that `trainer bank` wrote)")
+        return cls(**json.loads(path.read_text()))
+
+    @property
+    def bank_spec(self) -> BankSpec:
+        return BankSpec(**self.spec)
+
+    def chunk_files(self, folder: Path) -> list[Path]:
+        """The chunks that exist, in order (a bank being made has fewer than asked for)."""
+        n = -(-self.grasps // self.bank_spec.grasps_per_chunk)
+        return [p for p in (chunk_path(Path(folder), self.seed, self.bank_spec, c) for c in range(n)) if p.is_file()]

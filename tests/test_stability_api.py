@@ -1,0 +1,144 @@
+"""The stability loss on plain tensors (trainer.deepsim): differentiable in the hand and the object pose,
+the paper's mask, the same numbers as the search's screening path, a MANO-topology hand, one-line
+refusals, and the README's example."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from test_mano import write_fixture
+
+from trainer.deepsim import Stability, StabilityLoss, object_from_mesh, stability_mask
+from trainer.hand import load_hand
+from trainer.objects import load_object
+from trainer.deepsim.surrogates import SurrogateError, load_surrogate
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def setup():
+    hand = load_hand("procedural")
+    m = load_object("061_foam_brick")
+    loss = StabilityLoss("default", hand=hand, objects=[object_from_mesh(m.verts, m.faces)])
+    pose = hand.random_pose(3, torch.Generator().manual_seed(0))
+    h = hand(pose, None, torch.tensor([[0.0, 0.0, 0.5]]).repeat(3, 1))
+    return hand, m, loss, h
+
+
+def test_gradient_reaches_the_hand_and_the_object_pose_and_not_deepsim(setup):
+    hand, _, loss, h = setup
+    verts = h.verts.detach().clone().requires_grad_(True)
+    rot = torch.eye(3).repeat(3, 1, 1).requires_grad_(True)
+    trans = (h.joints[:, 0] + torch.tensor([0.0, 0.0, 0.05])).detach().requires_grad_(True)
+    value = loss(verts, rot, trans)
+    value.backward()
+    assert value.ndim == 0 and 0 <= value.item() <= 1.0
+    for x in (verts, rot, trans):
+        assert x.grad is not None and torch.isfinite(x.grad).all() and x.grad.abs().sum() > 0
+    assert all(p.grad is None and not p.requires_grad for p in loss.model.parameters())
+
+
+def test_the_same_prediction_as_the_searchs_batched_screen(setup):
+    hand, _, loss, h = setup
+    rot, trans = torch.eye(3).repeat(3, 1, 1), h.joints[:, 0] + torch.tensor([0.0, 0.02, 0.04])
+    surrogate = loss.surrogate
+    sd_batched, logit = surrogate.predict(loss.features, h.verts.numpy(), h.joints[:, 0].numpy(), rot.numpy(),
+                                          trans.numpy(), np.zeros(3, int))
+    with torch.no_grad():
+        sd = loss.sd(h.verts, rot, trans, root=h.joints[:, 0])
+        p = loss.stable_probability(h.verts, rot, trans, root=h.joints[:, 0])
+        sd_regressed = loss.sd(h.verts, rot, trans)  # the root from the joint regressor
+    np.testing.assert_allclose(sd.numpy(), sd_batched, atol=1e-6)
+    np.testing.assert_allclose(p.numpy(), 1 / (1 + np.exp(-logit)), atol=1e-6)
+    np.testing.assert_allclose(sd_regressed.numpy(), sd.numpy(), atol=2e-3)
+
+
+def test_an_object_far_from_the_hand_is_predicted_to_fall(setup):
+    """Known without the code: an object 30 cm from the hand is held by nothing and falls."""
+    hand, _, loss, h = setup
+    far = h.joints[:, 0] + torch.tensor([0.3, 0.0, 0.0])
+    with torch.no_grad():
+        sd = loss.sd(h.verts, torch.eye(3).repeat(3, 1, 1), far)
+        p = loss.stable_probability(h.verts, torch.eye(3).repeat(3, 1, 1), far)
+    assert (sd > loss.threshold_m).all() and (p < 0.5).all()
+
+
+def test_the_papers_mask():
+    pred = torch.tensor([0.01, 0.01, 0.05, 0.01, 0.01])
+    sim = torch.tensor([0.005, 0.05, 0.06, float("nan"), 0.001])
+    gt = torch.tensor([True, True, True, True, False])
+    assert stability_mask(pred, sim, gt, 0.02).tolist() == [True, False, True, False, False]
+
+
+def test_the_loss_keeps_what_the_mask_keeps_and_is_zero_when_none(setup):
+    hand, _, loss, h = setup
+    rot, trans = torch.eye(3).repeat(3, 1, 1), h.joints[:, 0] + torch.tensor([0.0, 0.0, 0.05])
+    with torch.no_grad():
+        sd = loss.sd(h.verts, rot, trans)
+    gt = torch.tensor([True, False, True])
+    assert torch.isclose(loss(h.verts, rot, trans, gt_stable=gt), sd[gt].mean())
+    # a simulated SD on the other side of the threshold than DeepSim's drops the sample
+    other = torch.where(sd < loss.threshold_m, torch.tensor(0.5), torch.tensor(0.0))
+    trans = trans.clone().requires_grad_(True)
+    zero = loss(h.verts, rot, trans, gt_stable=torch.ones(3, dtype=torch.bool), sim_sd_m=other)
+    assert zero.item() == 0.0
+    zero.backward()
+    assert (trans.grad == 0).all()
+    with pytest.raises(ValueError, match="gt_stable"):
+        loss(h.verts, rot, trans, sim_sd_m=other)
+
+
+def test_a_mano_topology_hand_with_its_own_surrogate(tmp_path):
+    from trainer.hand.mano import load_mano
+    from trainer.models.surrogate import make_surrogate
+    from trainer.deepsim.fit import save_surrogate
+    from trainer.deepsim.surrogates import topology_key
+
+    write_fixture(tmp_path / "MANO_RIGHT.pkl")
+    mano = load_mano(tmp_path)
+    m = load_object("061_foam_brick")
+    objects = [object_from_mesh(m.verts, m.faces)]
+    with pytest.raises(SurrogateError, match="trained for the procedural hand"):
+        Stability("default", hand=mano, objects=objects)
+    card = {**load_surrogate("default").card, "hand_model": "mano", "hand_verts": 778,
+            "hand_topology": topology_key(mano.faces.numpy(), mano.parts.numpy())}
+    save_surrogate(tmp_path / "mano.pt", "point", make_surrogate("point"), {"card": card})
+    loss = StabilityLoss(str(tmp_path / "mano.pt"), hand=mano, objects=objects)
+    h = mano(torch.zeros(2, 48), None, torch.tensor([[0.0, 0.0, 0.5]]).repeat(2, 1))
+    trans = (h.joints[:, 0] + torch.tensor([0.0, 0.0, 0.05])).requires_grad_(True)
+    value = loss(h.verts, torch.eye(3).repeat(2, 1, 1), trans)
+    value.backward()
+    assert torch.isfinite(value) and trans.grad.abs().sum() > 0
+
+
+def test_wrong_inputs_are_refused_with_what_is_wrong(setup):
+    hand, m, loss, h = setup
+    rot, trans = torch.eye(3).repeat(3, 1, 1), torch.zeros(3, 3)
+    with pytest.raises(ValueError, match=r"hand_verts must be \(B, 1102, 3\)"):
+        loss(h.verts[:, :100], rot, trans)
+    with pytest.raises(ValueError, match="obj_trans"):
+        loss(h.verts, rot, trans[:2])
+    with pytest.raises(ValueError, match="obj_index"):
+        loss(h.verts, rot, trans, torch.tensor([0, 1, 0]))
+    with pytest.raises(ValueError, match="mesh unusable"):
+        object_from_mesh(m.verts, m.faces[:-1])
+    with pytest.raises(SurrogateError, match="SDF grids of 48"):
+        Stability("default", hand=hand, objects=[object_from_mesh(m.verts, m.faces, sdf_resolution=16)])
+    with pytest.raises(SurrogateError, match="no such file"):
+        Stability("nowhere.pt", hand=hand, objects=[])
+
+
+def test_the_readme_example_runs_and_the_stability_term_goes_down():
+    env = {**os.environ, "MUJOCO_GL": "egl"}
+    out = subprocess.run([sys.executable, str(ROOT / "examples" / "stability_loss.py"), "--steps", "100",
+                          "--grasps", "4"], capture_output=True, text=True, env=env, cwd=ROOT, timeout=240)
+    assert out.returncode == 0, out.stderr
+    lines = [ln for ln in out.stdout.splitlines() if ln.startswith("step")]
+    sd = [float(ln.split("DeepSim's SD ")[1].split(" cm")[0]) for ln in lines]
+    err = [float(ln.split("object error ")[1].split(" cm")[0]) for ln in lines]
+    assert len(lines) == 2 and err[-1] < err[0] and sd[-1] < sd[0]
