@@ -1,5 +1,5 @@
 """How much the labels of one workload differ between kinds of CPU: the figures behind the pool audit's
-tolerance (``trainer/audit.py``, docs/operations.md "The audit").
+tolerance (``trainer/labels/audit.py``, docs/operations.md "The audit").
 
 MuJoCo's and numpy's floating point is not bit-identical across CPUs: glibc's libm picks its ``exp``/
 ``sin``/``pow`` code by the CPU's features (FMA, AVX2), and numpy its SIMD loops (AVX-512 or not). This
@@ -52,8 +52,8 @@ def make_jobs(path: Path, num: int, seed: int, profile_name: str) -> None:
     from protocol import SimJob, get_profile, packb
     from trainer.data.synth import DEFAULT_OBJECTS, SynthGenerator
     from trainer.hand import load_hand
-    from trainer.refine.configs import Config, GraspSet
-    from trainer.refine.noise import Noise
+    from trainer.labels.jobs import Config, GraspSet
+    from trainer.deepsim.noise import Noise
 
     hand = load_hand("procedural")
     gen = SynthGenerator(hand, DEFAULT_OBJECTS, seed, image_size=64)
@@ -105,7 +105,7 @@ def simulate(jobs_path: Path, out: Path, move: str) -> None:
 def audit_disagreements(base: dict, other: dict) -> int:
     """Pairs the pool's audit, with its default tolerance, would call a disagreement."""
     from protocol import SimResult
-    from trainer.audit import disagreement
+    from trainer.labels.audit import disagreement
 
     res = lambda d, i: SimResult(str(i), str(d["status"][i]), displacement_m=float(d["sd_m"][i]),  # noqa: E731
                                  stable=bool(d["stable"][i]))

@@ -15,7 +15,7 @@ Stages (each resumable: the label cache and the chunk files in ``--out``):
    median of the jitters| and the rate at which a jitter flips the stable side. The bank
    (trainer/deepsim/bank.py): ``--grasps`` training grasps of seed 0, 50 labels each (ground truth, 30 noisy at
    the calibrated level, 10 at 0.5-2x, 9 perturbed as the reference does).
-2. ``fit``. Each surrogate (trainer/models/surrogate.py and the paper's MLP+S) trained on growing
+2. ``fit``. Each surrogate (trainer/deepsim/nearfield.py and the paper's MLP+S) trained on growing
    subsets of the bank, scored on the held-out inputs beside the constant and the floor; the ablation;
    the gradient check. Writes ``deepsim_learning.json`` and ``deepsim_learning.png``.
 """
@@ -35,14 +35,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import trainer  # noqa: E402,F401  (sets MUJOCO_GL before MuJoCo loads)
 from protocol import get_profile  # noqa: E402
-from trainer.deepsim import bank as bk  # noqa: E402
-from trainer import refine as rf  # noqa: E402
+from trainer.deepsim import bank as bk
+from trainer.labels.jobs import grasp_arrays  # noqa: E402
+from benchmarks import refinement as rf  # noqa: E402
 from trainer.batches import ObjectTable  # noqa: E402
 from trainer.data.synth import DEFAULT_OBJECTS  # noqa: E402
 from trainer.hand import load_hand  # noqa: E402
-from trainer.label_cache import CachedLabeller, LabelCache  # noqa: E402
-from trainer.models.deepsim import HIDDEN  # noqa: E402
-from trainer.pool import PoolOptions, SimPool  # noqa: E402
+from trainer.labels.cache import CachedLabeller, LabelCache  # noqa: E402
+from trainer.deepsim.models import HIDDEN  # noqa: E402
+from trainer.labels.pool import PoolOptions, SimPool  # noqa: E402
 
 JITTER_TRANS_M = 0.001
 QUICK_HIDDEN = [64, 64, 64, 32, 16, 8]  # the paper's MLP, shrunk for --quick
@@ -178,7 +179,7 @@ def validation_rows(out: Path, labels, hand, table, noise, profile, num: int, dr
     import copy
 
     gen = SynthGenerator(copy.deepcopy(hand), table.names, VALIDATION_SEED, image_size=64)
-    g = bk.grasp_arrays(gen, range(num), table.names)
+    g = grasp_arrays(gen, range(num), table.names)
     cfg, group, grasp, scale = bk.chunk_configs(hand, g, bk.BankSpec(noisy=draws, noisy_wide=0, perturbed=0), noise,
                                                 VALIDATION_SEED, 0)
     keep = group == 1
@@ -205,7 +206,7 @@ def gradient_check(name: str, path: Path, hand, table, rows, labels, profile, st
     """Move each input's object ``step_m`` down a fitted surrogate's gradient of SD (with respect to the
     object's position), up it and in a random direction; simulate each; the fraction whose SD drops."""
     from trainer.deepsim import fit as sf
-    from trainer.models.surrogate import build_deepsim, deepsim_features
+    from trainer.deepsim.nearfield import build_deepsim, deepsim_features
 
     d = torch.load(path, weights_only=True)
     variant = d["variant"]
@@ -257,8 +258,8 @@ def fit_stage(args, out: Path, labels, report_path: Path) -> dict:
     """Learning curves, the ablation and the gradient check (see the module's docstring); each fit's
     result is kept in ``fits.json`` and not redone."""
     from trainer.deepsim import fit as sf
-    from trainer.models.deepsim import DeepSimFeatures, feature_dim, make_deepsim
-    from trainer.models.surrogate import K_HAND, K_OBJ, NearFieldFeatures, make_surrogate
+    from trainer.deepsim.models import DeepSimFeatures, feature_dim, make_deepsim
+    from trainer.deepsim.nearfield import K_HAND, K_OBJ, NearFieldFeatures, make_surrogate
 
     t_start = time.perf_counter()
     train_profile = get_profile(args.train_profile)

@@ -6,7 +6,7 @@ grasps beside a constant and the jitter floor, written with its card.
 
 1. The bank's rows (``--bank``: the data stage's folder: chunks, held-out inputs, the floor) and their
    near-field features (cached in ``--bank``/features, as deepsim_learning.py's fit stage caches them).
-2. The near-field PointNet (trainer/models/surrogate.py, ``point``) fitted for ``--steps`` Adam steps, the
+2. The near-field PointNet (trainer/deepsim/nearfield.py, ``point``) fitted for ``--steps`` Adam steps, the
    weights kept at the best validation AE (200 grasps of another seed, 5 noise draws each).
 3. Scored on the held-out inputs (the refinement benchmark's 348 ground-truth-stable grasps x 4 noise
    draws): per-sample AE, aggregate AE, balanced accuracy and ROC AUC of both heads, beside one constant
@@ -34,7 +34,7 @@ from trainer.deepsim import fit as sf  # noqa: E402
 from trainer.batches import ObjectTable  # noqa: E402
 from trainer.data.synth import DEFAULT_OBJECTS  # noqa: E402
 from trainer.hand import load_hand  # noqa: E402
-from trainer.models.surrogate import K_HAND, K_OBJ, NearFieldFeatures, make_surrogate  # noqa: E402
+from trainer.deepsim.nearfield import K_HAND, K_OBJ, NearFieldFeatures, make_surrogate  # noqa: E402
 from trainer.deepsim.surrogates import DEFAULT_NAME, topology_key  # noqa: E402
 
 VARIANT = "point"
@@ -143,8 +143,8 @@ def main(argv: list[str] | None = None) -> None:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from deepsim_learning import floor_figures, heldout_setup, validation_rows
 
-    from trainer.label_cache import CachedLabeller, LabelCache
-    from trainer.pool import PoolOptions, SimPool
+    from trainer.labels.cache import CachedLabeller, LabelCache
+    from trainer.labels.pool import PoolOptions, SimPool
 
     with SimPool(PoolOptions(local_workers=args.local_workers)) as pool:
         labels = CachedLabeller(pool, LabelCache(bank_dir / "labels.sqlite"))

@@ -88,7 +88,7 @@ def jobs_for(n: int) -> list[SimJob]:
 
 def measure(n_workers: int, jobs: list[SimJob], procs: int, batch_size: int, in_flight: int,
             repeats: int, advertise: dict | None = None) -> dict:
-    from trainer.pool import PoolOptions, SimPool
+    from trainer.labels.pool import PoolOptions, SimPool
 
     endpoint, ns = free_loopback_endpoint(), f"dispatch-{os.getpid()}"
     ctx = multiprocessing.get_context("spawn")

@@ -34,7 +34,7 @@ from examples.make_example import make_configs  # noqa: E402
 from protocol import DEEPSIMHO_V1  # noqa: E402
 from simworker.batch import make_simulator  # noqa: E402
 from simworker.configs import save_configs  # noqa: E402
-from trainer.pool import PoolOptions, SimPool  # noqa: E402
+from trainer.labels.pool import PoolOptions, SimPool  # noqa: E402
 
 
 def run_offline(cfg: Path, out: Path, procs: int) -> float:

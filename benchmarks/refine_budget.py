@@ -9,7 +9,7 @@ the search may move, without and with the default surrogate screening its candid
    read from ``--bank``, the DeepSim bank's data stage, which made them, else made here), the noise
    calibrated to the paper's DexYCB base network (MJE 1.12 cm, SMCE 1.70 cm), one draw per ``--seeds``
    (2000 + seed, the draws benchmarks/refine_search.py uses), as PREDICTIONS with the hand's articulation.
-2. Every setting: ``trainer.refine.search.refine_predictions`` at each budget (simulations per sample in
+2. Every setting: ``trainer.refine.refine_predictions`` at each budget (simulations per sample in
    all, both profiles: deepsimho-v1-fast drives, deepsimho-v1 scores the input and the finalists), for
    each move set, without a surrogate and with ``--surrogate`` (default: the shipped one).
 3. Per run: SR, MJE and SMCE before and after, gained and lost, wall seconds and core-seconds per sample
@@ -41,12 +41,13 @@ from trainer.batches import ObjectTable  # noqa: E402
 from trainer.data.synth import DEFAULT_OBJECTS  # noqa: E402
 from trainer.evaluate import accuracy_metrics  # noqa: E402
 from trainer.hand import load_hand  # noqa: E402
-from trainer.label_cache import CachedLabeller, LabelCache  # noqa: E402
-from trainer.pool import PoolOptions, SimPool  # noqa: E402
-from trainer.refine import configs as rc  # noqa: E402
-from trainer.refine import experiment as rx  # noqa: E402
-from trainer.refine.noise import Noise, calibrate  # noqa: E402
-from trainer.refine.search import SearchOptions, refine_predictions  # noqa: E402
+from trainer.labels.cache import CachedLabeller, LabelCache  # noqa: E402
+from trainer.labels.pool import PoolOptions, SimPool  # noqa: E402
+from trainer.labels import jobs as rc  # noqa: E402
+from benchmarks.refinement import experiment as rx  # noqa: E402
+from trainer.deepsim.noise import Noise, calibrate  # noqa: E402
+from trainer.refine.options import SearchOptions# noqa: E402
+from trainer.refine.run import refine_predictions# noqa: E402
 
 KEYS = ("moves", "surrogate", "sims_per_sample", "n", "SR_before_pct", "SR_after_pct", "MJE_before_cm", "MJE_after_cm",
         "SMCE_before_cm", "SMCE_after_cm", "gained", "lost", "s_per_sample")

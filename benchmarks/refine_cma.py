@@ -28,13 +28,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import trainer  # noqa: E402,F401  (sets MUJOCO_GL before MuJoCo loads)
 from protocol import get_profile  # noqa: E402
 from refine_budget import held_out, predictions, say  # noqa: E402
-from trainer.label_cache import CachedLabeller, LabelCache  # noqa: E402
-from trainer.pool import PoolOptions, SimPool  # noqa: E402
+from trainer.labels.cache import CachedLabeller, LabelCache  # noqa: E402
+from trainer.labels.pool import PoolOptions, SimPool  # noqa: E402
 from trainer.predictions import topology  # noqa: E402
+from trainer.labels.jobs import stable_flags  # noqa: E402
+from trainer.refine import SearchOptions, refine_predictions  # noqa: E402
 from trainer.refine import search as rs  # noqa: E402
 
 
-def cma_search(sim: rs.Simulator, rows_idx: np.ndarray, opts: rs.SearchOptions) -> dict:
+def cma_search(sim: rs.Simulator, rows_idx: np.ndarray, opts: SearchOptions) -> dict:
     """CMA-ES per row under the driving profile, ``opts.drive`` simulations each; the same return as
     ``rs.cem`` (the best moves and the finalists)."""
     import cma
@@ -52,7 +54,7 @@ def cma_search(sim: rs.Simulator, rows_idx: np.ndarray, opts: rs.SearchOptions) 
         mv = sim.rows.move(flat, cand.reshape(n * k, -1), lay)
         res = sim.run_moved(flat, mv, drive, f"cma{opts.seed}-{left}")
         cost = (rs.sd_cm(res, drive) + rs.proximity_cm(cand.reshape(n * k, -1), opts)).reshape(n, k)
-        stable = rs.stable_flags(res).reshape(n, k)
+        stable = stable_flags(res).reshape(n, k)
         for i, e in enumerate(es):
             if k == len(asks[i]):
                 e.tell(list(cand[i]), list(cost[i]))
@@ -89,13 +91,13 @@ def main(argv: list[str] | None = None) -> None:
         topo = topology(pred)
         labels.add_assets(topo, *table.assets())
         for budget in args.budgets:
-            opts = rs.SearchOptions(budget=budget, seed=0)
+            opts = SearchOptions(budget=budget, seed=0)
             for method in ("cem", "cma"):
                 cem = rs.cem
                 if method == "cma":
                     rs.cem = lambda sim, idx, o, screen=None, **kw: cma_search(sim, idx, o)  # noqa: E731
                 try:
-                    res = rs.refine_predictions(pred, labels, table, opts)
+                    res = refine_predictions(pred, labels, table, opts)
                 finally:
                     rs.cem = cem
                 s = res.summary

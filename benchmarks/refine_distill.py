@@ -1,4 +1,4 @@
-"""A refiner distilled from the search (trainer/refine/distill.py) against the refinement benchmark's
+"""A refiner distilled from the search (benchmarks/refinement/distill.py) against the refinement benchmark's
 other arms and against test-time search, on the same noisy held-out inputs.
 
     python benchmarks/refine_distill.py [--out out/refine_distill] [--grasps-from out/refine]
@@ -39,11 +39,12 @@ import trainer  # noqa: E402,F401  (sets MUJOCO_GL before MuJoCo loads)
 from protocol import get_profile  # noqa: E402
 from trainer.data.synth import DEFAULT_OBJECTS  # noqa: E402
 from trainer.evaluate import accuracy_metrics, evaluate_predictions  # noqa: E402
-from trainer.label_cache import CachedLabeller, LabelCache  # noqa: E402
-from trainer.pool import PoolOptions, SimPool  # noqa: E402
-from trainer.refine import experiment as rx  # noqa: E402
-from trainer.refine.refiner import RefineConfig, refine  # noqa: E402
-from trainer.refine.search import SearchOptions, refine_predictions  # noqa: E402
+from trainer.labels.cache import CachedLabeller, LabelCache  # noqa: E402
+from trainer.labels.pool import PoolOptions, SimPool  # noqa: E402
+from benchmarks.refinement import experiment as rx  # noqa: E402
+from benchmarks.refinement.refiner import RefineConfig, refine  # noqa: E402
+from trainer.refine.options import SearchOptions# noqa: E402
+from trainer.refine.run import refine_predictions# noqa: E402
 
 BASELINE, DISTILL = "w/o DeepSim", "distilled refiner"
 KEYS = ("MJE_cm", "SMCE_cm", "CP_pct", "PD_cm", "SD_cm", "SR_pct")

@@ -52,10 +52,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import trainer  # noqa: E402,F401  (sets MUJOCO_GL before MuJoCo loads)
 from protocol import get_profile  # noqa: E402
-from trainer import refine as rf  # noqa: E402
+from benchmarks import refinement as rf  # noqa: E402
 from trainer.data.synth import DEFAULT_OBJECTS  # noqa: E402
-from trainer.label_cache import CachedLabeller, LabelCache  # noqa: E402
-from trainer.pool import PoolOptions, SimPool  # noqa: E402
+from trainer.labels.cache import CachedLabeller, LabelCache  # noqa: E402
+from trainer.labels.pool import PoolOptions, SimPool  # noqa: E402
 
 BASELINE, MAIN = "w/o DeepSim", "with DeepSim (MLP+S)"
 VARIANT_NAMES = {"mlp_s": "MLP+S", "mlp_t": "MLP+T", "mlp_rt": "MLP+RT", "lstm_t": "LSTM+T", "point": "PointNet",
@@ -332,7 +332,8 @@ def targets(table: dict, seeds, pooled) -> dict:
 
 def test_time_optimisation(setup, r, labels, num, quick, say) -> dict:
     """Move each noisy held-out input's object (6-D pose) to minimise SD + a proximity term, three ways."""
-    from trainer.refine import Config, posed, simulate_configs
+    from benchmarks.refinement import Config, posed, simulate_configs
+    from trainer.deepsim.stability import predicted_sd
 
     n = min(num, len(setup.test))
     sub = setup.noisy_test.select(slice(0, n))
@@ -359,14 +360,13 @@ def test_time_optimisation(setup, r, labels, num, quick, say) -> dict:
     t0 = time.perf_counter()
     d = torch.zeros(n, 6, requires_grad=True)
     opt = torch.optim.Adam([d], lr=1e-3)
-    r.deepsim.requires_grad_(False)
     for _ in range(10 if quick else 100):
         c = moved(d)
-        loss = (r.deepsim.predict_sd(r.features(verts, root, c.obj_rot, c.obj_trans, c.obj_index)) + proximity(d)).sum()
+        sd_hat = predicted_sd(r.deepsim, r.features, verts, root, c.obj_rot, c.obj_trans, c.obj_index)
+        loss = (sd_hat + proximity(d)).sum()
         opt.zero_grad()
         loss.backward()
         opt.step()
-    r.deepsim.requires_grad_(True)
     out["DeepSim gradient"] = (d.detach(), time.perf_counter() - t0)
     # the simulator's finite-difference gradient, one FD job per sample and iteration
     t0 = time.perf_counter()
@@ -379,33 +379,22 @@ def test_time_optimisation(setup, r, labels, num, quick, say) -> dict:
         (gp,) = torch.autograd.grad(proximity(dd).sum(), [dd])
         d = d - 0.005 * torch.nn.functional.normalize(g + gp, dim=1) * (g + gp).norm(dim=1, keepdim=True).clamp(max=1)
     out["FD gradient"] = (d, time.perf_counter() - t0)
-    # the cross-entropy method: the simulator's SD itself, no gradient
+    # the cross-entropy method: the simulator's SD itself, no gradient: the product's search
+    # (trainer/refine/search.py; its object turns about the object's centre in the camera frame), object moves
     t0 = time.perf_counter()
-    pop, elite, iters = (4, 2, 1) if quick else (32, 6, 4)
-    mu, sigma = torch.zeros(n, 6), torch.tensor([0.003] * 3 + [0.05] * 3).repeat(n, 1)
-    gen = torch.Generator().manual_seed(0)
-    for it in range(iters):
-        cand = mu[:, None] + sigma[:, None] * torch.randn(n, pop, 6, generator=gen)
-        cand[:, 0] = mu
-        flat = cand.reshape(n * pop, 6)
-        rep = Config(*(x.repeat_interleave(pop, 0) for x in (sub.rot, sub.betas, sub.trans, sub.obj_rot, sub.obj_trans,
-                                                            sub.obj_index)))
-        from trainer.hand.lbs import axis_angle_to_matrix
+    from trainer.refine import SearchOptions
+    from trainer.refine.search import Rows, search
 
-        c = Config(rep.rot, rep.betas, rep.trans, rep.obj_rot @ axis_angle_to_matrix(flat[:, 3:]),
-                   rep.obj_trans + flat[:, :3], rep.obj_index)
-        res = simulate_configs(labels, c, objects, topo, train_p, f"tto-cem-{it}", verts=verts.repeat_interleave(pop, 0))
-        sd = torch.tensor([x.displacement_m if x.status == "ok" else 1.0 for x in res]).reshape(n, pop)
-        cost = sd + proximity(flat).reshape(n, pop)
-        best = cost.argsort(dim=1)[:, :elite]
-        el = torch.gather(cand, 1, best[..., None].expand(-1, -1, 6))
-        mu, sigma = el.mean(1), el.std(1).clamp(min=1e-4)
-    out["cross-entropy method (simulator)"] = (mu, time.perf_counter() - t0)
+    rows = Rows.of(verts.double().numpy(), None, sub.obj_rot.double().numpy(), sub.obj_trans.double().numpy(),
+                   [setup.table.models[int(i)] for i in sub.obj_index], sub.obj_index.numpy())
+    found = search(labels, rows, topo, SearchOptions(budget=8 if quick else 128, moves="object", profile=train_p.name,
+                                                     score_profile=eval_p.name))
+    out["cross-entropy method (simulator)"] = (torch.tensor(found["d"]), time.perf_counter() - t0, found["after"])
 
     report = {"n": n}
     for name, d0 in (("noisy input", (torch.zeros(n, 6), 0.0)), *out.items()):
-        d, secs = d0
-        res = simulate(d, eval_p, f"tto-eval-{name}")
+        d, secs = d0[:2]
+        res = d0[2] if len(d0) > 2 else simulate(d, eval_p, f"tto-eval-{name}")  # the search scored its own answers
         sd = np.array([x.displacement_m if x.status == "ok" else eval_p.sd_cap_m for x in res])
         report[name] = {"SR_pct": 100 * float((sd < eval_p.stable_threshold_m).mean()), "SD_cm": 100 * float(sd.mean()),
                         "moved_mm": 1e3 * float(d[:, :3].norm(dim=1).mean()),

@@ -7,7 +7,7 @@ benchmark's noisy held-out inputs, against how many simulations it spends.
 1. The held-out grasps of benchmarks/refine_gain.py (seed 1000, the ground-truth-stable ones; read from
    ``--grasps-from`` when that run made them, else made here) and its calibrated noise (MJE 1.12 cm, SMCE
    1.7 cm); ``--seeds`` are noise draws (2000 + seed), n >= 348 inputs each.
-2. Every input searched by :func:`trainer.refine.search.refine_predictions` (the cross-entropy method over
+2. Every input searched by :func:`trainer.refine.refine_predictions` (the cross-entropy method over
    the object's 6-D pose, deepsimho-v1-fast driving, deepsimho-v1 scoring the input and the answer): at
    every budget of ``--budgets`` for the first seed, at ``--seed-budget`` for the others.
 3. Per run: SR, SD, MJE and SMCE before and after, gained and lost (McNemar's exact test), mm and degrees
@@ -36,10 +36,11 @@ import trainer  # noqa: E402,F401  (sets MUJOCO_GL before MuJoCo loads)
 from protocol import get_profile  # noqa: E402
 from trainer.data.synth import DEFAULT_OBJECTS  # noqa: E402
 from trainer.evaluate import accuracy_metrics  # noqa: E402
-from trainer.label_cache import CachedLabeller, LabelCache  # noqa: E402
-from trainer.pool import PoolOptions, SimPool  # noqa: E402
-from trainer.refine import experiment as rx  # noqa: E402
-from trainer.refine.search import SearchOptions, refine_predictions  # noqa: E402
+from trainer.labels.cache import CachedLabeller, LabelCache  # noqa: E402
+from trainer.labels.pool import PoolOptions, SimPool  # noqa: E402
+from benchmarks.refinement import experiment as rx  # noqa: E402
+from trainer.refine.options import SearchOptions# noqa: E402
+from trainer.refine.run import refine_predictions# noqa: E402
 
 CORES = (8, 32, 128)
 

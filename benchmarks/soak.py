@@ -15,7 +15,7 @@ a new process) and this client, every ``--sample-s``. The slope of each is a lea
 its samples after ``--warm-up-s`` of its life, in MiB per 10,000 jobs of that process (a worker's own jobs,
 from its stats; the router's, the supervisor's and the client's: all jobs). Target: under 1 MiB per 10,000
 jobs for each process that lived long enough to fit (at least 5 samples after its warm-up).
-Audit (trainer/audit.py): every client session audits ``--audit-fraction`` of its labels, as a trainer's
+Audit (trainer/labels/audit.py): every client session audits ``--audit-fraction`` of its labels, as a trainer's
 pool does; the report sums their audits, agreements, disagreements, quarantines and extra simulations
 (their cost in % of the labels) and gives the largest |dSD| p95 of any session. On one machine the
 workers agree exactly: any disagreement or quarantine is a finding.
@@ -45,7 +45,7 @@ from make_example import make_configs  # noqa: E402
 from protocol import DEEPSIMHO_V1_FAST, Keys  # noqa: E402
 from simworker.engine import Simulator  # noqa: E402
 from simworker.transport import free_loopback_endpoint, open_session  # noqa: E402
-from trainer.pool import PoolOptions, SimPool  # noqa: E402
+from trainer.labels.pool import PoolOptions, SimPool  # noqa: E402
 
 TARGET_MIB_PER_10K = 1.0
 

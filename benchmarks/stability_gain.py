@@ -46,7 +46,7 @@ from trainer.data.synth import generate  # noqa: E402
 from trainer.evaluate import evaluate_checkpoint, format_table, write_json  # noqa: E402
 from trainer.hand import load_hand  # noqa: E402
 from trainer.plots import plot_sd_histograms  # noqa: E402
-from trainer.pool import PoolOptions, SimPool  # noqa: E402
+from trainer.labels.pool import PoolOptions, SimPool  # noqa: E402
 from trainer.train import train  # noqa: E402
 
 

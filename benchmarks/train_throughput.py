@@ -31,7 +31,7 @@ from trainer.data.synth import generate  # noqa: E402
 from trainer.device import device_name  # noqa: E402
 from trainer.factory import attach_labels, build_run  # noqa: E402
 from trainer.hand import load_hand  # noqa: E402
-from trainer.pool import PoolOptions, SimPool  # noqa: E402
+from trainer.labels.pool import PoolOptions, SimPool  # noqa: E402
 
 SHAPES = {
     "synthetic-cpu": [],

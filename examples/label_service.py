@@ -13,7 +13,7 @@ import torch
 
 from trainer.data.synth import SynthGenerator
 from trainer.hand import load_hand
-from trainer.service import LabelService
+from trainer.labels import LabelService
 
 hand = load_hand("procedural")  # your MANO: load_hand("mano", "models/mano")
 scenes = [SynthGenerator(hand, ["061_foam_brick"], seed=0, image_size=64).scene(i) for i in range(8)]

@@ -46,7 +46,7 @@ class WorkerStats:
         self.worker_id = worker_id
         self.simulator = simulator
         # What the worker asks of a pool client: a GPU worker is one worker that takes larger batches
-        # and more of them in flight (defaults: the pool's own, trainer/pool.py).
+        # and more of them in flight (defaults: the pool's own, trainer/labels/pool.py).
         self.backend, self.max_batch, self.max_in_flight = backend, max_batch, max_in_flight
         self.window_s = window_s
         self.started = time.monotonic()

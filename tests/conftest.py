@@ -22,7 +22,7 @@ def shared_pool(tmp_path_factory):
     """Two real local workers for the tests that only need labels from a pool (starting and stopping a
     pool's workers costs about 2 s; the tests about the pool itself start their own)."""
     os.environ.setdefault("DEEPSIMHO_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "deepsimho-cache"))
-    from trainer.pool import PoolOptions, SimPool
+    from trainer.labels.pool import PoolOptions, SimPool
 
     with SimPool(PoolOptions(local_workers=2)) as pool:
         pool.wait_for_workers(2, 60)

@@ -11,9 +11,9 @@ import pytest
 
 from protocol import DEEPSIMHO_V1, STATUS_ERROR, STATUS_OK, SimResult
 from simworker.batch import simulate_configs
-from trainer.audit import AuditBook, AuditCase, disagreement
-from trainer.label_cache import CachedLabeller, LabelCache
-from trainer.pool import PoolOptions, SimPool
+from trainer.labels.audit import AuditBook, AuditCase, disagreement
+from trainer.labels.cache import CachedLabeller, LabelCache
+from trainer.labels.pool import PoolOptions, SimPool
 from zenoh_helpers import WorkerProcess, cube_workload, free_loopback_endpoint, unique_namespace, wait_until
 
 pytestmark = pytest.mark.timeout(300)
@@ -222,39 +222,35 @@ def test_an_audit_goes_to_another_host_when_the_pool_has_one():
     """The pool's choice of auditor (its queue and workers set by hand, no session): a label from host a
     is audited on host b while b has a worker, else on any other worker; never by the worker that
     answered it, nor by a quarantined one."""
-    from concurrent.futures import Future
 
-    from trainer.pool import SimPool, _Job, _Worker
+    from trainer.labels.audit import AuditDesk
+    from trainer.labels.jobqueue import JobQueues, QueuedJob, WorkerState
 
-    def pool_of(*workers):  # (worker id, host)
-        pool = SimPool.__new__(SimPool)
-        pool.options = PoolOptions(audit_fraction=1.0)
-        pool.audit = AuditBook(1.0, seed=0)
-        pool._workers = {wid: _Worker(wid, book=pool.audit.worker(wid)) for wid, _ in workers}
+    def desk_of(*workers):  # (worker id, host)
+        book = AuditBook(1.0, seed=0)
+        states = {wid: WorkerState(wid, book=book.worker(wid)) for wid, _ in workers}
         for wid, host in workers:
-            pool.audit.worker(wid).host = host
-        pool._pending, pool._pending_gpu, pool._pending_audit = (collections.deque() for _ in range(3))
-        pool._seq, pool._label_seq = iter(range(10**6)), iter(range(10**6))
-        pool._audit_work = 0
-        return pool
+            book.worker(wid).host = host
+        ids = iter(range(10**6))
+        return AuditDesk(book, states, JobQueues(PoolOptions(audit_fraction=1.0), states), lambda: f"{next(ids)}")
 
     batch = cube_workload(1)
     job = batch.job(0, DEEPSIMHO_V1, "j0")
-    label = _Job("0", job, job.to_wire(), Future(), 0.0)
-    pool = pool_of(("a1", "a"), ("a2", "a"), ("b1", "b"))
-    a1, a2, b1 = (pool._workers[w] for w in ("a1", "a2", "b1"))
-    pool._label_returned(a1, label, result(0.002))
-    (audit,) = pool._pending_audit
+    label = QueuedJob.of("0", job, 0.0)
+    desk = desk_of(("a1", "a"), ("a2", "a"), ("b1", "b"))
+    a1, a2, b1 = (desk.workers[w] for w in ("a1", "a2", "b1"))
+    desk.label_returned(a1, label, result(0.002))
+    (audit,) = desk.queues.audit
     assert audit.role == "audit" and audit.exclude == {"a1"} and audit.avoid_host == "a"
-    assert pool._audits_for(a1, 4) == [] and pool._audits_for(a2, 4) == [] and pool._audits_for(b1, 4) == [audit]
+    q = desk.queues
+    assert q.audits_for(a1, 4) == [] and q.audits_for(a2, 4) == [] and q.audits_for(b1, 4) == [audit]
     # no other host: any other worker; a quarantined one is never a candidate
-    pool = pool_of(("a1", "a"), ("a2", "a"), ("a3", "a"))
-    a1 = pool._workers["a1"]
-    pool.audit.worker("a2").quarantined = True
-    pool._label_returned(a1, label, result(0.002))
-    (audit,) = pool._pending_audit
-    assert audit.avoid_host == "" and [w for w in ("a1", "a3") if pool._audits_for(pool._workers[w], 4)] == ["a3"]
+    desk = desk_of(("a1", "a"), ("a2", "a"), ("a3", "a"))
+    desk.book.worker("a2").quarantined = True
+    desk.label_returned(desk.workers["a1"], label, result(0.002))
+    (audit,) = desk.queues.audit
+    assert audit.avoid_host == "" and [w for w in ("a1", "a3") if desk.queues.audits_for(desk.workers[w], 4)] == ["a3"]
     # alone: the audit is skipped, counted
-    pool = pool_of(("solo", "a"))
-    pool._label_returned(pool._workers["solo"], label, result(0.002))
-    assert not pool._pending_audit and pool.audit.counts["skipped"] == 1
+    desk = desk_of(("solo", "a"))
+    desk.label_returned(desk.workers["solo"], label, result(0.002))
+    assert not desk.queues.audit and desk.book.counts["skipped"] == 1

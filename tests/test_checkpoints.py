@@ -60,7 +60,7 @@ def test_evaluate_exits_2_with_the_line(tmp_path, monkeypatch, capsys):
 
 
 def test_the_refinement_cache_loads_with_weights_only(tmp_path, monkeypatch):
-    from trainer.refine import RefineConfig, warm_up_states
+    from benchmarks.refinement import RefineConfig, warm_up_states
 
     monkeypatch.delenv(UNSAFE_ENV, raising=False)
     rc = RefineConfig()

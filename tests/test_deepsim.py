@@ -11,8 +11,8 @@ from helpers import cube_object, job, pads
 from protocol import HandTopology, SimResult
 from simworker.engine import Simulator
 from trainer.geometry import SDFGrid, vertex_faces
-from trainer.label_cache import CachedLabeller, LabelCache, job_key
-from trainer.models.deepsim import (
+from trainer.labels.cache import CachedLabeller, LabelCache, job_key
+from trainer.deepsim.models import (
     SD_CLAMP_M,
     VARIANTS,
     ObjectGeometry,
@@ -114,7 +114,7 @@ def test_no_variant_predicts_a_negative_sd(scene, variant):
     assert sd.shape == (16,) and torch.isfinite(sd).all() and (sd >= 0).all()
     if variant == "mlp_s":  # the softplus: a tiny positive SD, and identity-like above 5 cm
         assert (sd < 1e-6).all()
-        from trainer.models.deepsim import SD_SOFTPLUS_BETA
+        from trainer.deepsim.models import SD_SOFTPLUS_BETA
 
         x = torch.tensor([0.05, 0.2])
         assert torch.allclose(torch.nn.functional.softplus(x, beta=SD_SOFTPLUS_BETA), x, atol=7e-5)

@@ -14,7 +14,7 @@ import numpy as np
 from helpers import fake_job, fake_result
 from protocol import STATUS_DIVERGED, STATUS_OK
 from simworker.engine import SIMULATOR
-from trainer.label_cache import TABLE, LabelCache, job_key
+from trainer.labels.cache import TABLE, LabelCache, job_key
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -67,7 +67,7 @@ def test_rows_of_the_first_schema_are_never_read(tmp_path):
 
 WRITER = """
     import sys
-    from trainer.label_cache import LabelCache
+    from trainer.labels.cache import LabelCache
     cache = LabelCache(sys.argv[1])
     for i in range(10**9):
         j = fake_job(i)
@@ -110,7 +110,7 @@ def test_a_writer_killed_mid_write_leaves_a_consistent_cache(tmp_path):
 
 SHARER = """
     import sys
-    from trainer.label_cache import LabelCache
+    from trainer.labels.cache import LabelCache
     path, first, n, shared = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
     cache = LabelCache(path)
     # its own rows, then rows both processes write; after each put, read back everything written so far

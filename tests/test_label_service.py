@@ -1,4 +1,4 @@
-"""The Python API of the label service (trainer.service), as the README documents it: its example runs
+"""The Python API of the label service (trainer.labels.service), as the README documents it: its example runs
 against 2 real local workers and gives the labels `simworker simulate` gives for the same configurations."""
 
 import re
@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from protocol import HandTopology
-from trainer.service import LabelService, as_array
+from trainer.labels.service import LabelService, as_array
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "label_service.py"

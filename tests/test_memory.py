@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from protocol import DEEPSIMHO_V1
-from trainer.pool import PoolOptions, SimPool
+from trainer.labels.pool import PoolOptions, SimPool
 from zenoh_helpers import RouterProcess, WorkerProcess, cube_workload, free_loopback_endpoint, unique_namespace
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))

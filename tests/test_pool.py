@@ -15,7 +15,7 @@ from protocol import DEEPSIMHO_V1, Keys, error_from_wire, packb, results_from_wi
 from simworker.batch import simulate_configs
 from simworker.configs import save_configs
 from simworker.results import results_to_arrays
-from trainer.pool import NoWorkersError, PoolOptions, SimPool
+from trainer.labels.pool import NoWorkersError, PoolOptions, SimPool
 from zenoh_helpers import WorkerProcess, cube_workload, free_loopback_endpoint, unique_namespace, wait_until
 
 pytestmark = pytest.mark.timeout(240)

@@ -35,17 +35,16 @@ def test_a_gpu_worker_gets_the_batch_size_and_in_flight_it_asks_for():
 def _policy(pending: int, workers: list[tuple[int, int | None]], batch_size=16, in_flight=2, min_batch=4):
     """The pool's batch length for its first worker, given ``pending`` jobs and workers as (batches in
     flight, max_batch): the policy alone, on a pool object without a session."""
-    import collections
 
-    from trainer.pool import PoolOptions, SimPool, _Worker
+    from trainer.labels.jobqueue import JobQueues, WorkerState
+    from trainer.labels.pool import PoolOptions
 
-    pool = SimPool.__new__(SimPool)
-    pool.options = PoolOptions(batch_size=batch_size, max_in_flight_per_worker=in_flight, min_batch=min_batch)
-    pool._workers = {f"w{i}": _Worker(f"w{i}", in_flight=n, max_batch=mb, backend="warp" if mb else "mujoco")
-                     for i, (n, mb) in enumerate(workers)}
-    pool._pending = collections.deque(range(pending))
-    pool._pending_gpu = collections.deque()
-    return pool._batch_len(pool._workers["w0"], now=0.0)
+    workers = {f"w{i}": WorkerState(f"w{i}", in_flight=n, max_batch=mb, backend="warp" if mb else "mujoco")
+               for i, (n, mb) in enumerate(workers)}
+    queues = JobQueues(PoolOptions(batch_size=batch_size, max_in_flight_per_worker=in_flight, min_batch=min_batch),
+                       workers)
+    queues.cpu.extend(range(pending))
+    return queues.batch_len(workers["w0"], now=0.0)
 
 
 def test_the_batch_policy_fills_batches_when_the_pool_is_busy_and_spreads_a_short_queue():
@@ -70,7 +69,7 @@ def test_warp_profile_jobs_go_to_gpu_workers_only():
 
     from protocol import DEEPSIMHO_V1_WARP, SimJob
     from simworker.transport import free_loopback_endpoint
-    from trainer.pool import PoolOptions, SimPool
+    from trainer.labels.pool import PoolOptions, SimPool
 
     ep, ns = free_loopback_endpoint(), f"route-{os.getpid()}"
     ctx = multiprocessing.get_context("spawn")

@@ -9,7 +9,7 @@ import pytest
 import torch
 from helpers import run_benchmark
 
-from trainer import refine as rf
+from benchmarks import refinement as rf
 from trainer.batches import ObjectTable
 from trainer.hand import load_hand
 

@@ -12,11 +12,14 @@ from helpers import run_trainer
 from scipy.spatial.transform import Rotation
 
 from trainer.deepsim import bank as bk
+from trainer.labels.jobs import grasp_arrays
 from trainer.hand import load_hand
 from trainer.predictions import PredictionsError, check_predictions, object_table
 from trainer.refine.fingers import FINGER_JOINTS, FINGERS, Articulation, fit_articulation, flexion_axes, palm_frame
-from trainer.refine.noise import Noise
-from trainer.refine.search import Layout, Rows, SearchOptions, refine_predictions
+from trainer.deepsim.noise import Noise
+from trainer.refine.options import Layout, SearchOptions
+from trainer.refine.search import Rows
+from trainer.refine.run import refine_predictions
 from trainer.deepsim.surrogates import SurrogateError, load_surrogate
 
 OBJECTS = ["061_foam_brick", "005_tomato_soup_can", "025_mug"]
@@ -37,7 +40,7 @@ def predictions(hand, tmp_path_factory):
     from trainer.data.synth import SynthGenerator
 
     gen = SynthGenerator(copy.deepcopy(hand), OBJECTS, 12, image_size=64)
-    g = bk.grasp_arrays(gen, range(N), sorted(OBJECTS))
+    g = grasp_arrays(gen, range(N), sorted(OBJECTS))
     cfg, *_ = bk.chunk_configs(hand, g, bk.BankSpec(noisy=1, noisy_wide=0, perturbed=0), Noise(), 12, 0)
     gt, noisy = cfg.select(slice(0, N)), cfg.select(slice(N, None))
     with torch.no_grad():
@@ -142,7 +145,7 @@ def test_finger_moves_go_through_the_hand_model_and_keep_the_guarantee(hand, pre
 
 
 def test_the_default_surrogate_screens_and_never_makes_an_output_worse(predictions, tmp_path):
-    from trainer.service import LabelService
+    from trainer.labels.service import LabelService
 
     pred, _ = predictions
     table = object_table(pred, None)

@@ -15,11 +15,14 @@ from helpers import run_benchmark, run_trainer
 from scipy.spatial.transform import Rotation
 
 from trainer.deepsim import bank as bk
+from trainer.labels.jobs import grasp_arrays
 from trainer.cli import main as trainer_main
 from trainer.hand import load_hand
 from trainer.predictions import PredictionsError, check_predictions, load_predictions
-from trainer.refine.noise import Noise
-from trainer.refine.search import Rows, SearchOptions, proximity_cm, refine_predictions
+from trainer.deepsim.noise import Noise
+from trainer.refine.search import Rows, proximity_cm
+from trainer.refine.options import SearchOptions
+from trainer.refine.run import refine_predictions
 
 ROOT = Path(__file__).resolve().parents[1]
 OBJECTS = ["061_foam_brick", "005_tomato_soup_can", "025_mug"]
@@ -36,7 +39,7 @@ def predictions(tmp_path_factory):
 
     hand = load_hand("procedural")
     gen = SynthGenerator(copy.deepcopy(hand), OBJECTS, 11, image_size=64)
-    g = bk.grasp_arrays(gen, range(N), sorted(OBJECTS))
+    g = grasp_arrays(gen, range(N), sorted(OBJECTS))
     cfg, *_ = bk.chunk_configs(hand, g, bk.BankSpec(noisy=1, noisy_wide=0, perturbed=0), Noise(), 11, 0)
     gt, noisy = cfg.select(slice(0, N)), cfg.select(slice(N, None))
     with torch.no_grad():
@@ -90,7 +93,7 @@ def test_moves_turn_the_object_about_its_centre_and_the_hand_rigidly_about_its_r
 def test_the_search_never_returns_worse_gains_stability_and_is_independent_of_chunking(predictions, pool, tmp_path):
     from protocol import get_profile
     from trainer.evaluate import evaluate_predictions
-    from trainer.label_cache import CachedLabeller, LabelCache
+    from trainer.labels.cache import CachedLabeller, LabelCache
     from trainer.predictions import object_table
 
     pred, _ = predictions
@@ -244,9 +247,9 @@ def test_the_search_benchmark_runs_end_to_end_quickly(tmp_path, capsys):
 
 def test_trainer_refine_loads_the_search_and_nothing_of_the_benchmark():
     # what the command imports when it runs
-    code = ("import sys, trainer.cli, trainer.commands.refine, trainer.refine.search, trainer.pool, trainer.predictions, "
-            "trainer.evaluate, trainer.label_cache; "
-            "bad = [m for m in ('trainer.refine.experiment', 'trainer.refine.refiner', 'trainer.refine.noise', "
+    code = ("import sys, trainer.cli, trainer.commands.refine, trainer.refine.search, trainer.labels.pool, trainer.predictions, "
+            "trainer.evaluate, trainer.labels.cache; "
+            "bad = [m for m in ('benchmarks.refinement.experiment', 'benchmarks.refinement.refiner', 'trainer.deepsim.noise', "
             "'trainer.algorithm') if m in sys.modules]; assert not bad, bad")
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert p.returncode == 0, p.stderr

@@ -14,7 +14,7 @@ from protocol import DEEPSIMHO_V1, Keys
 from simworker.batch import simulate_configs
 from simworker.configs import save_configs
 from simworker.transport import make_config
-from trainer.pool import PoolOptions, SimPool
+from trainer.labels.pool import PoolOptions, SimPool
 from test_pool import assert_same_results
 from zenoh_helpers import RouterProcess, WorkerProcess, cube_workload, free_loopback_endpoint, unique_namespace, wait_until
 

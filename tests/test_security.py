@@ -12,7 +12,7 @@ import zenoh
 
 from protocol import DEEPSIMHO_V1, PROTOCOL_VERSION, Keys, packb
 from simworker.transport import PASSWORD_FILE_ENV, USER_ENV, free_loopback_endpoint, make_config
-from trainer.pool import PoolOptions, SimPool
+from trainer.labels.pool import PoolOptions, SimPool
 from zenoh_helpers import WorkerProcess, cube_workload, wait_until
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy"

@@ -95,7 +95,7 @@ def test_the_loss_keeps_what_the_mask_keeps_and_is_zero_when_none(setup):
 
 def test_a_mano_topology_hand_with_its_own_surrogate(tmp_path):
     from trainer.hand.mano import load_mano
-    from trainer.models.surrogate import make_surrogate
+    from trainer.deepsim.nearfield import make_surrogate
     from trainer.deepsim.fit import save_surrogate
     from trainer.deepsim.surrogates import topology_key
 

@@ -162,8 +162,8 @@ def test_every_option_of_both_command_lines_has_help():
 def test_the_config_literals_are_the_registries():
     from trainer.config import DataConfig, DeepSimConfig
     from trainer.data import DATASETS
-    from trainer.models.deepsim import VARIANTS
-    from trainer.models.surrogate import NEAR_FIELD_VARIANTS
+    from trainer.deepsim.models import VARIANTS
+    from trainer.deepsim.nearfield import NEAR_FIELD_VARIANTS
 
     assert set(typing.get_args(typing.get_type_hints(DeepSimConfig)["variant"])) == set(VARIANTS) | set(NEAR_FIELD_VARIANTS)
     assert set(typing.get_args(typing.get_type_hints(DataConfig)["kind"])) == set(DATASETS)

@@ -9,12 +9,13 @@ import pytest
 import torch
 
 from trainer.deepsim import bank as bk
-from trainer import refine as rf
+from trainer.labels.jobs import grasp_arrays
+from benchmarks import refinement as rf
 from trainer.batches import ObjectTable
 from trainer.hand import load_hand
 from trainer.hand.lbs import axis_angle_to_matrix
-from trainer.models.deepsim import SimTargets
-from trainer.models.surrogate import (K_HAND, K_OBJ, NEAR_FIELD_VARIANTS, NearFieldFeatures, build_deepsim,
+from trainer.deepsim.models import SimTargets
+from trainer.deepsim.nearfield import (K_HAND, K_OBJ, NEAR_FIELD_VARIANTS, NearFieldFeatures, build_deepsim,
                                       load_deepsim_weights, make_surrogate, turn_about_gravity)
 
 pytestmark = pytest.mark.timeout(600)
@@ -35,7 +36,7 @@ def world():
     hand = load_hand("procedural")
     table = ObjectTable(OBJECTS, None, 24)
     gen = SynthGenerator(copy.deepcopy(hand), table.names, 7, image_size=64)
-    g = bk.grasp_arrays(gen, range(50), table.names)
+    g = grasp_arrays(gen, range(50), table.names)
     cfg, *_ = bk.chunk_configs(hand, g, bk.BankSpec(noisy=1, noisy_wide=0, perturbed=0), rf.Noise(), 7, 0)
     noisy = cfg.select(slice(50, None))
     return hand, table, noisy
@@ -55,7 +56,7 @@ def test_the_simulator_does_not_care_where_the_grasp_is_or_which_way_it_faces_ab
     grasps end elsewhere: the same stable side for at least 95%, the median |dSD| under 0.1 mm (the
     distributions are printed; docs/deepsim_learning.md has them)."""
     from protocol import DEEPSIMHO_V1, SimJob, get_profile
-    from trainer.label_cache import CachedLabeller
+    from trainer.labels.cache import CachedLabeller
 
     hand, table, noisy = world
     labels = CachedLabeller(pool, None)
@@ -180,7 +181,7 @@ def test_a_bank_trained_surrogate_starts_the_refinement_and_the_image_trainer(wo
 
 def test_the_bank_is_deterministic_and_resumes_where_it_stopped(world, pool, tmp_path):
     from protocol import get_profile
-    from trainer.label_cache import CachedLabeller
+    from trainer.labels.cache import CachedLabeller
 
     hand, table, _ = world
     spec = bk.BankSpec(noisy=2, noisy_wide=1, perturbed=1, grasps_per_chunk=2)

@@ -9,7 +9,8 @@ import torch
 
 from protocol import SimResult
 from trainer import algorithm
-from trainer.algorithm import group_labels, stability_mask
+from trainer.algorithm import group_labels
+from trainer.deepsim.stability import stability_mask
 from trainer.config import ConfigError, apply_overrides, load_config
 from trainer.factory import build_run
 from trainer.train import train

@@ -284,7 +284,7 @@ def test_the_missing_asset_error_and_the_service_hands_the_whole_batch_over(wsim
 @needs_warp
 def test_simworker_serve_backend_warp_labels_a_pool_s_jobs(tmp_path):
     """``simworker serve --backend warp --device cpu`` behind a real pool client, over Zenoh."""
-    from trainer.pool import PoolOptions, SimPool
+    from trainer.labels.pool import PoolOptions, SimPool
     from zenoh_helpers import WorkerProcess, free_loopback_endpoint, unique_namespace, wait_until
 
     b = squeeze_batch()

@@ -30,15 +30,18 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from protocol import STATUS_OK, SimJob, SimResult, packb, unpackb
+from protocol import STATUS_OK, SimResult, packb, unpackb
 
 from .batches import Batch
 from .device import autocast
 from .factory import Run
-from .geometry import random_rotations
+from .randomness import perturb, step_generator  # noqa: F401  (the trainer's names for them)
 from .losses import accuracy_loss, accuracy_terms
 from .models.base import BaseOutput
-from .models.deepsim import SD_CLAMP_M, SimTargets, object_sdf_at
+from .deepsim import stability
+from .deepsim.models import SD_CLAMP_M, SimTargets, object_sdf_at
+from .deepsim.stability import stability_mask
+from .labels.jobs import jobs_of
 
 BASE, WARMUP, JOINT = "base", "warmup", "joint"
 GROUPS = ("pred", "perturbed", "gt")  # the three label groups of a batch, in this order
@@ -60,7 +63,9 @@ class Pending:
 
     step: int
     stage: str
-    batch: Batch | None  # rebuilt from (seed, step) after a resume; not saved
+    # what the caller needs back with the labels (the image trainer's Batch, rebuilt from (seed, step)
+    # after a resume; not saved); nothing here reads it
+    batch: object
     verts: torch.Tensor  # (3B, V, 3) the three groups, in GROUPS order
     root: torch.Tensor  # (3B, 3)
     obj_rot: torch.Tensor
@@ -69,6 +74,11 @@ class Pending:
     futures: list = field(default_factory=list)
     results: list[SimResult] | None = None
     features: torch.Tensor | None = None  # DeepSim's features of the 3B configurations, once computed; not saved
+
+    @property
+    def n(self) -> int:
+        """Samples per group."""
+        return len(self.obj_index) // len(GROUPS)
 
     def wait(self, clock: dict) -> list[SimResult]:
         if self.results is None:
@@ -185,7 +195,7 @@ def pool_workers(run: Run) -> int | None:
 
 
 def pool_audit(run: Run) -> dict:
-    """The pool's audit so far (trainer/audit.py), as row fields: labels audited, the answers' agreement
+    """The pool's audit so far (trainer/labels/audit.py), as row fields: labels audited, the answers' agreement
     (same stable side, |dSD| p95), disagreements, quarantined workers, extra simulations in % of labels."""
     pool = getattr(run.labels, "pool", None)
     a = pool.stats().get("audit") if pool is not None and hasattr(pool, "stats") else None
@@ -202,33 +212,13 @@ def learn_from_labels(run: Run, state: TrainState, p: Pending) -> dict:
     """The second half of a step whose labels are in: DeepSim learns from them; in the joint stage the
     base network is then updated with the masked stability loss."""
     p.wait(state.clock)
-    row = deepsim_update(run, state, p)
+    row = deepsim_update(DeepSimLearner.of_run(run), state, p)
     if p.stage == JOINT:
         row.update(base_update(run, state, p.batch, p.stage, labelled=p))
     return row
 
 
 # ------------------------------------------------------------------------------------------ labels
-
-
-def perturb(rot: torch.Tensor, trans: torch.Tensor, std_m: float, max_deg: float, gen: torch.Generator):
-    """Object translation + N(0, std) per axis and a random rotation about the object's origin
-    (uniform over SO(3) for max_deg >= 180, else up to max_deg about a random axis)."""
-    b = rot.shape[0]
-    noise = torch.randn(b, 3, generator=gen) * std_m  # drawn on the CPU: the same on every device
-    if max_deg >= 180:
-        r = random_rotations(b, gen)
-    else:
-        from .hand.lbs import axis_angle_to_matrix
-
-        axis = torch.nn.functional.normalize(torch.randn(b, 3, generator=gen), dim=1)
-        r = axis_angle_to_matrix(axis * torch.rand(b, 1, generator=gen) * np.deg2rad(max_deg))
-    return r.to(rot) @ rot, trans + noise.to(trans)
-
-
-def step_generator(seed: int, step: int, stream: int) -> torch.Generator:
-    """A torch generator drawn from (seed, step, stream) alone: what makes resume exact."""
-    return torch.Generator().manual_seed(int(np.random.default_rng([seed, step, stream]).integers(2**62)))
 
 
 def request_labels(run: Run, step: int, stage: str, b: Batch) -> Pending:
@@ -245,12 +235,10 @@ def request_labels(run: Run, step: int, stage: str, b: Batch) -> Pending:
                 torch.cat([out.root, out.root, b.joints[:, 0]]), torch.cat([out.obj_rot, prot, b.obj_rot]),
                 torch.cat([out.obj_trans, ptrans, b.obj_trans]), torch.cat([b.obj_index] * 3))
     fd = t.stability_grad == "finite_difference" and stage == JOINT
-    verts, rot, trans = (x.detach().double().cpu().numpy() for x in (p.verts, p.obj_rot, p.obj_trans))
     objs = p.obj_index.tolist()
-    jobs = [SimJob.of(f"{step}-{k}", hand_verts=verts[k], hand=run.topology, obj=run.table.models[objs[k]].hash,
-                      obj_rot=rot[k], obj_trans=trans[k], profile=run.profile,
-                      gradient=fd and k < len(b))  # the predictions' gradients drive the ablation's update
-            for k in range(len(objs))]
+    jobs = jobs_of([f"{step}-{k}" for k in range(len(objs))], p.verts, run.topology,
+                   [run.table.models[i].hash for i in objs], p.obj_rot, p.obj_trans, run.profile,
+                   [fd and k < len(b) for k in range(len(objs))])  # the predictions' gradients drive the ablation's update
     p.futures = run.labels.submit_many(jobs)
     return p
 
@@ -267,59 +255,77 @@ def group_labels(results: list[SimResult], n: int) -> tuple[torch.Tensor, torch.
     return sim_sd, gt_ok
 
 
-def stability_mask(pred_sd: torch.Tensor, sim_sd: torch.Tensor, gt_stable: torch.Tensor, threshold_m: float):
-    """DeepSimHO's mask: use the stability loss on a sample only if its ground truth is stable and
-    DeepSim's prediction and the simulator's label fall on the same side of the threshold."""
-    agree = (pred_sd < threshold_m) == (sim_sd < threshold_m)
-    return gt_stable & agree & torch.isfinite(sim_sd)
-
-
 # ------------------------------------------------------------------------------------------ DeepSim's update
 
 
-def deepsim_update(run: Run, state: TrainState, p: Pending) -> dict:
+@dataclass(eq=False)
+class DeepSimLearner:
+    """What DeepSim's update reads: the network, its input (``features(verts, root, obj_rot, obj_trans,
+    obj_index)``), its optimiser, the replay buffer, and the numbers that drive them. The image trainer's
+    comes from its Run (:meth:`of_run`); the refinement benchmark makes its own."""
+
+    model: torch.nn.Module
+    features: object
+    opt: torch.optim.Optimizer
+    replay: object  # a ReplayBuffer, or None
+    replay_updates: int
+    replay_batch: int
+    grad_clip: float
+    seed: int
+    threshold_m: float
+    gate_ema: float = 0.2  # the running error's weight of a new batch (the stability gate)
+    device: torch.device = torch.device("cpu")
+
+    @classmethod
+    def of_run(cls, run: Run) -> "DeepSimLearner":
+        ds, t = run.cfg.deepsim, run.cfg.train
+        return cls(run.deepsim, run.features, run.opt_sim, run.replay, ds.replay_updates, ds.replay_batch,
+                   t.grad_clip, t.seed, run.profile.stable_threshold_m, t.stability_gate_ema, run.device)
+
+
+def deepsim_update(learner: DeepSimLearner, state: TrainState, p: Pending) -> dict:
     """DeepSim learns from the batch's fresh labels (all three groups), then, with replay, from
     ``replay_updates`` minibatches of the labels kept from earlier batches. Its error is measured on the
     fresh labels before it learns from them: a held-out error, what the stability loss will meet."""
-    ds, t = run.cfg.deepsim, run.cfg.train
+    lr = learner
     results = p.results
-    ok = torch.tensor([r.status == STATUS_OK for r in results], device=run.device)
+    ok = torch.tensor([r.status == STATUS_OK for r in results], device=lr.device)
     if not ok.any():
         return {"deepsim_loss": float("nan")}
     if p.features is None:  # kept on the batch: the mask reads the predictions' rows again
         with torch.no_grad():
-            p.features = run.features(p.verts, p.root, p.obj_rot, p.obj_trans, p.obj_index)
+            p.features = lr.features(p.verts, p.root, p.obj_rot, p.obj_trans, p.obj_index)
     feats = p.features[ok]
     targets = SimTargets.from_results([r for r in results if r.status == STATUS_OK], p.obj_rot[ok].cpu().numpy(),
-                                      p.obj_trans[ok].cpu().numpy()).to(run.device)
-    n = len(p.batch)
+                                      p.obj_trans[ok].cpu().numpy()).to(lr.device)
+    n = p.n
     with torch.no_grad():
-        err = (run.deepsim.predict_sd(feats) - targets.displacement_m.clamp(max=SD_CLAMP_M)).abs()
+        err = (lr.model.predict_sd(feats) - targets.displacement_m.clamp(max=SD_CLAMP_M)).abs()
     is_pred = ok.nonzero()[:, 0] < n  # rows of the predictions group among the ok ones
-    loss = deepsim_step(run, feats, targets)
-    if run.replay is not None:
-        run.replay.add(feats, targets)
-        gen = step_generator(t.seed, p.step, 29)
-        for _ in range(ds.replay_updates):
-            deepsim_step(run, *run.replay.sample(ds.replay_batch, gen))
+    loss = deepsim_step(lr, feats, targets)
+    if lr.replay is not None:
+        lr.replay.add(feats, targets)
+        gen = step_generator(lr.seed, p.step, 29)
+        for _ in range(lr.replay_updates):
+            deepsim_step(lr, *lr.replay.sample(lr.replay_batch, gen))
     sd = torch.tensor([r.displacement_m if r.status == STATUS_OK else float("nan") for r in results])
     ae_pred_mm = 1e3 * err[is_pred].mean().item() if is_pred.any() else float("nan")
     if np.isfinite(ae_pred_mm):
-        a, prev = t.stability_gate_ema, state.ae_pred_ema_mm
+        a, prev = lr.gate_ema, state.ae_pred_ema_mm
         state.ae_pred_ema_mm = ae_pred_mm if prev is None else (1 - a) * prev + a * ae_pred_mm
     ema = float("nan") if state.ae_pred_ema_mm is None else state.ae_pred_ema_mm
     return {"deepsim_loss": loss, "deepsim_ae_mm": 1e3 * err.mean().item(),
             "deepsim_ae_pred_mm": ae_pred_mm, "deepsim_ae_pred_ema_mm": ema,
             "sim_sd_pred_cm": 100 * float(torch.nanmean(sd[:n])),
-            "sim_sr_pred": float((sd[:n] < run.profile.stable_threshold_m).float().mean())}
+            "sim_sr_pred": float((sd[:n] < lr.threshold_m).float().mean())}
 
 
-def deepsim_step(run: Run, feats: torch.Tensor, targets: SimTargets) -> float:
-    loss = run.deepsim.loss(feats, targets)
-    run.opt_sim.zero_grad()
+def deepsim_step(learner: DeepSimLearner, feats: torch.Tensor, targets: SimTargets) -> float:
+    loss = learner.model.loss(feats, targets)
+    learner.opt.zero_grad()
     loss.backward()
-    torch.nn.utils.clip_grad_norm_(run.deepsim.parameters(), run.cfg.train.grad_clip)
-    run.opt_sim.step()
+    torch.nn.utils.clip_grad_norm_(learner.model.parameters(), learner.grad_clip)
+    learner.opt.step()
     return loss.item()
 
 
@@ -421,23 +427,9 @@ def stability_loss(run: Run, state: TrainState, out: BaseOutput, b: Batch, p: Pe
 
 
 def pose_gradient_norms(run: Run, out: BaseOutput, obj_index: torch.Tensor) -> torch.Tensor:
-    """(B,) |d SD_hat / d (object position, rotation tangent)| per sample, the hand held: the same six
-    variables as the simulator's finite-difference gradient (``simworker.run.fd_gradient``: position,
-    then the free joint's body-frame rotation), so the two norms compare (the paper's Figure 4b)."""
-    trans = out.obj_trans.detach().requires_grad_(True)
-    omega = torch.zeros_like(trans, requires_grad=True)
-    zero = torch.zeros_like(omega[:, 0])
-    skew = torch.stack([torch.stack([zero, -omega[:, 2], omega[:, 1]], -1),
-                        torch.stack([omega[:, 2], zero, -omega[:, 0]], -1),
-                        torch.stack([-omega[:, 1], omega[:, 0], zero], -1)], 1)
-    rot = out.obj_rot.detach() @ (torch.eye(3, dtype=skew.dtype, device=skew.device) + skew)  # R exp([w]x) to first order
-    run.deepsim.requires_grad_(False)
-    try:
-        sd = run.deepsim.predict_sd(run.features(out.verts.detach(), out.root.detach(), rot, trans, obj_index))
-        g_t, g_w = torch.autograd.grad(sd.sum(), [trans, omega])
-    finally:
-        run.deepsim.requires_grad_(True)
-    return torch.cat([g_t, g_w], dim=1).norm(dim=1)
+    """(B,) the per-sample norm of DeepSim's gradient with respect to the object's pose (FD's variables)."""
+    return stability.pose_gradient_norms(run.deepsim, run.features, out.verts, out.root, out.obj_rot, out.obj_trans,
+                                         obj_index)
 
 
 def simulated_features(run: Run, p: Pending, n: int) -> torch.Tensor:
@@ -466,12 +458,8 @@ def stability_hand(run: Run, out: BaseOutput) -> tuple[torch.Tensor, torch.Tenso
 def predicted_sd(run: Run, out: BaseOutput, obj_index: torch.Tensor) -> torch.Tensor:
     """DeepSim's SD for the base network's output, differentiable to what ``stability_grad_to`` names
     (DeepSim's own weights are held)."""
-    run.deepsim.requires_grad_(False)
     verts, root = stability_hand(run, out)
-    try:
-        return run.deepsim.predict_sd(run.features(verts, root, out.obj_rot, out.obj_trans, obj_index))
-    finally:
-        run.deepsim.requires_grad_(True)
+    return stability.predicted_sd(run.deepsim, run.features, verts, root, out.obj_rot, out.obj_trans, obj_index)
 
 
 def contact_loss(run: Run, out: BaseOutput, b: Batch, row: dict) -> torch.Tensor:
@@ -487,14 +475,10 @@ def contact_loss(run: Run, out: BaseOutput, b: Batch, row: dict) -> torch.Tensor
 def fd_stability(out: BaseOutput, results: list[SimResult], gt_ok: torch.Tensor, row: dict) -> torch.Tensor:
     """The ablation: the simulator's own finite-difference gradient of SD with respect to the initial
     object position and rotation, applied through a surrogate whose gradient it is (unweighted)."""
-    g = torch.tensor(np.stack([r.grad_obj if r.grad_obj is not None else np.full(6, np.nan) for r in results]),
-                     dtype=out.obj_trans.dtype, device=out.obj_trans.device)
-    mask = gt_ok & torch.isfinite(g).all(dim=1)
-    row["stab_grad_norm"] = float(g[mask].norm(dim=1).mean()) if mask.any() else float("nan")  # per sample, 6-D
+    surrogate, norm, finite, _ = stability.fd_surrogate([r.grad_obj for r in results], out.obj_rot, out.obj_trans)
+    mask = gt_ok & torch.as_tensor(finite, device=gt_ok.device)
+    row["stab_grad_norm"] = float(norm[mask.cpu().numpy()].mean()) if mask.any() else float("nan")  # per sample, 6-D
     row["mask_fraction"] = float(mask.float().mean())
     if not mask.any():
         return out.obj_trans.sum() * 0.0
-    m = out.obj_rot.detach().transpose(1, 2) @ out.obj_rot  # identity now; its tangent is the local rotation
-    omega = 0.5 * torch.stack([m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]], dim=1)
-    surrogate = (g[:, :3] * out.obj_trans).sum(1) + (g[:, 3:] * omega).sum(1)
     return surrogate[mask].mean()

@@ -15,8 +15,7 @@ import torch
 
 from .data.crop import training_arrays
 from .data.sample import HandObjectSample
-from .geometry import SDFGrid
-from .models.deepsim import ObjectGeometry
+from .geometry import ObjectGeometry, SDFGrid
 from .objects import ObjectModel, load_object
 
 

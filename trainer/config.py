@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-from .audit import DEFAULT_FRACTION as DEFAULT_AUDIT_FRACTION
+from .labels.audit import DEFAULT_FRACTION as DEFAULT_AUDIT_FRACTION
 
 
 class ConfigError(ValueError):
@@ -179,7 +179,7 @@ class PoolSection:
     zenoh_config: str | None = None
     profile: str = "deepsimho-v1"
     label_cache: str | None = "out/labels.sqlite"
-    audit_fraction: float = DEFAULT_AUDIT_FRACTION  # labels simulated again on another worker (trainer/audit.py)
+    audit_fraction: float = DEFAULT_AUDIT_FRACTION  # labels simulated again on another worker (trainer/labels/audit.py)
 
     def __post_init__(self):
         if not 0.0 <= self.audit_fraction <= 1.0:

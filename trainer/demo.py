@@ -99,9 +99,10 @@ BENCHMARK_GAIN_16 = "+34.3 points on 3 x 348 inputs, none lost"  # docs/refine_b
 def refine_demo(out: Path, pool, budget: int, log=print) -> dict:
     """Step 5: ``out``/predictions.npz refined through ``pool`` with the default surrogate, written as
     ``out``/refined.npz (and .csv, .json); the summary."""
-    from .label_cache import CachedLabeller, LabelCache
+    from .labels.cache import CachedLabeller, LabelCache
     from .predictions import load_predictions, object_table
-    from .refine.search import SearchOptions, format_summary, refine_predictions, save_refined
+    from .refine.options import SearchOptions
+    from .refine.run import format_summary, refine_predictions, save_refined
 
     t0 = time.perf_counter()
     pred = load_predictions(out / "predictions.npz")

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from protocol import DEFAULT_PROFILE_NAME, HandTopology, SimJob, SimProfile, get_profile
+from protocol import DEFAULT_PROFILE_NAME, HandTopology, SimProfile, get_profile
 
 from .batches import ObjectTable, make_batch
 from .predictions import check_predictions, load_predictions, object_table
@@ -82,9 +82,11 @@ def predict(net, samples, table: ObjectTable, image_size: int, batch_size: int =
 
 def simulate(labeller, pred: dict, topology: HandTopology, table: ObjectTable, profile: SimProfile):
     """The simulator's results for every prediction, in order (``labeller``: a pool or a CachedLabeller)."""
-    jobs = [SimJob.of(f"eval-{i}", hand_verts=pred["hand_verts"][i], hand=topology,
-                      obj=table.model_of(pred["obj_name"][i]).hash, obj_rot=pred["obj_rot"][i],
-                      obj_trans=pred["obj_trans"][i], profile=profile) for i in range(len(pred["obj_name"]))]
+    from .labels.jobs import jobs_of
+
+    n = len(pred["obj_name"])
+    jobs = jobs_of([f"eval-{i}" for i in range(n)], pred["hand_verts"], topology,
+                   [table.model_of(name).hash for name in pred["obj_name"]], pred["obj_rot"], pred["obj_trans"], profile)
     futures = labeller.submit_many(jobs)
     with _bar(len(futures), "simulate", "cfg") as bar:
         for f in futures:
@@ -130,7 +132,7 @@ def deepsim_error(deepsim, features, table: ObjectTable, pred: dict, results) ->
     """AE in mm on the predictions, or None without DeepSim (``features``: a DeepSimFeatures)."""
     if deepsim is None:
         return None
-    from .models.deepsim import SD_CLAMP_M
+    from .deepsim.models import approximation_error_m
 
     ok = np.array([r.status == "ok" for r in results])
     if not ok.any():
@@ -141,8 +143,7 @@ def deepsim_error(deepsim, features, table: ObjectTable, pred: dict, results) ->
     with torch.no_grad():
         f = features(t("hand_verts"), t("root"), t("obj_rot"), t("obj_trans"), idx)
         sd_hat = deepsim.predict_sd(f).cpu().numpy()
-    sd = np.array([r.displacement_m for r in results])[ok]
-    return 1e3 * float(np.abs(sd_hat - np.minimum(sd, SD_CLAMP_M)).mean())
+    return 1e3 * approximation_error_m(sd_hat, np.array([r.displacement_m for r in results])[ok])
 
 
 def format_table(rows: dict[str, dict]) -> str:

@@ -29,8 +29,8 @@ from .config import REAL_DATA_KINDS, ConfigError, PoolSection, TrainConfig, chec
 from .data import open_dataset
 from .loader import BatchStream
 from .models.base import BaseNet
-from .models import surrogate
-from .models.deepsim import DeepSimBase, DeepSimFeatures, ObjectGeometry, ReplayBuffer
+from .deepsim import nearfield as surrogate
+from .deepsim.models import DeepSimBase, DeepSimFeatures, ObjectGeometry, ReplayBuffer
 
 log = logging.getLogger("trainer.factory")
 
@@ -196,7 +196,7 @@ def build_run(cfg: TrainConfig) -> Run:
 def open_pool(pool: PoolSection, **options):
     """A SimPool from the ``[pool]`` section (local workers, or a router to connect to); ``options``
     override further ``PoolOptions`` fields."""
-    from .pool import PoolOptions, SimPool
+    from .labels.pool import PoolOptions, SimPool
 
     return SimPool(PoolOptions(namespace=pool.namespace, connect=list(pool.connect), zenoh_config=pool.zenoh_config,
                                local_workers=0 if pool.connect else pool.local_workers,
@@ -206,7 +206,7 @@ def open_pool(pool: PoolSection, **options):
 def attach_labels(pool, topology, table: ObjectTable, label_cache: str | None):
     """Serve the hand topology and the table's objects through ``pool`` and return a label source that
     answers repeated configurations from the label cache (``label_cache``: a SQLite path, or None)."""
-    from .label_cache import CachedLabeller, LabelCache
+    from .labels.cache import CachedLabeller, LabelCache
 
     labels = CachedLabeller(pool, LabelCache(label_cache) if label_cache else None)
     labels.add_assets(topology, *table.assets())

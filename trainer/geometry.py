@@ -91,6 +91,15 @@ class SDFGrid:
         return d + outside
 
 
+@dataclass
+class ObjectGeometry:
+    """What DeepSim knows about one rigid object: its surface sample and SDF grid (canonical frame)."""
+
+    name: str
+    points: torch.Tensor  # (P, 3)
+    sdf: SDFGrid
+
+
 # ----------------------------------------------------------------------------------- points to a hand mesh
 
 

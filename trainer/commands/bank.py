@@ -86,8 +86,8 @@ def run(args) -> int:
     from ..batches import ObjectTable
     from ..deepsim.bank import build_bank
     from ..hand import load_hand
-    from ..pool import PoolError
-    from ..refine.noise import Noise
+    from ..labels.pool import PoolError
+    from ..deepsim.noise import Noise
 
     m = _manifest(args)
     try:
@@ -101,7 +101,7 @@ def run(args) -> int:
     with open_pool(args) as pool:
         labels = pool
         if args.label_cache:
-            from ..label_cache import CachedLabeller, LabelCache
+            from ..labels.cache import CachedLabeller, LabelCache
 
             labels = CachedLabeller(pool, LabelCache(args.label_cache))
         if args.local_workers:

@@ -34,7 +34,7 @@ def add_transport_args(p: argparse.ArgumentParser, local: bool = True, required:
     if local:
         g.add_argument("--local-workers", type=int, metavar="N",
                        help="start N simworker processes on this machine, connected to this process")
-        from ..audit import DEFAULT_FRACTION
+        from ..labels.audit import DEFAULT_FRACTION
 
         p.add_argument("--audit-fraction", type=float, default=DEFAULT_FRACTION, metavar="F",
                        help="share of the labels simulated again on another worker to check the workers "
@@ -61,7 +61,7 @@ def check_transport(args) -> None:
 
 
 def pool_options(args, **over):
-    from ..pool import PoolOptions
+    from ..labels.pool import PoolOptions
 
     return PoolOptions(namespace=args.namespace, connect=args.connect or [], zenoh_config=args.zenoh_config,
                        local_workers=args.local_workers or 0, connect_timeout_s=args.connect_timeout,
@@ -71,7 +71,7 @@ def pool_options(args, **over):
 
 def open_pool(args, **over):
     """A SimPool from the transport options, after checking them."""
-    from ..pool import SimPool
+    from ..labels.pool import SimPool
 
     check_transport(args)
     return SimPool(pool_options(args, **over))

@@ -35,7 +35,7 @@ def _env_int(name: str, default: int) -> int:
 
 def run(args) -> int:
     from ..demo import run_demo
-    from ..pool import PoolError
+    from ..labels.pool import PoolError
 
     if args.scale <= 0:
         raise CliError(f"--scale must be positive, got {args.scale:g}")

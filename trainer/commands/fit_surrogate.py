@@ -34,7 +34,7 @@ def run(args) -> int:
     import torch
 
     from ..deepsim.fit import card_lines, card_markdown, fit_on_bank, save_surrogate
-    from ..pool import PoolError
+    from ..labels.pool import PoolError
 
     if args.steps < 1 or args.batch < 1:
         raise CliError("--steps and --batch must be at least 1")

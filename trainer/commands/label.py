@@ -33,7 +33,7 @@ def run(args) -> int:
     from simworker.configs import ConfigFileError, load_configs
     from simworker.results import save_results
 
-    from ..pool import PoolError
+    from ..labels.pool import PoolError
 
     profile = get_profile(args.profile)
     try:

@@ -13,7 +13,7 @@ from .common import CliError, add_parser, add_transport_args, check_transport, o
 
 
 def register(sub) -> None:
-    from ..refine.search import MOVES, SearchOptions
+    from ..refine.options import MOVES, SearchOptions
 
     d = SearchOptions()
     p = add_parser(sub, "refine", "make predictions more stable by searching their poses through the simulator",
@@ -72,7 +72,7 @@ def register(sub) -> None:
 
 
 def _moves(args) -> str:
-    from ..refine.search import SearchOptions
+    from ..refine.options import SearchOptions
 
     if args.search_hand and args.moves not in (None, "object+root"):
         raise CliError(f"--search-hand is --moves object+root; it contradicts --moves {args.moves}")
@@ -80,7 +80,7 @@ def _moves(args) -> str:
 
 
 def _options(args, profile: str):
-    from ..refine.search import SearchOptions
+    from ..refine.options import SearchOptions
 
     try:
         return SearchOptions(budget=args.budget, moves=_moves(args), rounds=args.rounds, elite=args.elite,
@@ -96,7 +96,8 @@ def _driving_profile(args, pred) -> str:
     any rigid-part profile of the two needs."""
     from protocol import DEFAULT_PROFILE_NAME
 
-    from ..refine.search import SearchOptions, needs_rest_pose
+    from ..refine.options import SearchOptions
+    from ..refine.search import needs_rest_pose
 
     has_rest = "hand_rest_verts" in pred
     profile = args.profile
@@ -113,7 +114,7 @@ def _hand_and_surrogate(args, pred, opts):
     """The hand model finger moves go through (None without them) and the surrogate (None without one),
     each checked against the predictions before any worker starts."""
     from ..predictions import topology
-    from ..refine.search import hand_for_fingers
+    from ..refine.run import hand_for_fingers
     from ..deepsim.surrogates import SurrogateError, load_surrogate
 
     hand = surrogate = None
@@ -146,9 +147,10 @@ def _outputs(args) -> tuple[Path, Path, Path]:
 def run(args) -> int:
     from tqdm import tqdm
 
-    from ..pool import PoolError
+    from ..labels.pool import PoolError
     from ..predictions import PredictionsError, data_kind, load_predictions, object_table
-    from ..refine.search import SearchOptions, format_summary, refine_predictions, save_refined
+    from ..refine.options import SearchOptions
+    from ..refine.run import format_summary, refine_predictions, save_refined
 
     check_transport(args)
     _options(args, SearchOptions.profile)  # the options' own checks first, before reading anything
@@ -170,7 +172,7 @@ def run(args) -> int:
     with open_pool(args) as pool:
         labels = pool
         if args.label_cache:
-            from ..label_cache import CachedLabeller, LabelCache
+            from ..labels.cache import CachedLabeller, LabelCache
 
             labels = CachedLabeller(pool, LabelCache(args.label_cache))
         if args.local_workers:  # spread the work over all of them, not over the first one up

@@ -80,7 +80,7 @@ def format_status(prefix: str, workers: list[dict], clients: list[dict], runs: l
 
 
 def format_audit(client_id: str, a: dict) -> str:
-    """A pool client's audit (trainer/audit.py): the pairs compared and how they agreed, the disagreements,
+    """A pool client's audit (trainer/labels/audit.py): the pairs compared and how they agreed, the disagreements,
     the extra simulations, and a line per quarantined worker."""
     mm = lambda m: "-" if m is None else f"{1e3 * m:.3f}"  # noqa: E731
     side = "-" if a.get("same_side_fraction") is None else f"{100 * a['same_side_fraction']:.2f}%"

@@ -54,7 +54,7 @@ def run(args) -> int:
     from ..data.synth import generate
     from ..device import torch_threads
     from ..hand import load_hand
-    from ..pool import PoolError
+    from ..labels.pool import PoolError
 
     hand = load_hand("procedural")
     t0 = time.perf_counter()

@@ -32,9 +32,10 @@ import torch
 
 from protocol import STATUS_OK, SimProfile
 
-from ..algorithm import perturb, step_generator
+from ..randomness import perturb, step_generator
 from ..device import torch_threads
 from ..hand.lbs import axis_angle_to_matrix
+from ..labels.jobs import stable_flags
 
 GROUPS = ("gt", "noisy", "noisy_wide", "perturbed")
 WIDE_NOISE_RANGE = (0.5, 2.0)
@@ -81,8 +82,8 @@ class BankRows:
         return len(self.rot)
 
     def config(self, idx=None):
-        """The rows ``idx`` as a refinement :class:`~trainer.refine.Config` of tensors."""
-        from ..refine import Config
+        """The rows ``idx`` as a refinement :class:`~trainer.labels.jobs.Config` of tensors."""
+        from ..labels.jobs import Config
 
         idx = slice(None) if idx is None else idx
         t = lambda a: torch.as_tensor(a[idx])  # noqa: E731
@@ -107,19 +108,9 @@ class BankRows:
             return cls(*(d[f.name] for f in fields(cls)))
 
 
-def grasp_arrays(gen, indices, names: list[str]) -> dict[str, np.ndarray]:
-    """Ground-truth grasps ``indices`` of a SynthGenerator as arrays (camera frame)."""
-    scenes = [gen.scene(int(i)) for i in indices]
-    return {"pose": np.stack([s.pose for s in scenes]), "betas": np.stack([s.betas for s in scenes]),
-            "trans": np.stack([s.trans for s in scenes]),
-            "obj_index": np.array([names.index(s.obj.name) for s in scenes]),
-            "obj_rot": np.stack([s.obj_rot for s in scenes]), "obj_trans": np.stack([s.obj_trans for s in scenes]),
-            "grasp": np.asarray(indices)}
-
-
 def chunk_configs(hand, g: dict[str, np.ndarray], spec: BankSpec, noise, seed: int, chunk: int):
     """Every row of one chunk: (Config, group, grasp, noise_scale), drawn from (seed, chunk) alone."""
-    from ..refine import Config
+    from ..labels.jobs import Config
 
     n = len(g["pose"])
     t = lambda a: torch.tensor(a, dtype=torch.float32)  # noqa: E731
@@ -161,7 +152,7 @@ def _scale_noise(base, noisy, k: torch.Tensor):
     its axis-angle, the translations linearly (the noise is Gaussian in these coordinates)."""
     from scipy.spatial.transform import Rotation
 
-    from ..refine import Config
+    from ..labels.jobs import Config
 
     def log(m: torch.Tensor) -> torch.Tensor:
         return torch.tensor(Rotation.from_matrix(m.double().numpy()).as_rotvec(), dtype=m.dtype)
@@ -185,7 +176,7 @@ def rows_of(cfg, group, grasp, scale, results) -> BankRows:
     return BankRows(cfg.rot.numpy(), cfg.betas.numpy(), cfg.trans.numpy(), cfg.obj_rot.numpy(), cfg.obj_trans.numpy(),
                     cfg.obj_index.numpy(), group.astype(np.int8), grasp.astype(np.int32), scale.astype(np.float32), ok,
                     np.array([r.displacement_m if k else np.nan for r, k in zip(results, ok)]),
-                    np.array([bool(r.stable) and k for r, k in zip(results, ok)]),
+                    stable_flags(results),
                     np.array([bool(r.contact) and k for r, k in zip(results, ok)]),
                     np.array([r.penetration_m if k else np.nan for r, k in zip(results, ok)]),
                     np.stack([np.asarray(r.final_trans, float) if k else nan3 for r, k in zip(results, ok)]),
@@ -206,7 +197,7 @@ def build_bank(out: Path, labels, hand, table, noise, profile: SimProfile, num_g
     todo = [c for c, p in enumerate(paths) if not p.is_file()]
     if not todo:
         return paths
-    from ..refine import submit_configs
+    from ..labels.jobs import submit_configs
 
     paths[0].parent.mkdir(parents=True, exist_ok=True)
     objects, topology = table.assets(), hand.topology()
@@ -263,6 +254,7 @@ def _grasps_job(hand_args: tuple, names: list[str], seed: int, indices) -> dict[
     the numpy views the caller holds (its topology's arrays)."""
     from ..data.synth import SynthGenerator
     from ..hand import load_hand
+    from ..labels.jobs import grasp_arrays
 
     torch.set_num_threads(1)
     key = (hand_args, tuple(names), seed)

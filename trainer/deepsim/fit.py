@@ -24,8 +24,8 @@ import torch
 
 from protocol import STATUS_OK
 
-from ..models.deepsim import SD_CLAMP_M, SimTargets
-from ..models.surrogate import STABLE_THRESHOLD_M
+from .models import SD_CLAMP_M, SimTargets, approximation_error_m
+from .nearfield import STABLE_THRESHOLD_M
 
 
 def bank_features(rows, hand, features, batch: int = 256, dtype=torch.float16, progress=None) -> torch.Tensor:
@@ -63,7 +63,7 @@ def scores(pred_sd_m: np.ndarray, sd_m: np.ndarray, threshold_m: float = STABLE_
     stable, pred_stable = s < threshold_m, p < threshold_m
     tpr = float((pred_stable & stable).sum() / max(1, stable.sum()))
     tnr = float((~pred_stable & ~stable).sum() / max(1, (~stable).sum()))
-    return {"n": int(ok.sum()), "AE_mm": 1e3 * float(np.abs(p - s).mean()),
+    return {"n": int(ok.sum()), "AE_mm": 1e3 * approximation_error_m(p, s),
             "AE_aggregate_mm": 1e3 * abs(float(p.mean()) - float(s.mean())),
             "balanced_acc_pct": 50 * (tpr + tnr), "auc": roc_auc(-p, stable), "stable_pct": 100 * float(stable.mean())}
 
@@ -170,7 +170,7 @@ def jittered(cfg, gen: torch.Generator, what: str):
     """``cfg`` (a refinement Config) with the object (``what`` = "object") or the whole hand about its
     root ("hand") moved by N(0, JITTER_TRANS_M) per axis and turned by N(0, JITTER_ROT_RAD) per axis."""
     from ..hand.lbs import axis_angle_to_matrix
-    from ..refine import Config
+    from ..labels.jobs import Config
 
     b = len(cfg)
     d_rot = axis_angle_to_matrix(torch.randn(b, 3, generator=gen) * JITTER_ROT_RAD)
@@ -195,7 +195,7 @@ def floor_figures(sd: np.ndarray, jit: np.ndarray, threshold_m: float) -> dict:
 def measure_floor(labels, hand, table, rows, profile, jitters: int, seed: int = 0) -> dict:
     """:func:`floor_figures` of ``rows`` (BankRows with labels), each simulated again ``jitters`` times with
     the object jittered, through ``labels`` (a pool or label service)."""
-    from ..refine import submit_configs
+    from ..labels.jobs import submit_configs
 
     cfg, gen = rows.config(), torch.Generator().manual_seed(seed)
     moved = [jittered(cfg, gen, "object") for _ in range(jitters)]
@@ -239,7 +239,7 @@ def fit_on_bank(folder: Path, variant: str = "point", steps: int = 2000, batch: 
 
     from ..batches import ObjectTable
     from ..hand import load_hand
-    from ..models.surrogate import K_HAND, K_OBJ, NearFieldFeatures, make_surrogate
+    from .nearfield import K_HAND, K_OBJ, NearFieldFeatures, make_surrogate
     from .bank import BankManifest, load_bank
     from .surrogates import topology_key
 

@@ -32,7 +32,7 @@ import torch
 from torch import nn
 
 from ..geometry import SDFGrid
-from ..models.deepsim import ObjectGeometry
+from .models import ObjectGeometry
 from .surrogates import Surrogate, SurrogateError, load_surrogate, topology_key
 
 DEFAULT_SDF_RESOLUTION = 48  # the grid the shipped surrogate was trained with (its card says so too)
@@ -94,7 +94,7 @@ class Stability(nn.Module):
         if got != {(want,) * 3}:
             raise SurrogateError(f"surrogate {self.surrogate.name}: trained with SDF grids of {want}^3, "
                                  f"these objects have {sorted(got)}: object_from_mesh(..., sdf_resolution={want})")
-        from ..models.surrogate import NearFieldFeatures
+        from .nearfield import NearFieldFeatures
 
         self.features = NearFieldFeatures(list(objects), torch.as_tensor(faces), len(parts))
         self.model = self.surrogate.model
@@ -156,8 +156,56 @@ class StabilityLoss(Stability):
         return sd[keep].mean()
 
 
+# ------------------------------------------------------------------------------------------ what the trainers share
+
+
+def predicted_sd(model: nn.Module, features, verts, root, obj_rot, obj_trans, obj_index) -> torch.Tensor:
+    """(B,) DeepSim's SD of configurations, differentiable to them, DeepSim's weights held: what
+    Algorithm 1's stability term and the refinement benchmark's are made of."""
+    with frozen(model):
+        return model.predict_sd(features(verts, root, obj_rot, obj_trans, obj_index))
+
+
+def pose_gradient_norms(model: nn.Module, features, verts, root, obj_rot, obj_trans, obj_index) -> torch.Tensor:
+    """(B,) |d SD_hat / d (object position, body-frame rotation tangent)| per sample, the hand held: the
+    same six variables as the simulator's finite-difference gradient (``simworker.run.fd_gradient``:
+    position, then the free joint's body-frame rotation), so the two norms compare (the paper's Figure 4b)."""
+    trans = obj_trans.detach().requires_grad_(True)
+    omega = torch.zeros_like(trans, requires_grad=True)
+    zero = torch.zeros_like(omega[:, 0])
+    skew = torch.stack([torch.stack([zero, -omega[:, 2], omega[:, 1]], -1),
+                        torch.stack([omega[:, 2], zero, -omega[:, 0]], -1),
+                        torch.stack([-omega[:, 1], omega[:, 0], zero], -1)], 1)
+    rot = obj_rot.detach() @ (torch.eye(3, dtype=skew.dtype, device=skew.device) + skew)  # R exp([w]x) to first order
+    sd = predicted_sd(model, features, verts.detach(), root.detach(), rot, trans, obj_index)
+    g_t, g_w = torch.autograd.grad(sd.sum(), [trans, omega])
+    return torch.cat([g_t, g_w], dim=1).norm(dim=1)
+
+
+def fd_surrogate(grad_obj: list, obj_rot: torch.Tensor, obj_trans: torch.Tensor, cap: float | None = None):
+    """The finite-difference ablation: the simulator's gradient of SD with respect to the initial object
+    position and body-frame rotation (``grad_obj``: per sample a (6,) array, None where there is none)
+    applied through a surrogate whose gradient it is: ``g_t . t + g_w . w`` with ``w`` the tangent of the
+    rotation at the current one. Returns (surrogate (B,), the gradients' norms (B,) float64, which rows
+    have one (B,) bool, how many were clipped to ``cap``). The norms are taken in float64: FD gradients
+    can overflow float32; with ``cap`` each is scaled to at most that norm (unclipped FD turned the
+    refiner's weights to NaN)."""
+    raw = np.stack([g if g is not None else np.full(6, np.nan) for g in grad_obj]).astype(np.float64)
+    norm = np.linalg.norm(raw, axis=1)
+    finite = np.isfinite(norm)
+    scale = np.ones_like(norm) if cap is None else np.minimum(1.0, cap / np.maximum(norm, 1e-300))
+    with np.errstate(invalid="ignore"):  # inf * 0 in the rows np.where drops
+        g = torch.tensor(np.where(finite[:, None], raw * scale[:, None], 0.0), dtype=obj_trans.dtype,
+                         device=obj_trans.device)
+    m = obj_rot.detach().transpose(1, 2) @ obj_rot  # the identity now; its tangent is the local rotation
+    omega = 0.5 * torch.stack([m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]], dim=1)
+    clipped = 0 if cap is None else int((finite & (norm > cap)).sum())
+    return (g[:, :3] * obj_trans).sum(1) + (g[:, 3:] * omega).sum(1), norm, finite, clipped
+
+
 def _numpy(x) -> np.ndarray:
     return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
 
 
-__all__ = ["Stability", "StabilityLoss", "frozen", "object_from_mesh", "stability_mask", "topology_key"]
+__all__ = ["Stability", "StabilityLoss", "fd_surrogate", "frozen", "object_from_mesh", "pose_gradient_norms", "predicted_sd",
+           "stability_mask", "topology_key"]

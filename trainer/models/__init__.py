@@ -1,1 +1,1 @@
-"""Networks: the base pose network, the IK network and DeepSim (with its variants)."""
+"""Networks: the base pose network and the IK network (DeepSim and its surrogates: trainer.deepsim)."""

@@ -82,8 +82,8 @@ class Surrogate:
     def features(self, table, hand_faces: np.ndarray, n_verts: int):
         """The near-field features for ``table``'s objects (an ObjectTable), at the SDF resolution the
         surrogate was trained with; built once per table."""
-        from ...models.deepsim import ObjectGeometry
-        from ...models.surrogate import NearFieldFeatures
+        from ..models import ObjectGeometry
+        from ..nearfield import NearFieldFeatures
 
         key = id(table)
         if key not in self._features:
@@ -117,7 +117,7 @@ class Surrogate:
 
 def load_surrogate(name_or_path: str | Path) -> Surrogate:
     """A surrogate by name (``default``) or checkpoint file; SurrogateError names what is wrong."""
-    from ...models.surrogate import make_surrogate
+    from ..nearfield import make_surrogate
 
     path = surrogate_path(name_or_path)
     if not path.is_file():

@@ -4,7 +4,7 @@ minutes in CoACD (about 130 CPU-seconds for the 21 objects, most of it the pitch
 The folder is laid out like a worker's decomposition cache (``coacd/<key>.npz``, the key hashing the
 mesh, the decomposition parameters and the CoACD version; see :mod:`simworker.decompose`), so an entry
 is used only when all three match; otherwise the worker computes and caches its own. The pool serves
-these to workers that ask for a decomposition by key (:meth:`trainer.pool.SimPool`), after the
+these to workers that ask for a decomposition by key (:meth:`trainer.labels.pool.SimPool`), after the
 machine's own cache. Regenerate with ``python -m trainer.objects.decompositions`` after a change to the
 library, the profile's decomposition parameters or the CoACD version.
 """

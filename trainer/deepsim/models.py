@@ -22,11 +22,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..geometry import SDFGrid, matrix_to_rot6d, points_to_mesh_signed_distance, vertex_faces
+from ..geometry import ObjectGeometry, matrix_to_rot6d, points_to_mesh_signed_distance, vertex_faces
 
 SD_CLAMP_M = 0.2
 # Features are metres; scale them to O(1) for the MLP, and clip distances to the near field.
@@ -36,15 +37,6 @@ DISTANCE_SCALE = 20.0
 HIDDEN = [1024, 1024, 1024, 512, 256, 128]
 # mlp_s's output is softplus(beta x) / beta: positive, smooth, and within 0.07 mm of x above 5 cm (1/m)
 SD_SOFTPLUS_BETA = 100.0
-
-
-@dataclass
-class ObjectGeometry:
-    """What DeepSim knows about one rigid object: its surface sample and SDF grid (canonical frame)."""
-
-    name: str
-    points: torch.Tensor  # (P, 3)
-    sdf: SDFGrid
 
 
 def feature_dim(n_hand_verts: int, n_obj_points: int = 1000) -> int:
@@ -313,6 +305,10 @@ def make_deepsim(variant: str, in_dim: int, hidden=HIDDEN) -> DeepSimBase:
         raise ValueError(f"unknown DeepSim variant {variant!r}; known: {', '.join(VARIANTS)}") from None
 
 
-def approximation_error_m(pred_sd: torch.Tensor, sd: torch.Tensor) -> float:
-    """The paper's AE: mean |predicted SD - simulated SD|, the target clamped as in training."""
-    return float((pred_sd - sd.clamp(max=SD_CLAMP_M)).abs().mean())
+def approximation_error_m(pred_sd, sd) -> float:
+    """The paper's AE, per sample: mean |predicted SD - simulated SD| (m), the target clamped at
+    SD_CLAMP_M as in training; targets that are NaN (no label) are left out. Tensors or arrays."""
+    p = np.asarray(pred_sd.detach().cpu() if isinstance(pred_sd, torch.Tensor) else pred_sd, np.float64)
+    t = np.asarray(sd.detach().cpu() if isinstance(sd, torch.Tensor) else sd, np.float64)
+    ok = np.isfinite(t)
+    return float(np.abs(p[ok] - np.minimum(t[ok], SD_CLAMP_M)).mean()) if ok.any() else float("nan")

@@ -11,7 +11,7 @@ import torch
 from ..batches import ObjectTable
 from ..hand.lbs import axis_angle_to_matrix
 from ..losses import symmetric_corner_error
-from .configs import Config
+from ..labels.jobs import Config
 
 # ------------------------------------------------------------------------------------------ noise
 

@@ -20,9 +20,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .configs import Config
-from .refiner import _RefineBatch, posed, refine, refiner_inputs, refiner_update, training_batch
-from .search import Rows, SearchOptions, Simulator, cem
+from trainer.labels.jobs import Config
+from benchmarks.refinement.refiner import RefinerBatch, posed, refine, refiner_inputs, refiner_update, training_batch
+from trainer.refine.search import Rows, Simulator, cem
+from trainer.refine.options import SearchOptions
 
 
 @dataclass
@@ -132,7 +133,7 @@ def joint(r, start: int, steps: int, on_row=None) -> list[dict]:
     history = []
     for step in range(start, start + steps):
         idx, gt, noisy = training_batch(r, step)
-        batch = _RefineBatch(idx, gt, noisy, refiner_inputs(r, noisy))
+        batch = RefinerBatch(idx, gt, noisy, refiner_inputs(r, noisy))
         step_searches(r, step, noisy, batch.inputs, last=step == start + steps - 1)
         row = {"step": step, **refiner_update(r, batch, None, extra=lambda: distill_loss(r, step))}  # noqa: B023
         history.append(row)

@@ -15,12 +15,12 @@ import torch
 
 from protocol import STATUS_OK, SimProfile
 
-from ..batches import ObjectTable
-from ..checkpoint_io import load_checkpoint_file
-from ..models.deepsim import DeepSimFeatures
-from .configs import Config, GraspSet, make_grasps, simulate_configs
-from .noise import Noise, calibrate, errors_cm
-from .refiner import RefineConfig, RefineRun, build_refine_run, joint, posed, refine, warm_up
+from trainer.batches import ObjectTable
+from trainer.checkpoint_io import load_checkpoint_file
+from trainer.deepsim.models import SD_CLAMP_M, DeepSimFeatures, approximation_error_m
+from trainer.labels.jobs import Config, GraspSet, make_grasps, simulate_configs
+from trainer.deepsim.noise import Noise, calibrate, errors_cm
+from benchmarks.refinement.refiner import RefineConfig, RefineRun, build_refine_run, joint, posed, refine, warm_up
 
 # ------------------------------------------------------------------------------------------ evaluation
 
@@ -51,8 +51,8 @@ def evaluate_configs(hand, table: ObjectTable, pred: Config, gt: Config, labels,
         with torch.no_grad():
             f = features(out.verts, out.joints[:, 0], pred.obj_rot, pred.obj_trans, pred.obj_index)
             sd_hat = deepsim.predict_sd(f).numpy()
-        sim = np.minimum(arrays["displacement"][ok], 0.2)
-        m["AE_mm"] = 1e3 * float(np.abs(sd_hat[ok] - sim).mean())  # per sample: what DeepSim is judged by
+        sim = np.minimum(arrays["displacement"][ok], SD_CLAMP_M)
+        m["AE_mm"] = 1e3 * approximation_error_m(sd_hat[ok], sim)  # per sample: what DeepSim is judged by
         # |mean predicted - mean simulated|: what the paper's 2.70 mm most likely is (docs/deepsim_learning.md)
         m["AE_aggregate_mm"] = 1e3 * abs(float(sd_hat[ok].mean()) - float(sim.mean()))
     return {**m, "stable": (arrays["stable"] & ok), "sd_m": sd}
@@ -145,7 +145,7 @@ def prepare(out: Path, labels, train_num: int, test_num: int, seed: int, objects
             train_profile: SimProfile, eval_profile: SimProfile, say=print, sdf_resolution: int = 48,
             targets: tuple[float, float] = (PAPER_MJE_CM, PAPER_SMCE_CM)) -> Setup:
     """Grasp sets (made once, then read from ``out``), the noise calibrated on the held-out set."""
-    from ..hand import load_hand
+    from trainer.hand import load_hand
 
     hand = load_hand("procedural")
     out.mkdir(parents=True, exist_ok=True)
@@ -223,8 +223,7 @@ def deepsim_ae_mm(r: RefineRun, cfg: Config, sd_m: np.ndarray) -> float:
     with torch.no_grad():
         verts, root, _ = posed(r, cfg)
         sd_hat = r.deepsim.predict_sd(r.features(verts, root, cfg.obj_rot, cfg.obj_trans, cfg.obj_index)).numpy()
-    ok = np.isfinite(sd_m)
-    return 1e3 * float(np.abs(sd_hat[ok] - np.minimum(sd_m[ok], 0.2)).mean())
+    return 1e3 * approximation_error_m(sd_hat, sd_m)
 
 
 def run_arm(setup: Setup, rc: RefineConfig, warm: dict | None, say=print) -> RefineRun:
@@ -237,7 +236,7 @@ def run_arm(setup: Setup, rc: RefineConfig, warm: dict | None, say=print) -> Ref
             r.replay.load_state_dict(warm["replay"])
     t0 = time.perf_counter()
     if rc.arm == "distill":
-        from .distill import joint as distill_joint
+        from benchmarks.refinement.distill import joint as distill_joint
 
         r.history = distill_joint(r, rc.warmup_steps, rc.joint_steps)
     else:
@@ -281,7 +280,7 @@ def two_arm_table(out: Path, labels, say=print, train_num: int = 300, test_num: 
     w/o DeepSim and with DeepSim (MLP+S), one seed, and McNemar's test; returns the rows and the test."""
     from protocol import get_profile
 
-    from ..data.synth import DEFAULT_OBJECTS
+    from trainer.data.synth import DEFAULT_OBJECTS
 
     setup = prepare(out, labels, train_num, test_num, seed, DEFAULT_OBJECTS, get_profile("deepsimho-v1-fast"),
                     get_profile("deepsimho-v1"), say)

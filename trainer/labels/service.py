@@ -3,7 +3,7 @@
 For another training codebase (its own PyTorch loop, its own hand model) that wants DeepSimHO's labels
 without this trainer::
 
-    from trainer.service import LabelService
+    from trainer.labels.service import LabelService
 
     with LabelService(local_workers=2) as service:         # or LabelService(connect=["tcp/router:7447"])
         labels = service.label(hand_verts, hand_faces, hand_parts, obj_verts, obj_faces, obj_rot, obj_trans)
@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from protocol import DEFAULT_NAMESPACE, DEFAULT_PROFILE_NAME, HandTopology, ObjectMesh, SimJob, SimResult, get_profile
+from protocol import DEFAULT_NAMESPACE, DEFAULT_PROFILE_NAME, HandTopology, ObjectMesh, SimResult, get_profile
 
 
 def as_array(x, name: str, shape: tuple, dtype=np.float64) -> np.ndarray:
@@ -107,12 +107,12 @@ class LabelService:
     """A client of the simulation pool: local worker processes (``local_workers=N``, no router needed)
     or the workers behind a Zenoh router (``connect=[endpoint, ...]``). ``label_cache``: a SQLite file
     that answers configurations seen before without simulating them again. ``pool_options``: further
-    ``trainer.pool.PoolOptions`` fields (``batch_size``, ``query_timeout_s``, ...)."""
+    ``trainer.labels.pool.PoolOptions`` fields (``batch_size``, ``query_timeout_s``, ...)."""
 
     def __init__(self, local_workers: int = 0, connect: Sequence[str] = (), *, namespace: str = DEFAULT_NAMESPACE,
                  zenoh_config: str | None = None, profile: str = DEFAULT_PROFILE_NAME,
                  label_cache: str | Path | None = None, **pool_options):
-        from .label_cache import CachedLabeller, LabelCache
+        from .cache import CachedLabeller, LabelCache
         from .pool import PoolOptions, SimPool
 
         if not local_workers and not connect:
@@ -143,8 +143,10 @@ class LabelService:
         gravity = None if gravity_mps2 is None else as_array(gravity_mps2, "gravity_mps2", (3,))
         self._labels.add_assets(topology, mesh)
         call = next(self._calls)
-        jobs = [SimJob.of(f"{call}-{i}", hand_verts=verts[i], hand=topology, obj=mesh, obj_rot=rot[i],
-                          obj_trans=trans[i], profile=self.profile, gravity_mps2=gravity) for i in range(n)]
+        from .jobs import jobs_of  # (torch, which the rest of this module does without)
+
+        jobs = jobs_of([f"{call}-{i}" for i in range(n)], verts, topology, mesh, rot, trans, self.profile,
+                       gravity_mps2=gravity)
         return LabelsFuture(self._labels.submit_many(jobs), self.profile)
 
     def label(self, hand_verts, hand_faces, hand_parts, obj_verts, obj_faces, obj_rot, obj_trans,
@@ -156,7 +158,7 @@ class LabelService:
     @property
     def labeller(self):
         """What the service labels through (its pool behind its label cache): ``submit_many`` and
-        ``add_assets`` of SimJobs, for code that builds its own jobs (``trainer.refine.search.refine_predictions``
+        ``add_assets`` of SimJobs, for code that builds its own jobs (``trainer.refine.refine_predictions``
         takes the service itself)."""
         return self._labels
 

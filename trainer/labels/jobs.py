@@ -1,6 +1,6 @@
-"""The refinement's data: ground-truth grasps (:class:`GraspSet`, made by the synthetic generator and
-simulated) and batches of hand-object configurations as tensors (:class:`Config`), sent to the
-simulator by :func:`submit_configs`.
+"""Jobs from poses: ground-truth grasps (:class:`GraspSet`, made by the synthetic generator and
+simulated), batches of hand-object configurations as tensors (:class:`Config`), sent to the simulator by
+:func:`submit_configs`, and what the results say (:func:`stable_flags`, :func:`capped_sd_m`).
 
 Frames: the camera frame (OpenCV, gravity +y), metres, radians.
 """
@@ -55,6 +55,19 @@ class GraspSet:
             return cls([str(n) for n in d["names"]], *(d[f.name] for f in fields(cls) if f.name != "names"))
 
 
+def scene_arrays(scenes, names: list[str]) -> dict[str, np.ndarray]:
+    """Ground-truth grasps (scenes of a SynthGenerator) as arrays, camera frame; ``obj_index`` into ``names``."""
+    return {"pose": np.stack([s.pose for s in scenes]), "betas": np.stack([s.betas for s in scenes]),
+            "trans": np.stack([s.trans for s in scenes]),
+            "obj_index": np.array([names.index(s.obj.name) for s in scenes]),
+            "obj_rot": np.stack([s.obj_rot for s in scenes]), "obj_trans": np.stack([s.obj_trans for s in scenes])}
+
+
+def grasp_arrays(gen, indices, names: list[str]) -> dict[str, np.ndarray]:
+    """Ground-truth grasps ``indices`` of a SynthGenerator as arrays, with their indices (``grasp``)."""
+    return {**scene_arrays([gen.scene(int(i)) for i in indices], names), "grasp": np.asarray(indices)}
+
+
 def make_grasps(num: int, seed: int, objects: list[str], hand, labels, profile: SimProfile, progress=None) -> GraspSet:
     """``num`` grasps of the synthetic generator (seed ``seed``: the same grasps every time), their
     ground truth simulated through ``labels`` (a pool or a CachedLabeller) with ``profile``."""
@@ -67,18 +80,31 @@ def make_grasps(num: int, seed: int, objects: list[str], hand, labels, profile: 
         if progress:
             progress(1)
     names = sorted({s.obj.name for s in scenes})
-    table = {n: i for i, n in enumerate(names)}
-    g = GraspSet(names, np.stack([s.pose for s in scenes]), np.stack([s.betas for s in scenes]),
-                 np.stack([s.trans for s in scenes]), np.array([table[s.obj.name] for s in scenes]),
-                 np.stack([s.obj_rot for s in scenes]), np.stack([s.obj_trans for s in scenes]), np.zeros(num),
+    a = scene_arrays(scenes, names)
+    g = GraspSet(names, a["pose"], a["betas"], a["trans"], a["obj_index"], a["obj_rot"], a["obj_trans"], np.zeros(num),
                  np.zeros(num, bool))
     objs = {s.obj.name: s.obj for s in scenes}
     cfg = Config.of_grasps(g, hand)
     results = simulate_configs(labels, cfg, [objs[n].as_asset() for n in names], hand.topology(), profile, "gt",
                                hand=hand)
     g.gt_sd_m = np.array([r.displacement_m if r.status == STATUS_OK else np.nan for r in results])
-    g.gt_stable = np.array([r.status == STATUS_OK and bool(r.stable) for r in results])
+    g.gt_stable = stable_flags(results)
     return g
+
+
+# ------------------------------------------------------------------------------------------ results
+
+
+def stable_flags(results) -> np.ndarray:
+    """(N,) whether each result is a successful simulation that ended stable."""
+    return np.array([r.status == STATUS_OK and bool(r.stable) for r in results], bool)
+
+
+def capped_sd_m(results, profile: SimProfile) -> np.ndarray:
+    """(N,) each result's SD (m) capped at the profile's free fall, a failed simulation at the cap: what a
+    search's objective and the refinement's probes count."""
+    cap = profile.sd_cap_m
+    return np.array([min(r.displacement_m, cap) if r.status == STATUS_OK else cap for r in results], float)
 
 
 # ------------------------------------------------------------------------------------------ configurations
@@ -133,8 +159,20 @@ def submit_configs(labels, cfg: Config, objects: list, topology, profile: SimPro
         with torch.no_grad():
             verts = hand(cfg.rot, cfg.betas, cfg.trans).verts
     labels.add_assets(topology, *objects)
-    jobs = [SimJob.of(f"{tag}-{i}", hand_verts=verts[i].double().numpy(), hand=topology,
-                      obj=objects[int(cfg.obj_index[i])].hash, obj_rot=cfg.obj_rot[i].double().numpy(),
-                      obj_trans=cfg.obj_trans[i].double().numpy(), profile=profile, gradient=gradient)
-            for i in range(len(cfg))]
+    jobs = jobs_of([f"{tag}-{i}" for i in range(len(cfg))], verts, topology,
+                   [objects[int(k)].hash for k in cfg.obj_index], cfg.obj_rot, cfg.obj_trans, profile, gradient)
     return labels.submit_many(jobs)
+
+
+def jobs_of(ids: list[str], hand_verts, hand, obj, obj_rot, obj_trans, profile, gradient=False, **kw) -> list[SimJob]:
+    """SimJobs of a batch of configurations: ``ids`` (N,), hand vertices (N, V, 3), the hand topology (or
+    its hash), the object (one mesh or hash for all, or N of them), its pose (N, 3, 3) and (N, 3), camera
+    frame, metres (tensors on any device or arrays, sent as float64); ``gradient`` one flag or N."""
+    f64 = lambda a: (a.detach().double().cpu().numpy() if isinstance(a, torch.Tensor)  # noqa: E731
+                     else np.asarray(a, np.float64))
+    verts, rot, trans = f64(hand_verts), f64(obj_rot), f64(obj_trans)
+    n = len(ids)
+    objs = obj if isinstance(obj, (list, tuple, np.ndarray)) else [obj] * n
+    grads = gradient if isinstance(gradient, (list, tuple, np.ndarray)) else [gradient] * n
+    return [SimJob.of(ids[k], hand_verts=verts[k], hand=hand, obj=objs[k], obj_rot=rot[k], obj_trans=trans[k],
+                      profile=profile, gradient=bool(grads[k]), **kw) for k in range(n)]

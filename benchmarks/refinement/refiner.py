@@ -18,26 +18,27 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from protocol import STATUS_OK, SimJob, SimProfile
+from protocol import STATUS_OK, SimProfile
 
-from ..algorithm import (
+from trainer.algorithm import (
     Pending,
     TrainState,
+    DeepSimLearner,
     deepsim_update,
     group_labels,
     perturb,
     simulated_features,
-    stability_mask,
     step_generator,
 )
-from ..batches import ObjectTable
-from ..geometry import matrix_to_rot6d
-from ..hand.lbs import axis_angle_to_matrix
-from ..losses import mean_distance, symmetric_corner_error
-from ..models import surrogate
-from ..models.deepsim import DeepSimFeatures, ReplayBuffer
-from .configs import Config, GraspSet, simulate_configs
-from .noise import Noise
+from trainer.batches import ObjectTable
+from trainer.deepsim.stability import fd_surrogate, pose_gradient_norms, predicted_sd, stability_mask
+from trainer.geometry import matrix_to_rot6d
+from trainer.hand.lbs import axis_angle_to_matrix
+from trainer.losses import mean_distance, symmetric_corner_error
+from trainer.deepsim import nearfield as surrogate
+from trainer.deepsim.models import DeepSimFeatures, ReplayBuffer
+from trainer.labels.jobs import Config, GraspSet, jobs_of, simulate_configs
+from trainer.deepsim.noise import Noise
 
 
 def probe_sd_cm(results, profile: SimProfile) -> float:
@@ -127,21 +128,11 @@ class RefineConfig:
     grad_norm_every: int = 5  # DeepSim arms: record the per-sample gradient norms every this many steps (Figure 4b)
 
 
-class _Sections:
-    """The two sections of the image trainer's configuration that algorithm.deepsim_update reads."""
-
-    def __init__(self, rc: RefineConfig):
-        from types import SimpleNamespace
-
-        self.deepsim = SimpleNamespace(replay_updates=rc.replay_updates, replay_batch=rc.replay_batch)
-        self.train = SimpleNamespace(seed=rc.seed, stability_gate_ema=0.2, grad_clip=rc.grad_clip)
-
-
 @dataclass(eq=False)
 class RefineRun:
-    """A refiner's run: the attributes algorithm.deepsim_update needs (``cfg``, ``features``,
-    ``deepsim``, ``opt_sim``, ``replay``, ``profile``, ``device``) and the refiner's own. The refinement
-    benchmark runs on the CPU (its networks are small; the simulation is its cost)."""
+    """A refiner's run: the refiner and its optimiser, DeepSim and what updates it (:attr:`learner`), the
+    grasps, the noise and the labeller. The refinement benchmark runs on the CPU (its networks are small;
+    the simulation is its cost)."""
 
     rc: RefineConfig
     hand: object
@@ -157,15 +148,18 @@ class RefineRun:
     profile: SimProfile
     topology: object
     labels: object
-    cfg: _Sections = None
     refiner_features: DeepSimFeatures = None  # the paper's layout: the refiner reads its distances
     grad_norms: list = field(default_factory=list)  # per-sample 6-D stability gradient norms (Figure 4b)
     probe_sd: list = field(default_factory=list)  # (step, simulated SD of the predictions, cm) (Figure 4a)
     device: torch.device = torch.device("cpu")
     labels_used: int = 0  # simulations the training asked for (the stability term's or the search's)
 
-    def __post_init__(self):
-        self.cfg = _Sections(self.rc)
+    @property
+    def learner(self) -> DeepSimLearner:
+        """DeepSim's update as algorithm.deepsim_update makes it (the image trainer's too)."""
+        rc = self.rc
+        return DeepSimLearner(self.deepsim, self.features, self.opt_sim, self.replay, rc.replay_updates,
+                              rc.replay_batch, rc.grad_clip, rc.seed, self.profile.stable_threshold_m)
 
 
 def build_refine_run(rc: RefineConfig, hand, table: ObjectTable, grasps: GraspSet, noise: Noise, labels,
@@ -220,9 +214,9 @@ def training_batch(r: RefineRun, step: int) -> tuple[np.ndarray, Config, Config]
 
 
 @dataclass(eq=False)
-class _RefineBatch:
-    """What algorithm.deepsim_update reads of a batch: its length (and the noisy input, kept for the
-    refiner's update)."""
+class RefinerBatch:
+    """A step's samples: their grasps' indices, the ground truth and the noisy input (and what the
+    refiner reads of it, once computed); what a Pending carries back to the refiner's update."""
 
     idx: np.ndarray
     gt: Config
@@ -233,7 +227,7 @@ class _RefineBatch:
         return len(self.idx)
 
 
-def request(r: RefineRun, step: int, stage: str, batch: _RefineBatch, identity: bool = False) -> Pending:
+def request(r: RefineRun, step: int, stage: str, batch: RefinerBatch, identity: bool = False) -> Pending:
     """The refined predictions, perturbed predictions and the ground truth of a batch, to the simulator
     (Algorithm 1's three groups, in algorithm.GROUPS order). ``identity``: the refiner is untrained and
     returns its input (the warm-up), so it is not run."""
@@ -251,10 +245,10 @@ def request(r: RefineRun, step: int, stage: str, batch: _RefineBatch, identity: 
                 torch.cat([batch.gt.obj_index] * 3))
     fd = rc.arm == "finite_difference" and stage == "joint"
     objects = r.table.assets()
-    jobs = [SimJob.of(f"r{rc.seed}-{step}-{k}", hand_verts=p.verts[k].double().numpy(), hand=r.topology,
-                      obj=objects[int(p.obj_index[k])].hash, obj_rot=p.obj_rot[k].double().numpy(),
-                      obj_trans=p.obj_trans[k].double().numpy(), profile=r.profile, gradient=fd and k < len(batch))
-            for k in range(len(p.obj_index))]
+    m = len(p.obj_index)
+    jobs = jobs_of([f"r{rc.seed}-{step}-{k}" for k in range(m)], p.verts, r.topology,
+                   [objects[int(i)].hash for i in p.obj_index], p.obj_rot, p.obj_trans, r.profile,
+                   [fd and k < len(batch) for k in range(m)])
     p.futures = r.labels.submit_many(jobs)
     r.labels_used += len(jobs)
     return p
@@ -269,7 +263,7 @@ def accuracy(r: RefineRun, pred: Config, gt: Config) -> tuple[torch.Tensor, dict
     return r.rc.lambda_h * hand + r.rc.lambda_o2 * o2, {"hand": hand.item(), "o2": o2.item()}
 
 
-def refiner_update(r: RefineRun, batch: _RefineBatch, labelled: Pending | None, extra=None) -> dict:
+def refiner_update(r: RefineRun, batch: RefinerBatch, labelled: Pending | None, extra=None) -> dict:
     """One step of the refiner: the accuracy losses, plus (given labels) the stability term, plus
     ``extra()``'s (loss or None, figures) if given."""
     rc = r.rc
@@ -284,19 +278,11 @@ def refiner_update(r: RefineRun, batch: _RefineBatch, labelled: Pending | None, 
         n = len(batch)
         sim_sd, gt_ok = group_labels(labelled.results, n)
         if rc.arm == "finite_difference":
-            raw = np.stack([x.grad_obj if x.grad_obj is not None else np.full(6, np.nan)
-                            for x in labelled.results[:n]])  # float64: FD norms overflow float32
-            norm = np.linalg.norm(raw, axis=1)
-            finite = np.isfinite(norm)
+            surrogate, norm, finite, _ = fd_surrogate([x.grad_obj for x in labelled.results[:n]],
+                                                   pred.obj_rot, pred.obj_trans, rc.fd_grad_cap)
             mask = gt_ok & torch.from_numpy(finite)
-            scale = np.minimum(1.0, rc.fd_grad_cap / np.maximum(norm, 1e-300))
-            with np.errstate(invalid="ignore"):  # inf * 0 in the rows np.where drops
-                g = torch.tensor(np.where(finite[:, None], raw * scale[:, None], 0.0), dtype=torch.float32)
             row["fd_clipped"] = int((mask.numpy() & (norm > rc.fd_grad_cap)).sum())
             if mask.any():
-                m = pred.obj_rot.detach().transpose(1, 2) @ pred.obj_rot  # identity; its tangent: the local rotation
-                omega = 0.5 * torch.stack([m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]], 1)
-                surrogate = (g[:, :3] * pred.obj_trans).sum(1) + (g[:, 3:] * omega).sum(1)
                 loss = loss + rc.lambda_s * surrogate[mask].mean()
                 r.grad_norms += norm[mask.numpy()].tolist()  # the raw norms (Figure 4b)
             row["mask_fraction"] = float(mask.float().mean())
@@ -304,43 +290,22 @@ def refiner_update(r: RefineRun, batch: _RefineBatch, labelled: Pending | None, 
             verts, root, _ = posed(r, pred)
             if rc.stability_grad_to == "object":
                 verts, root = verts.detach(), root.detach()
-            r.deepsim.requires_grad_(False)
-            try:
-                sd_hat = r.deepsim.predict_sd(r.features(verts, root, pred.obj_rot, pred.obj_trans, pred.obj_index))
-                with torch.no_grad():
-                    on_simulated = r.deepsim.predict_sd(simulated_features(r, labelled, n))
-            finally:
-                r.deepsim.requires_grad_(True)
+            sd_hat = predicted_sd(r.deepsim, r.features, verts, root, pred.obj_rot, pred.obj_trans, pred.obj_index)
+            with torch.no_grad():
+                on_simulated = r.deepsim.predict_sd(simulated_features(r, labelled, n))
             mask = stability_mask(on_simulated, sim_sd, gt_ok, r.profile.stable_threshold_m)
             row["mask_fraction"] = float(mask.float().mean())
             if mask.any():
                 loss = loss + rc.lambda_s * sd_hat[mask].mean()
                 if rc.grad_norm_every and labelled.step % rc.grad_norm_every == 0:  # a diagnostic: not every step
-                    r.grad_norms += pose_grad_norms(r, pred, verts.detach(), root.detach())[mask].tolist()
+                    r.grad_norms += pose_gradient_norms(r.deepsim, r.features, verts, root, pred.obj_rot,
+                                                        pred.obj_trans, pred.obj_index)[mask].tolist()
     r.opt_ref.zero_grad()
     loss.backward()
     torch.nn.utils.clip_grad_norm_(r.refiner.parameters(), rc.grad_clip)
     r.opt_ref.step()
     row["loss"] = loss.item()
     return row
-
-
-def pose_grad_norms(r: RefineRun, pred: Config, verts, root) -> torch.Tensor:
-    """(B,) |d SD_hat / d (object position, body-frame rotation tangent)|: FD's variables."""
-    trans = pred.obj_trans.detach().requires_grad_(True)
-    omega = torch.zeros_like(trans, requires_grad=True)
-    zero = torch.zeros_like(omega[:, 0])
-    skew = torch.stack([torch.stack([zero, -omega[:, 2], omega[:, 1]], -1),
-                        torch.stack([omega[:, 2], zero, -omega[:, 0]], -1),
-                        torch.stack([-omega[:, 1], omega[:, 0], zero], -1)], 1)
-    rot = pred.obj_rot.detach() @ (torch.eye(3) + skew)
-    r.deepsim.requires_grad_(False)
-    try:
-        sd = r.deepsim.predict_sd(r.features(verts, root, rot, trans, pred.obj_index))
-        g = torch.autograd.grad(sd.sum(), [trans, omega])
-    finally:
-        r.deepsim.requires_grad_(True)
-    return torch.cat(g, dim=1).norm(dim=1)
 
 
 def warm_up(runs: list[RefineRun], steps: int, ae_probe=None) -> None:
@@ -351,12 +316,12 @@ def warm_up(runs: list[RefineRun], steps: int, ae_probe=None) -> None:
     pipeline = collections.deque()
     for step in range(steps):
         idx, gt, noisy = training_batch(lead, step)
-        pipeline.append(request(lead, step, "warmup", _RefineBatch(idx, gt, noisy), identity=True))
+        pipeline.append(request(lead, step, "warmup", RefinerBatch(idx, gt, noisy), identity=True))
         while pipeline and (len(pipeline) > lead.rc.lookahead or step == steps - 1):
             p = pipeline.popleft()
             p.wait(states[0].clock)
             for r, state in zip(runs, states):
-                state.history.append({"step": p.step, **deepsim_update(r, state, p)})  # features reused after the first
+                state.history.append({"step": p.step, **deepsim_update(r.learner, state, p)})  # features reused after the first
                 if ae_probe:
                     ae_probe(p.step, r)
 
@@ -367,9 +332,9 @@ def joint(r: RefineRun, start: int, steps: int, on_row=None) -> list[dict]:
     state = TrainState()
     for step in range(start, start + steps):
         idx, gt, noisy = training_batch(r, step)
-        batch = _RefineBatch(idx, gt, noisy)
+        batch = RefinerBatch(idx, gt, noisy)
         if rc.arm == "distill":
-            raise ValueError("the distill arm's joint stage is trainer.refine.distill.joint")
+            raise ValueError("the distill arm's joint stage is benchmarks.refinement.distill.joint")
         if rc.arm == "none":
             row = {"step": step, **refiner_update(r, batch, None)}
             if rc.probe_every and (step - start) % rc.probe_every == 0:
@@ -384,7 +349,7 @@ def joint(r: RefineRun, start: int, steps: int, on_row=None) -> list[dict]:
             while pipeline and (len(pipeline) > rc.lookahead or step == start + steps - 1):
                 p = pipeline.popleft()
                 p.wait(state.clock)
-                row.update(deepsim_update(r, state, p) if rc.arm == "deepsim" else {})
+                row.update(deepsim_update(r.learner, state, p) if rc.arm == "deepsim" else {})
                 r.probe_sd.append((p.step, probe_sd_cm(p.results[:len(p.batch)], r.profile)))
                 row.update(refiner_update(r, p.batch, p))
         history.append(row)

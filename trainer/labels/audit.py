@@ -18,19 +18,28 @@ how far the object slides. ``benchmarks/audit_tolerance.py`` measured it on 400 
 at most 0.05 mm where the grasp was stable and by at most 4.1% of the SD where it was not; no side
 flipped. The defaults (1 mm, 10%) are 20x and 2.4x above those.
 
-This module holds no threads and no transport: the pool calls it under its own lock.
+This module holds no threads and no transport: the pool calls it (:class:`AuditDesk`, the decisions; 
+:class:`AuditBook`, the ledger) under its own lock.
 """
 
 from __future__ import annotations
 
 import collections
+import dataclasses
+import itertools
+import logging
 import math
 import random
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from protocol import STATUS_OK, SimJob, SimResult
+
+from .jobqueue import AUDIT, REFEREE, RELABEL, SIMS_COUNTER, QueuedJob, needs_gpu
+
+log = logging.getLogger("trainer.labels.audit")
 
 # |dSD| between two honest answers for the same job; see the module's docstring and docs/operations.md.
 DEFAULT_FRACTION = 0.01  # the share of labels audited: small, but on
@@ -223,3 +232,123 @@ class AuditBook:
             "quarantined": sorted(w.worker_id for w in self.workers.values() if w.quarantined),
             "workers": {wid: w.to_dict() for wid, w in sorted(self.workers.items())},
         }
+
+
+class AuditDesk:
+    """The audit's decisions, under the pool's lock: which labels are audited and by whom, what a second
+    and a third answer mean, whom to quarantine and what to simulate again. ``workers`` and ``queues``
+    are the pool's (a dict of WorkerState and its JobQueues); ``new_id()`` names a queued job."""
+
+    def __init__(self, book: AuditBook, workers: dict, queues, new_id):
+        self.book, self.workers, self.queues, self._new_id = book, workers, queues, new_id
+        self._label_seq = itertools.count()  # orders the labels workers returned, for the audit's history
+        self.listeners: list = []  # relabel listeners: fn(job, result) for every label that replaces one
+        self.work = 0  # audit, referee and relabel jobs not yet finished
+
+    def label_returned(self, worker, j, r: SimResult) -> None:
+        """A label went out (to the caller or a relabel listener): note it in the worker's history and
+        maybe audit it."""
+        seq = next(self._label_seq)
+        self.book.record_label(worker.worker_id, seq, j.job)
+        if self.book.sample() and not self._queue_check(AuditCase(j.job, worker.worker_id, r, seq), AUDIT,
+                                                        {worker.worker_id}, j.gpu):
+            self.book.counts["skipped"] += 1
+
+    def answered(self, worker, j, r: SimResult) -> list[tuple[SimJob, SimResult]]:
+        """An internal job's answer arrived (a relabel, an audit or a referee); the labels that replace
+        ones already returned, for the relabel listeners."""
+        if j.role == RELABEL:
+            self.book.counts["relabelled"] += 1
+            self.label_returned(worker, j, r)
+            self.end(j)
+            return [(j.job, r)]
+        out = self._audit_answer(worker, j, r)
+        self.end(j)
+        return out
+
+    def end(self, j, count: str | None = None) -> None:
+        """An internal job is finished (answered, failed: ``count``, or skipped)."""
+        self.work -= 1
+        if count:
+            self.book.counts[count] += 1
+        if not j.future.done():
+            j.future.set_result(None)
+
+    def _internal_job(self, job: SimJob, role: str, gpu: bool, **kw):
+        self.work += 1
+        self.book.counts[SIMS_COUNTER[role]] += 1
+        return QueuedJob.of(self._new_id(), job, time.monotonic(), gpu=gpu, role=role, **kw)
+
+    def _queue_check(self, case: AuditCase, role: str, exclude: set, gpu: bool) -> bool:
+        """Queue an audit or referee job of ``case`` for a worker not in ``exclude``; False when the pool
+        has no such worker now."""
+        others = [w for w in self.workers.values() if w.worker_id not in exclude and not w.quarantined
+                  and (w.gpu or not gpu)]
+        if not others:
+            return False
+        host = self.book.worker(case.first).host
+        avoid = host if role == AUDIT and host and any(w.host and w.host != host for w in others) else ""
+        # The second answer needs the label, not a finite-difference gradient (13x the simulations).
+        job = dataclasses.replace(case.job, gradient=False) if case.job.gradient else case.job
+        self.queues.audit.append(self._internal_job(job, role, gpu, exclude=frozenset(exclude), avoid_host=avoid,
+                                                    case=case))
+        return True
+
+    def _audit_answer(self, worker, j, r: SimResult) -> list[tuple[SimJob, SimResult]]:
+        """Compare, charge, maybe quarantine."""
+        book, case, wid = self.book, j.case, worker.worker_id
+        seq = next(self._label_seq)
+        if j.role == AUDIT:
+            case.second, case.second_result, case.second_seq = wid, r, seq
+            book.counts["audited"] += 1
+            why = book.compare(case, case.first_result, r)
+            if why is None:
+                book.counts["agreed"] += 1
+                book.passed(case.first, case.first_seq)
+                book.passed(wid, seq)
+                return []
+            book.counts["disagreed"] += 1
+            log.info("audit: workers %s and %s disagree on job %s: %s", case.first, wid, case.job.job_id, why)
+            if not self._queue_check(case, REFEREE, {case.first, wid}, j.gpu):
+                log.warning("audit: workers %s and %s disagree on job %s (%s) and no third worker can referee",
+                            case.first, wid, case.job.job_id, why)
+                book.counts["unresolved"] += 1
+                book.unresolved(case.first)
+                book.unresolved(wid)
+            return []
+        book.counts["refereed"] += 1
+        first_ok = book.compare(case, case.first_result, r) is None
+        second_ok = book.compare(case, case.second_result, r) is None
+        if first_ok == second_ok:  # the referee agrees with both (near the tolerance) or with neither
+            book.counts["unresolved"] += 1
+            book.unresolved(case.first)
+            book.unresolved(case.second)
+            return []
+        right, right_seq, wrong = ((case.first, case.first_seq, case.second) if first_ok
+                                   else (case.second, case.second_seq, case.first))
+        book.passed(right, right_seq)
+        book.passed(wid, seq)
+        out = []
+        if not first_ok:  # the label that went out was wrong: the agreed answer replaces it
+            book.counts["corrected"] += 1
+            out.append((case.job, case.second_result))
+        log.warning("audit: worker %s charged with a disagreement on job %s (referee %s sided with %s)",
+                    wrong, case.job.job_id, wid, right)
+        if book.charge(wrong):
+            self.quarantine(wrong)
+        return out
+
+    def quarantine(self, wid: str) -> None:
+        """Mark the worker (its WorkerState reads the same book) and queue every label it returned since
+        its last passed audit to be simulated again by another worker."""
+        book = self.book.worker(wid)
+        jobs = self.book.quarantine(wid)
+        log.warning("audit: worker %s (host %s, CPU %s, %s) quarantined: %d of its last %d audits went against it; "
+                    "%d labels it returned since its last passed audit are simulated again elsewhere%s",
+                    wid, book.host or "?", book.cpu_model or "?", book.simulator or "?", book.charged_recently(),
+                    len(book.recent), len(jobs),
+                    f" ({book.history_dropped} older ones were not kept)" if book.history_dropped else "")
+        for job in jobs:
+            gpu = needs_gpu(job.profile)
+            job = dataclasses.replace(job, gradient=False) if job.gradient else job  # the label, not the gradient
+            self.queues.of(gpu).append(self._internal_job(job, RELABEL, gpu, exclude=frozenset({wid})))

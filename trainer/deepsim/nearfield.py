@@ -42,7 +42,7 @@ from torch import nn
 from protocol import DEEPSIMHO_V1
 
 from ..geometry import vertex_faces
-from .deepsim import SD_CLAMP_M, SD_SOFTPLUS_BETA, DeepSimBase, ObjectGeometry, SimTargets, object_sdf_at
+from .models import SD_CLAMP_M, SD_SOFTPLUS_BETA, DeepSimBase, ObjectGeometry, SimTargets, object_sdf_at
 
 POSITION_SCALE = 10.0  # metres -> decimetres: a hand spans about +-1
 DISTANCE_CLIP_M = 0.05
@@ -336,7 +336,7 @@ def make_surrogate(variant: str, n_points: int = K_HAND + K_OBJ, k_hand: int = K
 
 def build_deepsim(variant: str, n_hand_verts: int, hidden, n_obj_points: int = 1000) -> DeepSimBase:
     """Any DeepSim by its variant name: the paper's (models.deepsim.VARIANTS) or a near-field one."""
-    from .deepsim import feature_dim, make_deepsim
+    from .models import feature_dim, make_deepsim
 
     if variant in NEAR_FIELD_VARIANTS:
         return make_surrogate(variant)
@@ -345,7 +345,7 @@ def build_deepsim(variant: str, n_hand_verts: int, hidden, n_obj_points: int = 1
 
 def deepsim_features(variant: str, objects: list[ObjectGeometry], hand_faces: torch.Tensor, n_hand_verts: int):
     """The input a DeepSim of ``variant`` reads: NearFieldFeatures or the paper's DeepSimFeatures."""
-    from .deepsim import DeepSimFeatures
+    from .models import DeepSimFeatures
 
     if variant in NEAR_FIELD_VARIANTS:
         return NearFieldFeatures(objects, hand_faces, n_hand_verts)

@@ -1,0 +1,133 @@
+"""What a refinement search may move and how it spends its simulations: :class:`SearchOptions` and the
+layout of a move's vector (:class:`Layout`). The objective and the search are described in
+:mod:`trainer.refine.search`; docs/refine.md says which choices mattered."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from protocol import get_profile
+
+CM = 0.01  # metres in a centimetre: the objective's unit
+MOVES = ("object", "object+root", "object+fingers", "object+root+fingers")  # what a search may move
+N_FINGER_DIMS = 5  # one curl per finger (trainer/refine/fingers.py)
+SMALL_BUDGET = 16  # below it, 2 finalists instead of 4
+SCREEN_BY = ("sd", "stable")
+UNSTABLE_COST_CM = 2.0  # screen_by="stable": what a candidate predicted unstable is expected to cost (the noisy inputs' median SD)
+ONE_ROUND_BELOW = 128  # driving simulations under which the search is one round (docs/refine.md: rounds lost at 16-64)
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Where each part of a move sits in its vector: the object's translation and rotation vector (0:6),
+    then the hand root's (6:12) when the root moves, then the five finger curls when the fingers move."""
+
+    root: bool = False
+    fingers: bool = False
+
+    @classmethod
+    def of(cls, moves: str) -> "Layout":
+        if moves not in MOVES:
+            raise ValueError(f"search: moves must be one of {', '.join(MOVES)}, got {moves!r}")
+        return cls("root" in moves, "fingers" in moves)
+
+    @property
+    def dims(self) -> int:
+        return 6 + 6 * self.root + N_FINGER_DIMS * self.fingers
+
+    def curl(self, d: np.ndarray) -> np.ndarray | None:
+        return d[:, self.dims - N_FINGER_DIMS:] if self.fingers else None
+
+
+@dataclass(frozen=True)
+class SearchOptions:
+    """How the search runs (docs/refine.md). Lengths in metres, angles in radians."""
+
+    budget: int = 128  # simulations per sample in all: the input's score, the search's, the finalists'
+    moves: str = "object"  # one of MOVES
+    rounds: int | None = None  # None: one round below ONE_ROUND_BELOW driving simulations, else up to 4 of >= 16
+    elite: int | None = None  # candidates the next round's mean and spread come from (None: 3/16 of a round's, >= 2)
+    finalists: int | None = None  # the driving profile's best the scoring profile simulates (None: 4; 2 below 16)
+    proximity_weight: float = 1.0  # SD centimetres per centimetre squared of move (see the module docstring)
+    finger_weight: float = 2.0  # SD centimetres per cm^2 of the mean squared keypoint move the fingers make
+    lever_m: float = 0.05
+    obj_trans_sigma_m: float = 0.003  # the first round's spread
+    obj_rot_sigma_rad: float = 0.05
+    hand_trans_sigma_m: float = 0.003
+    hand_rot_sigma_rad: float = 0.03
+    finger_sigma_rad: float = 0.05  # a 0.05 rad curl moves a fingertip about 7 mm
+    screen: int = 128  # with a surrogate: candidates it scores per round, of which the best are simulated
+    screen_spread: float = 1.0  # with a surrogate: the screened candidates' spread, times the round's
+    screen_by: str = "sd"  # with a surrogate: rank by its SD head ("sd") or by its class head ("stable")
+    profile: str = "deepsimho-v1-fast"  # drives the search
+    score_profile: str = "deepsimho-v1"  # scores the input and the answer
+    seed: int = 0
+    chunk: int = 32  # rows searched together: each round's candidates of a chunk go out in one submission
+    parallel_chunks: int = 2  # chunks in flight, so that the workers do not wait at the end of a round
+
+    def __post_init__(self):
+        Layout.of(self.moves)
+        if self.screen_by not in SCREEN_BY:
+            raise ValueError(f"search: screen_by must be one of {', '.join(SCREEN_BY)}, got {self.screen_by!r}")
+        for name in ("budget", "chunk", "parallel_chunks", "screen"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"search: {name} must be at least 1, got {getattr(self, name)}")
+        for name in ("rounds", "finalists", "elite"):
+            if getattr(self, name) is not None and getattr(self, name) < 1:
+                raise ValueError(f"search: {name} must be at least 1, got {getattr(self, name)}")
+        if self.drive < self.n_rounds:
+            raise ValueError(f"search: a budget of {self.budget} simulations cannot fill {self.n_rounds} round(s) "
+                             f"beside the input's score and {self.n_finalists} finalists")
+        if self.n_rounds > 1 and self.n_elite >= min(self.round_sizes):
+            raise ValueError(f"search: elite ({self.n_elite}) must be fewer than the candidates per round "
+                             f"({min(self.round_sizes)})")
+        for name in ("proximity_weight", "finger_weight", "screen_spread", "lever_m", "obj_trans_sigma_m", "obj_rot_sigma_rad",
+                     "hand_trans_sigma_m", "hand_rot_sigma_rad", "finger_sigma_rad"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"search: {name} must be a finite number >= 0, got {v}")
+        for name in ("profile", "score_profile"):
+            get_profile(getattr(self, name))  # KeyError naming the known profiles
+
+    @property
+    def layout(self) -> Layout:
+        return Layout.of(self.moves)
+
+    @property
+    def n_finalists(self) -> int:
+        return self.finalists if self.finalists is not None else (4 if self.budget >= SMALL_BUDGET else 2)
+
+    @property
+    def drive(self) -> int:
+        """Simulations per sample under the driving profile."""
+        return self.budget - 1 - self.n_finalists
+
+    @property
+    def n_rounds(self) -> int:
+        if self.rounds is not None:
+            return self.rounds
+        return 1 if self.drive < ONE_ROUND_BELOW else min(4, self.drive // 16)
+
+    @property
+    def round_sizes(self) -> list[int]:
+        r = max(1, self.n_rounds)
+        return [self.drive // r + (1 if k < self.drive % r else 0) for k in range(r)]
+
+    @property
+    def n_elite(self) -> int:
+        return self.elite if self.elite is not None else max(2, round(3 * min(self.round_sizes) / 16))
+
+    @property
+    def dims(self) -> int:
+        return self.layout.dims
+
+    def sigma0(self) -> np.ndarray:
+        lay = self.layout
+        s = [self.obj_trans_sigma_m] * 3 + [self.obj_rot_sigma_rad] * 3
+        if lay.root:
+            s += [self.hand_trans_sigma_m] * 3 + [self.hand_rot_sigma_rad] * 3
+        if lay.fingers:
+            s += [self.finger_sigma_rad] * N_FINGER_DIMS
+        return np.array(s)
