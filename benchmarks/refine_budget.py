@@ -286,6 +286,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--moves", nargs="+", default=["object", "object+root", "object+root+fingers"])
     ap.add_argument("--surrogate", default="default")
+    ap.add_argument("--arms", choices=("both", "with", "without"), default="both",
+                    help="the search with the surrogate, without it, or both (the costly budgets one arm at a time)")
     ap.add_argument("--noise-scale", type=float, default=1.0)
     ap.add_argument("--local-workers", type=int, default=2)
     ap.add_argument("--design", type=int, default=0, metavar="N",
@@ -317,7 +319,7 @@ def main(argv: list[str] | None = None) -> None:
             pred = predictions(hand, table, test, noise, seed)
             for budget in args.budgets:
                 for moves in args.moves:
-                    for sur in (None, surrogate):
+                    for sur in {"both": (None, surrogate), "with": (surrogate,), "without": (None,)}[args.arms]:
                         key = (args.noise_scale, seed, moves, sur is not None, float(budget))
                         if key in done:
                             continue
