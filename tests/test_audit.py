@@ -185,7 +185,8 @@ def test_a_wrong_worker_is_quarantined_and_the_cache_ends_with_the_honest_labels
 
     jobs2, got2 = submit(labels, second, "b")  # after the quarantine: only honest labels
     assert all(same_label(g, h) for g, h in zip(got2, honest_results(second)))
-    assert pool.drain_audit(120)
+    pool.close()  # closing waits for the repairs still to run (no drain_audit needed)
+    assert pool.desk.work == 0
 
     # The cache holds exactly the labels of an all-honest run: the quarantined worker's were replaced.
     cached = cache.get_many(jobs1 + jobs2)
@@ -254,3 +255,49 @@ def test_an_audit_goes_to_another_host_when_the_pool_has_one():
     desk = desk_of(("solo", "a"))
     desk.label_returned(desk.workers["solo"], label, result(0.002))
     assert not desk.queues.audit and desk.book.counts["skipped"] == 1
+
+
+def test_the_audit_says_when_it_cannot_act_once_per_reason(caplog):
+    """Fewer than three workers: no referee; every worker on one host: no audit on another host."""
+    from trainer.labels.audit import AuditDesk
+    from trainer.labels.jobqueue import JobQueues, WorkerState
+
+    def desk_of(hosts, fraction=0.01):
+        book = AuditBook(fraction, seed=0)
+        states = {f"w{i}": WorkerState(f"w{i}", book=book.worker(f"w{i}")) for i in range(len(hosts))}
+        for i, h in enumerate(hosts):
+            book.worker(f"w{i}").host = h
+        return AuditDesk(book, states, JobQueues(PoolOptions(), states), lambda: "0")
+
+    assert "no referee" in desk_of(["a", "b"]).limits()
+    assert "every worker is on host a" in desk_of(["a", "a", "a"]).limits()
+    assert desk_of(["a", "a", "b"]).limits() is None
+    assert desk_of(["", "", ""]).limits() is None  # hosts not known yet: nothing to say
+    assert desk_of(["a"], fraction=0.0).limits() is None  # no audit, no limit
+    two = desk_of(["a", "b"])
+    two.book.worker("w1").quarantined = True
+    assert "1 worker not quarantined" in two.limits()
+    with caplog.at_level("WARNING", logger="trainer.labels.audit"):
+        for _ in range(3):
+            two.warn_limits()
+    assert sum("no referee" in r.getMessage() for r in caplog.records) == 1
+
+
+def test_a_quarantined_workers_labels_go_ahead_of_the_queued_work():
+    from trainer.labels.audit import AuditDesk
+    from trainer.labels.jobqueue import JobQueues, QueuedJob, WorkerState
+
+    book = AuditBook(0.0, seed=0)
+    states = {w: WorkerState(w, book=book.worker(w)) for w in ("bad", "good")}
+    queues = JobQueues(PoolOptions(), states)
+    ids = iter(range(10**6))
+    desk = AuditDesk(book, states, queues, lambda: f"q{next(ids)}")
+    batch = cube_workload(4)
+    jobs = [batch.job(i, DEEPSIMHO_V1, f"j{i}") for i in range(4)]
+    for j in jobs[:3]:  # labels the bad worker returned
+        desk.label_returned(states["bad"], QueuedJob.of("x", j, 0.0), result(0.002))
+    queues.cpu.append(QueuedJob.of("later", jobs[3], 0.0))  # the caller's work, queued
+    desk.quarantine("bad")
+    assert [q.role for q in queues.cpu] == ["relabel"] * 3 + ["job"]
+    assert [q.job.job_id for q in queues.cpu][:3] == ["j0", "j1", "j2"] and desk.work == 3
+    assert all(q.exclude == {"bad"} for q in list(queues.cpu)[:3])

@@ -90,6 +90,8 @@ def format_audit(client_id: str, a: dict) -> str:
              f"p95 {mm(a['dsd_p95_m'])} mm (tolerance {mm(a['sd_tolerance_m'])} mm or "
              f"{100 * a.get('sd_rel_tolerance', 0):g}%); extra simulations "
              f"{a['extra_sims']} ({a['cost_pct']:.2f}% of labels); {len(a['quarantined'])} quarantined"]
+    if a.get("cannot_act"):
+        lines.append(f"  the audit cannot act: {a['cannot_act']}")
     for wid in a["quarantined"]:
         w = a["workers"].get(wid, {})
         lines.append(f"  QUARANTINED {wid} (host {w.get('host') or '?'}, pid {w.get('pid') or '?'}, "

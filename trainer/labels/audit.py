@@ -244,12 +244,15 @@ class AuditDesk:
         self._label_seq = itertools.count()  # orders the labels workers returned, for the audit's history
         self.listeners: list = []  # relabel listeners: fn(job, result) for every label that replaces one
         self.work = 0  # audit, referee and relabel jobs not yet finished
+        self._warned: set[str] = set()  # the limits already warned of
 
     def label_returned(self, worker, j, r: SimResult) -> None:
         """A label went out (to the caller or a relabel listener): note it in the worker's history and
         maybe audit it."""
         seq = next(self._label_seq)
         self.book.record_label(worker.worker_id, seq, j.job)
+        if self.book.fraction > 0 and seq % 256 == 0:  # now and then: the pool's workers change
+            self.warn_limits()
         if self.book.sample() and not self._queue_check(AuditCase(j.job, worker.worker_id, r, seq), AUDIT,
                                                         {worker.worker_id}, j.gpu):
             self.book.counts["skipped"] += 1
@@ -348,7 +351,32 @@ class AuditDesk:
                     wid, book.host or "?", book.cpu_model or "?", book.simulator or "?", book.charged_recently(),
                     len(book.recent), len(jobs),
                     f" ({book.history_dropped} older ones were not kept)" if book.history_dropped else "")
+        relabels = {False: [], True: []}
         for job in jobs:
             gpu = needs_gpu(job.profile)
             job = dataclasses.replace(job, gradient=False) if job.gradient else job  # the label, not the gradient
-            self.queues.of(gpu).append(self._internal_job(job, RELABEL, gpu, exclude=frozenset({wid})))
+            relabels[gpu].append(self._internal_job(job, RELABEL, gpu, exclude=frozenset({wid})))
+        for gpu, js in relabels.items():  # ahead of the callers' queued work, in their order: repairs first
+            self.queues.of(gpu).extendleft(reversed(js))
+
+    def limits(self) -> str | None:
+        """Why the audit cannot act now, or None: with fewer than three workers a disagreement has no
+        referee (it is only counted, nobody is quarantined); with every worker on one host an audit on
+        another host is impossible (a fault of the host's CPU or libraries agrees with itself)."""
+        if self.book.fraction <= 0:
+            return None
+        live = [w for w in self.workers.values() if not w.quarantined]
+        if len(live) < 3:
+            return (f"{len(live)} worker{'s' if len(live) != 1 else ''} not quarantined: a disagreement has no "
+                    "referee, so no worker can be quarantined (start a third)")
+        hosts = {w.host for w in live}
+        if len(hosts) == 1 and "" not in hosts:
+            return f"every worker is on host {next(iter(hosts))}: no label is audited on another host"
+        return None
+
+    def warn_limits(self) -> None:
+        """Log :meth:`limits` once for each reason it gives."""
+        why = self.limits()
+        if why is not None and why.split(":")[0] not in self._warned:
+            self._warned.add(why.split(":")[0])
+            log.warning("audit: %s", why)

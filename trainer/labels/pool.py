@@ -86,6 +86,9 @@ class PoolOptions:
     audit_quarantine_after: int = DEFAULT_QUARANTINE_AFTER
     audit_history: int = DEFAULT_HISTORY  # labels kept per worker to simulate again if it is quarantined
     audit_seed: int | None = None  # None: unpredictable, so a worker cannot tell which answers are checked
+    # closing waits this long for the audit's jobs still to run (a quarantined worker's labels simulated
+    # again, audits and referees in flight), saying so on the log; 0: close at once and drop them
+    close_wait_s: float = 120.0
 
 
 class SimPool:
@@ -218,10 +221,29 @@ class SimPool:
                 "retries": self.counts["retries"],
                 "batches": self.counts["batches"],
                 "labels_per_s": round(len(self._done_times) / window, 3),
-                "audit": self.audit.summary(self.counts["done"]),
+                "audit": {**self.audit.summary(self.counts["done"]), "cannot_act": self.desk.limits()},
             }
 
+    def _finish_repairs(self) -> None:
+        """Before closing: the audit's jobs still queued or in flight run, up to ``close_wait_s``, while a
+        worker that may run them is there."""
+        limit = self.options.close_wait_s
+        with self._cond:
+            if self._closed or not self.desk.work or limit <= 0:
+                return
+            log.warning("closing: waiting up to %g s for %d of the audit's jobs (labels of a quarantined worker "
+                        "simulated again, audits in flight)", limit, self.desk.work)
+            deadline = time.monotonic() + limit
+            while self.desk.work and any(not w.quarantined for w in self._workers.values()):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._cond.wait(min(left, 0.1))
+            if self.desk.work:
+                log.warning("closing: %d of the audit's jobs could not run and are dropped", self.desk.work)
+
     def close(self) -> None:
+        self._finish_repairs()
         with self._cond:
             if self._closed:
                 return
