@@ -43,7 +43,7 @@ from trainer.evaluate import accuracy_metrics  # noqa: E402
 from trainer.hand import load_hand  # noqa: E402
 from trainer.labels.cache import CachedLabeller, LabelCache  # noqa: E402
 from trainer.labels.pool import PoolOptions, SimPool  # noqa: E402
-from trainer.labels import jobs as rc  # noqa: E402
+from trainer.labels import configs as rc  # noqa: E402
 from benchmarks.refinement import experiment as rx  # noqa: E402
 from trainer.deepsim.noise import Noise, calibrate  # noqa: E402
 from trainer.refine.options import SearchOptions# noqa: E402

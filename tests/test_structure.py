@@ -192,3 +192,12 @@ def test_the_environment_variables_read_are_documented():
         found |= set(re.findall(r"\b(DEEPSIMHO_[A-Z_]+|MUJOCO_GL|[A-Z]+_NUM_THREADS|ZENOH_CONNECT|SIMWORKER_PROCS)\b",
                                 src))
     assert "DEEPSIMHO_CACHE_DIR" in found and not [v for v in found if f"`{v}`" not in text]
+
+
+def test_the_trainer_parser_loads_no_torch():
+    """Building every subcommand's parser (what --help and a usage error need) imports no torch: a
+    regression here cost every `trainer` invocation seconds."""
+    code = ("import sys; from trainer.cli import build_parser; build_parser(); "
+            "assert 'torch' not in sys.modules, sorted(m for m in sys.modules if m.startswith('trainer'))")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert p.returncode == 0, p.stderr[-2000:]

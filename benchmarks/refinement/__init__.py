@@ -10,7 +10,7 @@ The names the benchmark scripts use are exported here, with the product's that t
 """
 
 from trainer.deepsim.noise import Noise, calibrate, errors_cm
-from trainer.labels.jobs import Config, GraspSet, make_grasps, simulate_configs, submit_configs
+from trainer.labels.configs import Config, GraspSet, make_grasps, simulate_configs, submit_configs
 
 from .experiment import (
     HELDOUT_SEED_OFFSET, NOISE_SEED, PAPER_MJE_CM, PAPER_SMCE_CM, Setup, bootstrap_sr_diff, evaluate_arm,

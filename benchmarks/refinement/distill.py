@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from trainer.labels.jobs import Config
+from trainer.labels.configs import Config
 from benchmarks.refinement.refiner import RefinerBatch, posed, refine, refiner_inputs, refiner_update, training_batch
 from trainer.refine.search import Rows, Simulator, cem
 from trainer.refine.options import SearchOptions

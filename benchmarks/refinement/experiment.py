@@ -18,7 +18,7 @@ from protocol import STATUS_OK, SimProfile
 from trainer.batches import ObjectTable
 from trainer.checkpoint_io import load_checkpoint_file
 from trainer.deepsim.models import SD_CLAMP_M, DeepSimFeatures, approximation_error_m
-from trainer.labels.jobs import Config, GraspSet, make_grasps, simulate_configs
+from trainer.labels.configs import Config, GraspSet, make_grasps, simulate_configs
 from trainer.deepsim.noise import Noise, calibrate, errors_cm
 from benchmarks.refinement.refiner import RefineConfig, RefineRun, build_refine_run, joint, posed, refine, warm_up
 

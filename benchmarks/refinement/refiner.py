@@ -37,7 +37,8 @@ from trainer.hand.lbs import axis_angle_to_matrix
 from trainer.losses import mean_distance, symmetric_corner_error
 from trainer.deepsim import nearfield as surrogate
 from trainer.deepsim.models import DeepSimFeatures, ReplayBuffer
-from trainer.labels.jobs import Config, GraspSet, jobs_of, simulate_configs
+from trainer.labels.jobs import jobs_of
+from trainer.labels.configs import Config, GraspSet, simulate_configs
 from trainer.deepsim.noise import Noise
 
 

@@ -82,8 +82,8 @@ class BankRows:
         return len(self.rot)
 
     def config(self, idx=None):
-        """The rows ``idx`` as a refinement :class:`~trainer.labels.jobs.Config` of tensors."""
-        from ..labels.jobs import Config
+        """The rows ``idx`` as a refinement :class:`~trainer.labels.configs.Config` of tensors."""
+        from ..labels.configs import Config
 
         idx = slice(None) if idx is None else idx
         t = lambda a: torch.as_tensor(a[idx])  # noqa: E731
@@ -110,7 +110,7 @@ class BankRows:
 
 def chunk_configs(hand, g: dict[str, np.ndarray], spec: BankSpec, noise, seed: int, chunk: int):
     """Every row of one chunk: (Config, group, grasp, noise_scale), drawn from (seed, chunk) alone."""
-    from ..labels.jobs import Config
+    from ..labels.configs import Config
 
     n = len(g["pose"])
     t = lambda a: torch.tensor(a, dtype=torch.float32)  # noqa: E731
@@ -152,7 +152,7 @@ def _scale_noise(base, noisy, k: torch.Tensor):
     its axis-angle, the translations linearly (the noise is Gaussian in these coordinates)."""
     from scipy.spatial.transform import Rotation
 
-    from ..labels.jobs import Config
+    from ..labels.configs import Config
 
     def log(m: torch.Tensor) -> torch.Tensor:
         return torch.tensor(Rotation.from_matrix(m.double().numpy()).as_rotvec(), dtype=m.dtype)
@@ -197,7 +197,7 @@ def build_bank(out: Path, labels, hand, table, noise, profile: SimProfile, num_g
     todo = [c for c, p in enumerate(paths) if not p.is_file()]
     if not todo:
         return paths
-    from ..labels.jobs import submit_configs
+    from ..labels.configs import submit_configs
 
     paths[0].parent.mkdir(parents=True, exist_ok=True)
     objects, topology = table.assets(), hand.topology()
@@ -254,7 +254,7 @@ def _grasps_job(hand_args: tuple, names: list[str], seed: int, indices) -> dict[
     the numpy views the caller holds (its topology's arrays)."""
     from ..data.synth import SynthGenerator
     from ..hand import load_hand
-    from ..labels.jobs import grasp_arrays
+    from ..labels.configs import grasp_arrays
 
     torch.set_num_threads(1)
     key = (hand_args, tuple(names), seed)

@@ -170,7 +170,7 @@ def jittered(cfg, gen: torch.Generator, what: str):
     """``cfg`` (a refinement Config) with the object (``what`` = "object") or the whole hand about its
     root ("hand") moved by N(0, JITTER_TRANS_M) per axis and turned by N(0, JITTER_ROT_RAD) per axis."""
     from ..hand.lbs import axis_angle_to_matrix
-    from ..labels.jobs import Config
+    from ..labels.configs import Config
 
     b = len(cfg)
     d_rot = axis_angle_to_matrix(torch.randn(b, 3, generator=gen) * JITTER_ROT_RAD)
@@ -195,7 +195,7 @@ def floor_figures(sd: np.ndarray, jit: np.ndarray, threshold_m: float) -> dict:
 def measure_floor(labels, hand, table, rows, profile, jitters: int, seed: int = 0) -> dict:
     """:func:`floor_figures` of ``rows`` (BankRows with labels), each simulated again ``jitters`` times with
     the object jittered, through ``labels`` (a pool or label service)."""
-    from ..labels.jobs import submit_configs
+    from ..labels.configs import submit_configs
 
     cfg, gen = rows.config(), torch.Generator().manual_seed(seed)
     moved = [jittered(cfg, gen, "object") for _ in range(jitters)]

@@ -11,7 +11,7 @@ import torch
 from ..batches import ObjectTable
 from ..hand.lbs import axis_angle_to_matrix
 from ..losses import symmetric_corner_error
-from ..labels.jobs import Config
+from ..labels.configs import Config
 
 # ------------------------------------------------------------------------------------------ noise
 

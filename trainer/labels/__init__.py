@@ -5,7 +5,8 @@
   expired; :mod:`.assets` serves the meshes, :mod:`.local` starts local worker processes;
 - :mod:`.audit`: the audit's ledger and its decisions (a share of the labels simulated again elsewhere);
 - :mod:`.cache`: the SQLite label cache (:class:`LabelCache`, :class:`CachedLabeller`);
-- :mod:`.jobs`: jobs from poses (:class:`Config`, :func:`submit_configs`) and what results say.
+- :mod:`.jobs`: jobs from poses (:func:`jobs_of`) and what results say (no torch); :mod:`.configs`:
+  configurations and grasps as tensors (:class:`Config`, :func:`submit_configs`).
 
 The names below are imported from their modules when first used (the transport is not loaded by code
 that only builds jobs).
@@ -15,8 +16,9 @@ import importlib
 
 _NAMES = {
     "LabelService": "service", "Labels": "service", "SimPool": "pool", "PoolOptions": "pool", "PoolError": "pool",
-    "NoWorkersError": "pool", "LabelCache": "cache", "CachedLabeller": "cache", "Config": "jobs",
-    "submit_configs": "jobs", "simulate_configs": "jobs", "stable_flags": "jobs", "capped_sd_m": "jobs",
+    "NoWorkersError": "pool", "LabelCache": "cache", "CachedLabeller": "cache", "Config": "configs",
+    "submit_configs": "configs", "simulate_configs": "configs", "stable_flags": "jobs", "capped_sd_m": "jobs",
+    "jobs_of": "jobs",
 }
 
 

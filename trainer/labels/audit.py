@@ -239,8 +239,9 @@ class AuditDesk:
     and a third answer mean, whom to quarantine and what to simulate again. ``workers`` and ``queues``
     are the pool's (a dict of WorkerState and its JobQueues); ``new_id()`` names a queued job."""
 
-    def __init__(self, book: AuditBook, workers: dict, queues, new_id):
+    def __init__(self, book: AuditBook, workers: dict, queues, new_id, local_only: bool = False):
         self.book, self.workers, self.queues, self._new_id = book, workers, queues, new_id
+        self.local_only = local_only  # a pool of local workers alone: its limits are no surprise
         self._label_seq = itertools.count()  # orders the labels workers returned, for the audit's history
         self.listeners: list = []  # relabel listeners: fn(job, result) for every label that replaces one
         self.work = 0  # audit, referee and relabel jobs not yet finished
@@ -375,8 +376,9 @@ class AuditDesk:
         return None
 
     def warn_limits(self) -> None:
-        """Log :meth:`limits` once for each reason it gives."""
+        """Log :meth:`limits` once for each reason it gives: a warning on a mesh, information for a pool
+        of local workers only (one host by construction: the user chose it)."""
         why = self.limits()
         if why is not None and why.split(":")[0] not in self._warned:
             self._warned.add(why.split(":")[0])
-            log.warning("audit: %s", why)
+            log.log(logging.INFO if self.local_only else logging.WARNING, "audit: %s", why)

@@ -125,7 +125,8 @@ class SimPool:
         self.batch_timings: collections.deque[BatchTiming] = collections.deque(maxlen=100_000)
         self.audit = AuditBook(opts.audit_fraction, opts.audit_sd_tolerance_m, opts.audit_sd_rel_tolerance,
                                opts.audit_window, opts.audit_quarantine_after, opts.audit_history, opts.audit_seed)
-        self.desk = AuditDesk(self.audit, self._workers, self.queues, lambda: f"{next(self._seq)}")
+        self.desk = AuditDesk(self.audit, self._workers, self.queues, lambda: f"{next(self._seq)}",
+                              local_only=bool(opts.local_workers and not opts.connect))
 
         self._assets = AssetServer(session, self.keys, opts.cache_dir)
         self._stats = StatsPublisher(session, self.keys, zenoh, self.client_id, self.stats, self._cond,

@@ -143,7 +143,7 @@ class LabelService:
         gravity = None if gravity_mps2 is None else as_array(gravity_mps2, "gravity_mps2", (3,))
         self._labels.add_assets(topology, mesh)
         call = next(self._calls)
-        from .jobs import jobs_of  # (torch, which the rest of this module does without)
+        from .jobs import jobs_of
 
         jobs = jobs_of([f"{call}-{i}" for i in range(n)], verts, topology, mesh, rot, trans, self.profile,
                        gravity_mps2=gravity)

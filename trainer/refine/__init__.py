@@ -6,13 +6,22 @@ simulator, screened by a DeepSim surrogate (``trainer refine``; docs/refine.md).
 - :mod:`.fingers`: the fingers' curl space through the hand model;
 - :mod:`.run`: a PREDICTIONS file refined (:func:`refine_predictions`, :class:`RefineResult`, :func:`save_refined`).
 
-The refinement benchmark's code (the refiner network, Algorithm 1 around it, the arms' comparison) is
-``benchmarks/refinement``, not part of the package. Frames: the camera frame (OpenCV, gravity +y), metres,
-radians.
+The names below are imported from their modules when first used: the command line reads the options
+while parsing, without torch. The refinement benchmark's code (the refiner network, Algorithm 1 around
+it, the arms' comparison) is ``benchmarks/refinement``, not part of the package. Frames: the camera frame
+(OpenCV, gravity +y), metres, radians.
 """
 
-from .options import MOVES, Layout, SearchOptions
-from .run import REPORT_KEYS, RefineResult, format_summary, refine_predictions, save_refined
+import importlib
 
-__all__ = ["MOVES", "REPORT_KEYS", "Layout", "RefineResult", "SearchOptions", "format_summary", "refine_predictions",
-           "save_refined"]
+_NAMES = {"MOVES": "options", "Layout": "options", "SearchOptions": "options", "REPORT_KEYS": "run",
+          "RefineResult": "run", "format_summary": "run", "refine_predictions": "run", "save_refined": "run"}
+
+
+def __getattr__(name: str):
+    if name in _NAMES:
+        return getattr(importlib.import_module(f".{_NAMES[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+__all__ = sorted(_NAMES)

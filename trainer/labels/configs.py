@@ -1,0 +1,150 @@
+"""Configurations as tensors: ground-truth grasps of the synthetic generator (:class:`GraspSet`, made and
+simulated by :func:`make_grasps`), batches of hand-object configurations (:class:`Config`), sent to the
+simulator by :func:`submit_configs`.
+
+Frames: the camera frame (OpenCV, gravity +y), metres, radians.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from protocol import STATUS_OK, SimProfile
+
+from ..hand.lbs import axis_angle_to_matrix
+from .jobs import jobs_of, stable_flags
+
+# ------------------------------------------------------------------------------------------ grasps
+
+
+@dataclass
+class GraspSet:
+    """Ground-truth grasps: hand parameters in the camera frame, the object's pose, and the simulated
+    stability of the ground truth. ``names[obj_index[i]]`` is sample i's object."""
+
+    names: list[str]
+    pose: np.ndarray  # (N, 48) axis-angle, joint 0 the global rotation
+    betas: np.ndarray  # (N, n_shape)
+    trans: np.ndarray  # (N, 3)
+    obj_index: np.ndarray  # (N,)
+    obj_rot: np.ndarray  # (N, 3, 3)
+    obj_trans: np.ndarray  # (N, 3)
+    gt_sd_m: np.ndarray  # (N,) simulated SD of the ground truth
+    gt_stable: np.ndarray  # (N,)
+
+    def __len__(self) -> int:
+        return len(self.pose)
+
+    def subset(self, idx) -> "GraspSet":
+        idx = np.asarray(idx)
+        return GraspSet(self.names, *(getattr(self, f.name)[idx] for f in fields(self) if f.name != "names"))
+
+    def save(self, path: str | Path) -> None:
+        from simworker.results import write_npz_atomic
+
+        write_npz_atomic(path, {"names": np.array(self.names), **{f.name: getattr(self, f.name) for f in fields(self)
+                                                                   if f.name != "names"}})
+
+    @classmethod
+    def load(cls, path: str | Path) -> "GraspSet":
+        with np.load(path, allow_pickle=False) as d:
+            return cls([str(n) for n in d["names"]], *(d[f.name] for f in fields(cls) if f.name != "names"))
+
+
+def scene_arrays(scenes, names: list[str]) -> dict[str, np.ndarray]:
+    """Ground-truth grasps (scenes of a SynthGenerator) as arrays, camera frame; ``obj_index`` into ``names``."""
+    return {"pose": np.stack([s.pose for s in scenes]), "betas": np.stack([s.betas for s in scenes]),
+            "trans": np.stack([s.trans for s in scenes]),
+            "obj_index": np.array([names.index(s.obj.name) for s in scenes]),
+            "obj_rot": np.stack([s.obj_rot for s in scenes]), "obj_trans": np.stack([s.obj_trans for s in scenes])}
+
+
+def grasp_arrays(gen, indices, names: list[str]) -> dict[str, np.ndarray]:
+    """Ground-truth grasps ``indices`` of a SynthGenerator as arrays, with their indices (``grasp``)."""
+    return {**scene_arrays([gen.scene(int(i)) for i in indices], names), "grasp": np.asarray(indices)}
+
+
+def make_grasps(num: int, seed: int, objects: list[str], hand, labels, profile: SimProfile, progress=None) -> GraspSet:
+    """``num`` grasps of the synthetic generator (seed ``seed``: the same grasps every time), their
+    ground truth simulated through ``labels`` (a pool or a CachedLabeller) with ``profile``."""
+    from ..data.synth import SynthGenerator
+
+    gen = SynthGenerator(copy.deepcopy(hand), objects, seed, image_size=64)
+    scenes = []
+    for i in range(num):
+        scenes.append(gen.scene(i))
+        if progress:
+            progress(1)
+    names = sorted({s.obj.name for s in scenes})
+    a = scene_arrays(scenes, names)
+    g = GraspSet(names, a["pose"], a["betas"], a["trans"], a["obj_index"], a["obj_rot"], a["obj_trans"], np.zeros(num),
+                 np.zeros(num, bool))
+    objs = {s.obj.name: s.obj for s in scenes}
+    cfg = Config.of_grasps(g, hand)
+    results = simulate_configs(labels, cfg, [objs[n].as_asset() for n in names], hand.topology(), profile, "gt",
+                               hand=hand)
+    g.gt_sd_m = np.array([r.displacement_m if r.status == STATUS_OK else np.nan for r in results])
+    g.gt_stable = stable_flags(results)
+    return g
+
+
+# ------------------------------------------------------------------------------------------ configurations
+
+
+@dataclass
+class Config:
+    """A batch of hand-object configurations: per-joint rotation matrices (joint 0 global), shape, hand
+    translation, object pose and identity; ``hand(...)`` gives the mesh."""
+
+    rot: torch.Tensor  # (B, 16, 3, 3)
+    betas: torch.Tensor  # (B, n_shape)
+    trans: torch.Tensor  # (B, 3)
+    obj_rot: torch.Tensor  # (B, 3, 3)
+    obj_trans: torch.Tensor  # (B, 3)
+    obj_index: torch.Tensor  # (B,)
+
+    def __len__(self) -> int:
+        return len(self.rot)
+
+    @classmethod
+    def of_grasps(cls, g: GraspSet, hand, idx=None) -> "Config":
+        idx = np.arange(len(g)) if idx is None else np.asarray(idx)
+        t = lambda a: torch.tensor(a[idx], dtype=torch.float32)  # noqa: E731
+        return cls(axis_angle_to_matrix(hand.axis_angle(t(g.pose))), t(g.betas), t(g.trans), t(g.obj_rot),
+                   t(g.obj_trans), torch.tensor(g.obj_index[idx]))
+
+    def detach(self) -> "Config":
+        return Config(*(x.detach() for x in (self.rot, self.betas, self.trans, self.obj_rot, self.obj_trans)),
+                      self.obj_index)
+
+    def select(self, idx) -> "Config":
+        """The configurations ``idx`` (a slice, indices or a boolean mask)."""
+        return Config(*(getattr(self, f.name)[idx] for f in fields(self)))
+
+    @classmethod
+    def cat(cls, parts: list["Config"]) -> "Config":
+        return cls(*(torch.cat([getattr(p, f.name) for p in parts]) for f in fields(cls)))
+
+
+def simulate_configs(labels, cfg: Config, objects: list, topology, profile: SimProfile, tag: str,
+                     hand=None, verts: torch.Tensor | None = None, gradient: bool = False):
+    """The simulator's results for every configuration of ``cfg`` (``objects[i]`` the asset of object
+    index i), in order; ``verts`` if already computed, else from ``hand``."""
+    return [f.result() for f in submit_configs(labels, cfg, objects, topology, profile, tag, hand, verts, gradient)]
+
+
+def submit_configs(labels, cfg: Config, objects: list, topology, profile: SimProfile, tag: str,
+                   hand=None, verts: torch.Tensor | None = None, gradient: bool = False) -> list:
+    """:func:`simulate_configs` without waiting: the futures of the results, in order."""
+    if verts is None:
+        with torch.no_grad():
+            verts = hand(cfg.rot, cfg.betas, cfg.trans).verts
+    labels.add_assets(topology, *objects)
+    jobs = jobs_of([f"{tag}-{i}" for i in range(len(cfg))], verts, topology,
+                   [objects[int(k)].hash for k in cfg.obj_index], cfg.obj_rot, cfg.obj_trans, profile, gradient)
+    return labels.submit_many(jobs)
