@@ -46,8 +46,7 @@ from trainer.labels.pool import PoolOptions, SimPool  # noqa: E402
 from trainer.labels import configs as rc  # noqa: E402
 from benchmarks.refinement import experiment as rx  # noqa: E402
 from trainer.deepsim.noise import Noise, calibrate  # noqa: E402
-from trainer.refine.options import SearchOptions# noqa: E402
-from trainer.refine.run import refine_predictions# noqa: E402
+from trainer.refine import SearchOptions, refine_predictions  # noqa: E402
 
 KEYS = ("moves", "surrogate", "sims_per_sample", "n", "SR_before_pct", "SR_after_pct", "MJE_before_cm", "MJE_after_cm",
         "SMCE_before_cm", "SMCE_after_cm", "gained", "lost", "s_per_sample")

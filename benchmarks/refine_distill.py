@@ -43,8 +43,7 @@ from trainer.labels.cache import CachedLabeller, LabelCache  # noqa: E402
 from trainer.labels.pool import PoolOptions, SimPool  # noqa: E402
 from benchmarks.refinement import experiment as rx  # noqa: E402
 from benchmarks.refinement.refiner import RefineConfig, refine  # noqa: E402
-from trainer.refine.options import SearchOptions# noqa: E402
-from trainer.refine.run import refine_predictions# noqa: E402
+from trainer.refine import SearchOptions, refine_predictions  # noqa: E402
 
 BASELINE, DISTILL = "w/o DeepSim", "distilled refiner"
 KEYS = ("MJE_cm", "SMCE_cm", "CP_pct", "PD_cm", "SD_cm", "SR_pct")

@@ -39,8 +39,7 @@ from trainer.evaluate import accuracy_metrics  # noqa: E402
 from trainer.labels.cache import CachedLabeller, LabelCache  # noqa: E402
 from trainer.labels.pool import PoolOptions, SimPool  # noqa: E402
 from benchmarks.refinement import experiment as rx  # noqa: E402
-from trainer.refine.options import SearchOptions# noqa: E402
-from trainer.refine.run import refine_predictions# noqa: E402
+from trainer.refine import SearchOptions, refine_predictions  # noqa: E402
 
 CORES = (8, 32, 128)
 
