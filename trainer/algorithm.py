@@ -475,7 +475,7 @@ def contact_loss(run: Run, out: BaseOutput, b: Batch, row: dict) -> torch.Tensor
 def fd_stability(out: BaseOutput, results: list[SimResult], gt_ok: torch.Tensor, row: dict) -> torch.Tensor:
     """The ablation: the simulator's own finite-difference gradient of SD with respect to the initial
     object position and rotation, applied through a surrogate whose gradient it is (unweighted)."""
-    surrogate, norm, finite, _ = stability.fd_surrogate([r.grad_obj for r in results], out.obj_rot, out.obj_trans)
+    surrogate, norm, finite = stability.fd_surrogate([r.grad_obj for r in results], out.obj_rot, out.obj_trans)
     mask = gt_ok & torch.as_tensor(finite, device=gt_ok.device)
     row["stab_grad_norm"] = float(norm[mask.cpu().numpy()].mean()) if mask.any() else float("nan")  # per sample, 6-D
     row["mask_fraction"] = float(mask.float().mean())

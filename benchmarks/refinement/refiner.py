@@ -279,7 +279,7 @@ def refiner_update(r: RefineRun, batch: RefinerBatch, labelled: Pending | None, 
         n = len(batch)
         sim_sd, gt_ok = group_labels(labelled.results, n)
         if rc.arm == "finite_difference":
-            surrogate, norm, finite, _ = fd_surrogate([x.grad_obj for x in labelled.results[:n]],
+            surrogate, norm, finite = fd_surrogate([x.grad_obj for x in labelled.results[:n]],
                                                    pred.obj_rot, pred.obj_trans, rc.fd_grad_cap)
             mask = gt_ok & torch.from_numpy(finite)
             row["fd_clipped"] = int((mask.numpy() & (norm > rc.fd_grad_cap)).sum())

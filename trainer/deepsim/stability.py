@@ -187,7 +187,7 @@ def fd_surrogate(grad_obj: list, obj_rot: torch.Tensor, obj_trans: torch.Tensor,
     position and body-frame rotation (``grad_obj``: per sample a (6,) array, None where there is none)
     applied through a surrogate whose gradient it is: ``g_t . t + g_w . w`` with ``w`` the tangent of the
     rotation at the current one. Returns (surrogate (B,), the gradients' norms (B,) float64, which rows
-    have one (B,) bool, how many were clipped to ``cap``). The norms are taken in float64: FD gradients
+    have one (B,) bool). The norms are taken in float64: FD gradients
     can overflow float32; with ``cap`` each is scaled to at most that norm (unclipped FD turned the
     refiner's weights to NaN)."""
     raw = np.stack([g if g is not None else np.full(6, np.nan) for g in grad_obj]).astype(np.float64)
@@ -199,8 +199,7 @@ def fd_surrogate(grad_obj: list, obj_rot: torch.Tensor, obj_trans: torch.Tensor,
                          device=obj_trans.device)
     m = obj_rot.detach().transpose(1, 2) @ obj_rot  # the identity now; its tangent is the local rotation
     omega = 0.5 * torch.stack([m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]], dim=1)
-    clipped = 0 if cap is None else int((finite & (norm > cap)).sum())
-    return (g[:, :3] * obj_trans).sum(1) + (g[:, 3:] * omega).sum(1), norm, finite, clipped
+    return (g[:, :3] * obj_trans).sum(1) + (g[:, 3:] * omega).sum(1), norm, finite
 
 
 def _numpy(x) -> np.ndarray:
