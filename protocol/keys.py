@@ -91,6 +91,21 @@ class Keys:
     def all_clients_stats(self) -> str:
         return f"{self.prefix}/clients/*/stats"
 
+    # the audit's quarantines: one record per worker, answered by every client that holds it
+    def quarantine(self, worker_id: str) -> str:
+        return f"{self.prefix}/quarantine/{check_name(worker_id, 'worker id')}"
+
+    @property
+    def all_quarantines(self) -> str:
+        return f"{self.prefix}/quarantine/*"
+
+    def quarantined_worker_of(self, key: str) -> str:
+        """The worker id in a ``quarantine/<id>`` key of this namespace."""
+        head = f"{self.prefix}/quarantine/"
+        if not key.startswith(head):
+            raise ValueError(f"{key!r} is not a quarantine key of namespace {self.namespace!r}")
+        return check_name(key[len(head):], "worker id")
+
     # training
     def train_metrics(self, run_id: str) -> str:
         return f"{self.prefix}/train/{check_name(run_id, 'run id')}/metrics"

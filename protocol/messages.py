@@ -300,6 +300,9 @@ class SimResult:
     timing_s: dict = field(default_factory=dict)  # build/compile/step/measure; not part of the label
     # d SD / d initial object state, (6,): position (3), rotation tangent (3); only when the job asked.
     grad_obj: np.ndarray | None = None
+    # Which worker answered, as the client that queried it knows it (the key it queried; the label cache
+    # keeps it). Filled in by the client, never read from the wire: a worker's word about itself is no proof.
+    worker_id: str = ""
 
     @property
     def worker_s(self) -> float:

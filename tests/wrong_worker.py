@@ -1,10 +1,11 @@
 """A simulation worker that answers wrong SDs, for the audit's tests only (never part of the CLI).
 
-    python tests/wrong_worker.py [--offset-m 0.03] serve --connect E --namespace N --procs 1
+    python tests/wrong_worker.py [--offset-m 0.03 | --invert] serve --connect E --namespace N --procs 1
 
 It is ``simworker`` in this process (``serve --procs 1``: one worker) with the simulator's answer changed
 after the simulation: every ok result's SD is ``offset_m`` larger and its stable flag follows the new SD, as a
-broken build or bad memory might answer.
+broken build or bad memory might answer; with ``--invert``, every ok answer is on the other stable side
+(a stable one 3 cm further, an unstable one at a tenth of the threshold), as a worker that lies would.
 """
 
 from __future__ import annotations
@@ -16,9 +17,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def main(argv: list[str]) -> int:
-    offset_m = 0.03
+    offset_m, invert = 0.03, False
     if argv[:1] == ["--offset-m"]:
         offset_m, argv = float(argv[1]), argv[2:]
+    elif argv[:1] == ["--invert"]:
+        invert, argv = True, argv[1:]
 
     from protocol import STATUS_OK, get_profile
     from simworker import engine
@@ -29,8 +32,12 @@ def main(argv: list[str]) -> int:
     def wrong(self, job):
         r = honest(self, job)
         if r.status == STATUS_OK:
-            r.displacement_m += offset_m
-            r.stable = r.displacement_m < get_profile(r.profile).stable_threshold_m
+            threshold_m = get_profile(r.profile).stable_threshold_m
+            if invert:
+                r.displacement_m = r.displacement_m + offset_m if r.stable else 0.1 * threshold_m
+            else:
+                r.displacement_m += offset_m
+            r.stable = r.displacement_m < threshold_m
         return r
 
     engine.Simulator.simulate = wrong

@@ -42,6 +42,7 @@ from .deepsim import stability
 from .deepsim.models import SD_CLAMP_M, SimTargets, object_sdf_at
 from .deepsim.stability import stability_mask
 from .labels.jobs import jobs_of
+from .labels.repairs import collect
 
 BASE, WARMUP, JOINT = "base", "warmup", "joint"
 GROUPS = ("pred", "perturbed", "gt")  # the three label groups of a batch, in this order
@@ -72,6 +73,9 @@ class Pending:
     obj_trans: torch.Tensor
     obj_index: torch.Tensor
     futures: list = field(default_factory=list)
+    # the labeller and the jobs of the futures (not saved): the results are settled by the audit's repairs
+    labels: object = None
+    jobs: list = field(default_factory=list)
     results: list[SimResult] | None = None
     features: torch.Tensor | None = None  # DeepSim's features of the 3B configurations, once computed; not saved
 
@@ -83,7 +87,7 @@ class Pending:
     def wait(self, clock: dict) -> list[SimResult]:
         if self.results is None:
             t0 = time.perf_counter()
-            self.results = [f.result() for f in self.futures]
+            self.results = collect(self.labels, self.jobs, self.futures)
             clock["waited_s"] += time.perf_counter() - t0
             clock["labels"] = clock.get("labels", 0) + len(self.results)
             clock["sim_s"] = clock.get("sim_s", 0.0) + sum(r.worker_s for r in self.results)
@@ -239,7 +243,7 @@ def request_labels(run: Run, step: int, stage: str, b: Batch) -> Pending:
     jobs = jobs_of([f"{step}-{k}" for k in range(len(objs))], p.verts, run.topology,
                    [run.table.models[i].hash for i in objs], p.obj_rot, p.obj_trans, run.profile,
                    [fd and k < len(b) for k in range(len(objs))])  # the predictions' gradients drive the ablation's update
-    p.futures = run.labels.submit_many(jobs)
+    p.futures, p.labels, p.jobs = run.labels.submit_many(jobs), run.labels, jobs
     return p
 
 

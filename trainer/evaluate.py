@@ -91,7 +91,11 @@ def simulate(labeller, pred: dict, topology: HandTopology, table: ObjectTable, p
     with _bar(len(futures), "simulate", "cfg") as bar:
         for f in futures:
             f.add_done_callback(lambda _: bar.update(1))
-        return [f.result() for f in futures]
+        results = [f.result() for f in futures]
+    # the audit's repairs before anything is scored: corrected rows, a quarantined worker's simulated again
+    from .labels.repairs import settle_rows
+
+    return settle_rows(labeller, jobs, results, None).results
 
 
 def accuracy_metrics(pred: dict, table: ObjectTable) -> dict[str, float]:

@@ -68,8 +68,9 @@ def load_checkpoint(run: Run, path: Path, say=log.info) -> TrainState:
 class TrainResult:
     """What :func:`train` returns: the run's pieces and its final state."""
 
-    def __init__(self, run: Run, state: TrainState):
+    def __init__(self, run: Run, state: TrainState, audit: dict | None = None):
         self.run, self.state = run, state
+        self.audit = audit  # the pool's audit at the end (SimPool.stats()["audit"]), when it simulated
 
     @property
     def checkpoint(self) -> Path:
@@ -119,10 +120,17 @@ def train(cfg: TrainConfig, resume: bool = True, log_fn=None, until: int | None 
         finally:
             rows.close()
         save_checkpoint(run, state)  # at the end, or where we were told to stop (resume continues from here)
+        if pool is not None:
+            from .labels.repairs import audit_lines
+
+            pool.wait_repairs(None, "before the end of training")
+            audit = pool.stats()["audit"]
+            for line in audit_lines(audit):
+                say(line)
     finally:
         if publisher is not None:
             publisher.close()
         if own_pool and pool is not None:
             pool.close()
         run.close()
-    return TrainResult(run, state)
+    return TrainResult(run, state, audit if pool is not None else None)

@@ -1,6 +1,20 @@
 """One module per ``trainer`` subcommand; each has ``register(subparsers)`` and ``run(args) -> int``.
 :mod:`trainer.cli` holds the parser and ``main``; :mod:`.common` what the commands share."""
 
-from . import bank, demo, evaluate, fit_surrogate, label, refine, render, show, show_data, status, synth, train
+from . import (
+    bank,
+    demo,
+    evaluate,
+    fit_surrogate,
+    label,
+    quarantine,
+    refine,
+    render,
+    show,
+    show_data,
+    status,
+    synth,
+    train,
+)
 
-COMMANDS = (synth, train, evaluate, refine, bank, fit_surrogate, demo, label, status, render, show, show_data)
+COMMANDS = (synth, train, evaluate, refine, bank, fit_surrogate, demo, label, status, quarantine, render, show, show_data)

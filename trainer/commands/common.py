@@ -9,6 +9,7 @@ from pathlib import Path
 from simworker.clihelp import HelpFormatter
 
 EXIT_USAGE = 2
+EXIT_UNREPAIRED = 3  # the output is written, but rows of a quarantined worker in it are marked, not labels
 
 
 class CliError(Exception):
@@ -75,6 +76,19 @@ def open_pool(args, **over):
 
     check_transport(args)
     return SimPool(pool_options(args, **over))
+
+
+def audit_verdict(pool, quiet: bool = False) -> int:
+    """The audit's part of a command's summary (stderr): what it repaired in the command's output, whom it
+    quarantined, and why it cannot act where it cannot; the exit status: EXIT_UNREPAIRED when rows of a
+    quarantined worker could not be simulated again (they are marked error in the output), else 0."""
+    from ..labels.repairs import audit_lines
+
+    a = pool.stats()["audit"]
+    if not quiet:
+        for line in audit_lines(a):
+            say(line)
+    return EXIT_UNREPAIRED if a.get("outputs", {}).get("unrepaired") else 0
 
 
 def scoring_objects(real: bool, kind: str | None, ycb_root: str | None, procedural: bool, what: str) -> str | None:

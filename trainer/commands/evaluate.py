@@ -5,7 +5,15 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from .common import CliError, add_parser, add_transport_args, check_transport, open_pool, scoring_objects
+from .common import (
+    CliError,
+    add_parser,
+    add_transport_args,
+    audit_verdict,
+    check_transport,
+    open_pool,
+    scoring_objects,
+)
 
 
 def register(sub) -> None:
@@ -72,8 +80,9 @@ def run(args) -> int:
                 out = args.json
         except (FileNotFoundError, ValueError, KeyError) as exc:
             raise CliError(str(exc)) from None
+        code = audit_verdict(pool)
     print(ev.format_table({name: metrics}))
     if out:
         ev.write_json(out, {name: metrics})
         print(f"wrote {out}", file=sys.stderr)
-    return 0
+    return code

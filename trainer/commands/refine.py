@@ -9,7 +9,17 @@ from pathlib import Path
 
 from protocol import profile_names
 
-from .common import CliError, add_parser, add_transport_args, check_transport, open_pool, say, scoring_objects
+from .common import (
+    EXIT_UNREPAIRED,
+    CliError,
+    add_parser,
+    add_transport_args,
+    audit_verdict,
+    check_transport,
+    open_pool,
+    say,
+    scoring_objects,
+)
 
 
 def register(sub) -> None:
@@ -185,8 +195,11 @@ def run(args) -> int:
                 raise CliError(str(exc)) from None
         summary = result.summary
         summary["workers"] = pool.stats()["workers"]
+        code = audit_verdict(pool, args.quiet)
+        if result.summary.get("unrepaired"):
+            code = EXIT_UNREPAIRED
     summary["wall_s"] = time.perf_counter() - t0
     save_refined(result, out, report_csv, report_json)
     print(format_summary(summary))
     say(f"wrote {out}, {report_csv} and {report_json}")
-    return 0
+    return code

@@ -37,12 +37,18 @@ def run(args) -> int:
         workers = sorted(_get_json(session, keys.all_workers_stats, args.timeout), key=lambda w: w["worker_id"])
         clients = sorted(_get_json(session, keys.all_clients_stats, args.timeout), key=lambda c: c["client_id"])
         runs = sorted(_get_json(session, keys.all_train_metrics, args.timeout), key=lambda r: r["run_id"])
+        held = {}  # the quarantine records the clients hold (each answers its own): one per worker
+        for r in _get_json(session, keys.all_quarantines, args.timeout):
+            if isinstance(r, dict) and r.get("quarantined") is True and isinstance(r.get("worker_id"), str):
+                held.setdefault(r["worker_id"], r)
     finally:
         session.close()
+    quarantines = [held[w] for w in sorted(held)]
     if args.json:
-        print(json.dumps({"workers": workers, "clients": clients, "trainings": runs}, indent=2))
+        print(json.dumps({"workers": workers, "clients": clients, "trainings": runs, "quarantines": quarantines},
+                         indent=2))
         return 0
-    print(format_status(keys.prefix, workers, clients, runs))
+    print(format_status(keys.prefix, workers, clients, runs, quarantines))
     return 0
 
 
@@ -50,7 +56,8 @@ def _ms(x) -> str:
     return "-" if x is None else f"{1e3 * x:.1f}"
 
 
-def format_status(prefix: str, workers: list[dict], clients: list[dict], runs: list[dict] = ()) -> str:
+def format_status(prefix: str, workers: list[dict], clients: list[dict], runs: list[dict] = (),
+                  quarantines: list[dict] = ()) -> str:
     lines = [f"{prefix}: {len(workers)} workers, {len(clients)} pool clients", ""]
     head = (f"{'worker':<34} {'jobs':>7} {'errors':>6} {'labels/s':>9} {'p50 ms':>7} {'p95 ms':>7} "
             f"{'busy':>5} {'queue':>5} {'assets h/m':>10} {'uptime':>8}  cpu")
@@ -70,6 +77,10 @@ def format_status(prefix: str, workers: list[dict], clients: list[dict], runs: l
     for c in clients:
         if c.get("audit"):
             lines += ["", format_audit(c["client_id"], c["audit"])]
+    if quarantines:
+        lines += ["", f"{len(quarantines)} workers quarantined on the mesh (trainer quarantine lift WORKER_ID ends one):"]
+        for r in quarantines:
+            lines.append(f"  {r['worker_id']} by {r.get('by') or '?'}: {r.get('reason') or '?'}")
     if runs:
         lines += ["", f"{'training':<34} {'step':>7} {'stage':>7} {'loss':>9} {'DeepSim AE mm':>14} {'waited':>7}"]
         for r in runs:

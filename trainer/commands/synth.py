@@ -8,7 +8,7 @@ from pathlib import Path
 
 from protocol import DEFAULT_PROFILE_NAME, profile_names
 
-from .common import CliError, add_parser, add_transport_args, open_pool
+from .common import CliError, add_parser, add_transport_args, audit_verdict, open_pool
 
 
 def register(sub) -> None:
@@ -64,6 +64,7 @@ def run(args) -> int:
             m = generate(Path(args.out), args.num, args.seed, args.image_size, pool, hand, get_profile(args.profile),
                          objects, chunk=args.chunk, progress=bar.update, test_fraction=args.test_fraction,
                          views=args.views)
+            code = audit_verdict(pool, args.quiet)
     except (PoolError, ValueError) as exc:
         raise CliError(str(exc)) from None
     if not args.quiet:
@@ -72,4 +73,4 @@ def run(args) -> int:
               f"{time.perf_counter() - t0:.1f} s): stable {m['stable_fraction']:.1%}, kinds {m['kinds']}, "
               f"train {len(m['splits']['train'])}, test {len(m['splits']['test'])} "
               f"(+{len(m['test_excluded_unstable'])} unstable left out); SD histogram (m) {hist}")
-    return 0
+    return code

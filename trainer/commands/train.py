@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from .common import CliError, add_parser, say
+from .common import EXIT_UNREPAIRED, CliError, add_parser, say
 
 
 def register(sub) -> None:
@@ -49,4 +49,4 @@ def run(args) -> int:
     print(f"trained {tr.state.step} steps in {tr.state.clock['wall_s']:.0f} s (waited for labels "
           f"{tr.state.waited_fraction:.1%} of it); checkpoint {tr.checkpoint}; metrics "
           f"{Path(cfg.out_dir) / 'metrics.jsonl'}; plots {', '.join(map(str, plots))}")
-    return 0
+    return EXIT_UNREPAIRED if (tr.audit or {}).get("outputs", {}).get("unrepaired") else 0

@@ -37,6 +37,7 @@ from protocol import SimJob, SimProfile
 from simworker.results import write_npz_atomic
 
 from ..geometry import random_rotations
+from ..labels.repairs import settle_rows
 from ..hand import HandModel
 from ..hand.lbs import axis_angle_to_matrix
 from ..objects import ObjectModel, load_object
@@ -196,9 +197,7 @@ def sample_arrays(sc: Scene, rgb: np.ndarray, result) -> dict:
         "image": rgb, "K": sc.K, "joints3d": sc.joints3d, "joints2d": joints2d, "hand_pose": sc.pose,
         "hand_betas": sc.betas, "hand_trans": sc.trans, "hand_verts": sc.verts,
         "obj_name": np.array(sc.obj.name), "obj_rot": sc.obj_rot, "obj_trans": sc.obj_trans, "bbox": box,
-        "kind": np.array(sc.kind), "status": np.array(result.status), "gt_stable": np.array(bool(result.stable)),
-        "gt_displacement_m": np.array(result.displacement_m), "gt_contact": np.array(bool(result.contact)),
-        "gt_penetration_m": np.array(result.penetration_m),
+        "kind": np.array(sc.kind), **sample_arrays_labels(result),
     }
 
 
@@ -238,19 +237,60 @@ def generate(out: Path, num: int, seed: int, image_size: int, labeller, hand: Ha
     if progress:
         progress(num - len(todo))
     t0 = time.perf_counter()
+    answered_by: dict[int, str] = {}  # sample -> the worker that labelled it (the audit may quarantine it later)
     with MeshRenderer(image_size, image_size) as renderer:
         for start in range(0, len(todo), chunk):
             scenes = [gen.scene(i) for i in todo[start:start + chunk]]
-            futures = labeller.submit_many([gen.job(sc, topology.hash, profile) for sc in scenes])
+            jobs = [gen.job(sc, topology.hash, profile) for sc in scenes]
+            futures = labeller.submit_many(jobs)
             images = [render_scene(renderer, sc, faces)[0] for sc in scenes]  # while the pool simulates
-            for sc, rgb, fut in zip(scenes, images, futures):
-                write_npz_atomic(sample_path(out, sc.index), sample_arrays(sc, rgb, fut.result()), compress=True)
+            results = settle_rows(labeller, jobs, [f.result() for f in futures]).results
+            for sc, rgb, r in zip(scenes, images, results):
+                write_npz_atomic(sample_path(out, sc.index), sample_arrays(sc, rgb, r), compress=True)
+                answered_by[sc.index] = r.worker_id
                 if progress:
                     progress(1)
+    relabel_written(out, labeller, gen, topology.hash, profile, answered_by)
     manifest = write_manifest(out, num, seed, image_size, hand, topology.hash, objects, profile,
                               generated=len(todo), seconds=time.perf_counter() - t0, test_fraction=test_fraction,
                               views=views)
     return manifest
+
+
+def relabel_written(out: Path, labeller, gen: "SynthGenerator", topology_hash: str, profile: SimProfile,
+                    answered_by: dict[int, str]) -> int:
+    """After the audit's repairs still running (``SimPool.wait_repairs``): the samples already written whose
+    label the audit replaced, or that a worker quarantined since labelled, get the settled label
+    (trainer/labels/repairs.py) in place; how many were rewritten. A row that could not be simulated again
+    is written with status error (left out of both splits' stable counts, never a label)."""
+    pool = getattr(labeller, "pool", labeller)
+    if not hasattr(pool, "wait_repairs") or not answered_by:
+        return 0
+    pool.wait_repairs(None, "before the manifest")
+    bad = pool.quarantined()
+    todo = [i for i, w in answered_by.items() if (w and w in bad) or str(i) in pool.corrections]
+    if not todo:
+        return 0
+    from protocol import STATUS_OK, SimResult
+
+    jobs = [gen.job(gen.scene(i), topology_hash, profile) for i in todo]
+    first = [SimResult(job_id=str(i), status=STATUS_OK, worker_id=answered_by[i]) for i in todo]
+    s = settle_rows(labeller, jobs, first)
+    for k in s.changed:
+        path = sample_path(out, todo[k])
+        with np.load(path, allow_pickle=False) as d:
+            arrays = dict(d)
+        fresh = sample_arrays_labels(s.results[k])
+        arrays.update(fresh)
+        write_npz_atomic(path, arrays, compress=True)
+    return len(s.changed)
+
+
+def sample_arrays_labels(result) -> dict:
+    """The label fields of a sample (see :func:`sample_arrays`)."""
+    return {"status": np.array(result.status), "gt_stable": np.array(bool(result.stable)),
+            "gt_displacement_m": np.array(result.displacement_m), "gt_contact": np.array(bool(result.contact)),
+            "gt_penetration_m": np.array(result.penetration_m)}
 
 
 def write_manifest(out: Path, num: int, seed: int, image_size: int, hand: HandModel, topology_hash: str,

@@ -246,6 +246,7 @@ class AuditDesk:
         self.listeners: list = []  # relabel listeners: fn(job, result) for every label that replaces one
         self.work = 0  # audit, referee and relabel jobs not yet finished
         self._warned: set[str] = set()  # the limits already warned of
+        self.new_quarantines: list[str] = []  # quarantined by this audit, for the pool to publish
 
     def label_returned(self, worker, j, r: SimResult) -> None:
         """A label went out (to the caller or a relabel listener): note it in the worker's history and
@@ -342,15 +343,18 @@ class AuditDesk:
             self.quarantine(wrong)
         return out
 
-    def quarantine(self, wid: str) -> None:
+    def quarantine(self, wid: str, adopted: str = "") -> None:
         """Mark the worker (its WorkerState reads the same book) and queue every label it returned since
-        its last passed audit to be simulated again by another worker."""
+        its last passed audit to be simulated again by another worker. ``adopted``: why, when another
+        client's record quarantines it (this audit's own finding is published by the pool)."""
         book = self.book.worker(wid)
         jobs = self.book.quarantine(wid)
-        log.warning("audit: worker %s (host %s, CPU %s, %s) quarantined: %d of its last %d audits went against it; "
+        why = adopted or f"{book.charged_recently()} of its last {len(book.recent)} audits went against it"
+        if not adopted:
+            self.new_quarantines.append(wid)
+        log.warning("audit: worker %s (host %s, CPU %s, %s) quarantined: %s; "
                     "%d labels it returned since its last passed audit are simulated again elsewhere%s",
-                    wid, book.host or "?", book.cpu_model or "?", book.simulator or "?", book.charged_recently(),
-                    len(book.recent), len(jobs),
+                    wid, book.host or "?", book.cpu_model or "?", book.simulator or "?", why, len(jobs),
                     f" ({book.history_dropped} older ones were not kept)" if book.history_dropped else "")
         relabels = {False: [], True: []}
         for job in jobs:
@@ -359,6 +363,18 @@ class AuditDesk:
             relabels[gpu].append(self._internal_job(job, RELABEL, gpu, exclude=frozenset({wid})))
         for gpu, js in relabels.items():  # ahead of the callers' queued work, in their order: repairs first
             self.queues.of(gpu).extendleft(reversed(js))
+
+    def lift(self, wid: str) -> bool:
+        """End a worker's quarantine (an operator's decision): it gets jobs again, its charges forgotten;
+        whether it was quarantined."""
+        w = self.book.workers.get(wid)
+        if w is None or not w.quarantined:
+            return False
+        w.quarantined = False
+        w.recent.clear()
+        self.book.counts["lifted"] += 1
+        log.warning("audit: the quarantine of worker %s is lifted", wid)
+        return True
 
     def limits(self) -> str | None:
         """Why the audit cannot act now, or None: with fewer than three workers a disagreement has no

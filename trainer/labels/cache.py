@@ -74,6 +74,14 @@ class LabelCache:
         self._db.execute(f"CREATE TABLE IF NOT EXISTS {TABLE} (key TEXT NOT NULL, simulator TEXT NOT NULL, "
                          "profile_hash TEXT NOT NULL, result BLOB NOT NULL, PRIMARY KEY (key, simulator))")
         self._db.execute("CREATE TABLE IF NOT EXISTS counters (name TEXT PRIMARY KEY, value INTEGER NOT NULL)")
+        # Which worker answered each row (SimResult.worker_id), so that a worker quarantined later is known
+        # in its cached rows too; added to files of an earlier version (their rows name no worker).
+        columns = {row[1] for row in self._db.execute(f"PRAGMA table_info({TABLE})")}
+        if "worker" not in columns:
+            self._db.execute(f"ALTER TABLE {TABLE} ADD COLUMN worker TEXT NOT NULL DEFAULT ''")
+        # The audit's quarantines (trainer/labels/quarantine.py), kept across runs: a quarantined worker's
+        # rows are never answered (they count as misses, are simulated again and replaced).
+        self._db.execute("CREATE TABLE IF NOT EXISTS quarantine (worker TEXT PRIMARY KEY, record TEXT NOT NULL)")
         self.hits = 0  # this process's lookups
         self.misses = 0
         self.refused = 0  # results not stored: another simulator than this cache's
@@ -84,13 +92,14 @@ class LabelCache:
     def get_many(self, jobs: list[SimJob]) -> list[SimResult | None]:
         """The cached result of each job, or None; one transaction, counted in the shared counters."""
         keys = [job_key(j) for j in jobs]
-        found: dict[str, bytes] = {}
+        found: dict[str, tuple[bytes, str]] = {}
         with self._lock:
             for i in range(0, len(keys), 500):  # below SQLite's limit on bound parameters
                 chunk = keys[i:i + 500]
-                rows = self._db.execute(f"SELECT key, result FROM {TABLE} WHERE simulator = ? AND key IN "
-                                        f"({','.join('?' * len(chunk))})", (self.simulator, *chunk)).fetchall()
-                found.update(rows)
+                rows = self._db.execute(f"SELECT key, result, worker FROM {TABLE} WHERE simulator = ? AND worker NOT "
+                                        f"IN (SELECT worker FROM quarantine) AND key IN ({','.join('?' * len(chunk))})",
+                                        (self.simulator, *chunk)).fetchall()
+                found.update((k, (blob, w)) for k, blob, w in rows)
             hits = sum(k in found for k in keys)
             self._count(hits, len(keys) - hits)
         self.hits += hits
@@ -100,8 +109,9 @@ class LabelCache:
             if k not in found:
                 out.append(None)
                 continue
-            r = SimResult.from_wire(unpackb(found[k]))
-            r.job_id = job.job_id
+            blob, worker = found[k]
+            r = SimResult.from_wire(unpackb(blob))
+            r.job_id, r.worker_id = job.job_id, worker
             out.append(r)
         return out
 
@@ -115,8 +125,9 @@ class LabelCache:
         wire = result.to_wire()
         wire["timing_s"] = {}
         with self._lock:
-            self._db.execute(f"INSERT OR REPLACE INTO {TABLE} VALUES (?, ?, ?, ?)",
-                             (job_key(job), self.simulator, job.profile_hash, packb(wire)))
+            self._db.execute(f"INSERT OR REPLACE INTO {TABLE} (key, simulator, profile_hash, result, worker) "
+                             "VALUES (?, ?, ?, ?, ?)",
+                             (job_key(job), self.simulator, job.profile_hash, packb(wire), result.worker_id))
         return True
 
     def _count(self, hits: int, misses: int) -> None:
@@ -130,6 +141,32 @@ class LabelCache:
         except BaseException:
             self._db.execute("ROLLBACK")
             raise
+
+    def keep_quarantine(self, record: dict) -> None:
+        """Keep a quarantine record (``record["quarantined"]``) or drop the worker's (a lift)."""
+        import json
+
+        with self._lock:
+            if record["quarantined"]:
+                self._db.execute("INSERT OR REPLACE INTO quarantine VALUES (?, ?)",
+                                 (record["worker_id"], json.dumps(record)))
+            else:
+                self._db.execute("DELETE FROM quarantine WHERE worker = ?", (record["worker_id"],))
+
+    def quarantine_records(self) -> list[dict]:
+        """The quarantine records this file keeps."""
+
+        from .quarantine import parse_record
+
+        with self._lock:
+            rows = self._db.execute("SELECT worker, record FROM quarantine ORDER BY worker").fetchall()
+        return [r for r in (parse_record(text.encode(), wid) for wid, text in rows) if r is not None]
+
+    def rows_of(self, worker_id: str) -> int:
+        """How many rows of this simulator the worker answered (a quarantined worker's are not used)."""
+        with self._lock:
+            return self._db.execute(f"SELECT COUNT(*) FROM {TABLE} WHERE simulator = ? AND worker = ?",
+                                    (self.simulator, worker_id)).fetchone()[0]
 
     def counters(self) -> dict[str, int]:
         """The hits and misses of every process that used this file."""
@@ -156,6 +193,12 @@ class CachedLabeller:
         self.replaced = 0  # rows the pool's audit replaced (a quarantined worker's, or found wrong)
         if cache is not None and hasattr(pool, "add_relabel_listener"):
             pool.add_relabel_listener(self._relabelled)
+        if cache is not None and hasattr(pool, "add_quarantine_listener"):
+            for record in cache.quarantine_records():  # kept by an earlier run: trusted by nobody here either
+                pool.adopt(record, publish=True)
+            for record in pool.quarantine_records():  # learnt from the mesh before the file was opened
+                cache.keep_quarantine(record)
+            pool.add_quarantine_listener(cache.keep_quarantine)
 
     def _relabelled(self, job: SimJob, result: SimResult) -> None:
         """The pool's audit simulated an already returned label again: the new answer replaces the row."""
@@ -182,3 +225,18 @@ class CachedLabeller:
                 fut.add_done_callback(lambda f, job=jobs[i]: f.exception() is None and self.cache.put(job, f.result()))
             out[i] = fut
         return out  # type: ignore[return-value]
+
+    def settle(self, jobs: list[SimJob], results: list[SimResult], wait_s: float | None = 0.0,
+               timeout_s: float | None = None):
+        """The pool's :meth:`~trainer.labels.pool.SimPool.settle` (rows the audit corrected, rows of a
+        quarantined worker simulated again, cached ones included), the new rows written to the cache."""
+        if not hasattr(self.pool, "settle"):
+            from .repairs import Settled
+
+            return Settled(list(results))
+        out = self.pool.settle(jobs, results, wait_s, timeout_s)
+        if self.cache is not None:
+            for i in out.resimulated + out.relabelled:
+                if self.cache.put(jobs[i], out.results[i]):
+                    self.replaced += 1
+        return out

@@ -48,10 +48,12 @@ from .discovery import Discovery, StatsPublisher
 from .dispatch import BatchTiming, send_batch
 from .jobqueue import FAILED_COUNTER, JOB, JobQueues, NoWorkersError, PoolError, QueuedJob, WorkerState, needs_gpu
 from .local import LocalWorkers
+from .quarantine import QuarantineBoard, make_record
+from .repairs import Corrections, Settled, settle
 
 log = logging.getLogger("trainer.labels.pool")
 
-__all__ = ["BatchTiming", "NoWorkersError", "PoolError", "PoolOptions", "SimPool"]
+__all__ = ["BatchTiming", "NoWorkersError", "PoolError", "PoolOptions", "SimPool", "Settled"]
 
 
 @dataclass
@@ -127,11 +129,17 @@ class SimPool:
                                opts.audit_window, opts.audit_quarantine_after, opts.audit_history, opts.audit_seed)
         self.desk = AuditDesk(self.audit, self._workers, self.queues, lambda: f"{next(self._seq)}",
                               local_only=bool(opts.local_workers and not opts.connect))
+        self.corrections = Corrections()  # the audit's replacement labels, by the caller's job id
+        self.settled = collections.Counter()  # rows settle() relabelled, resimulated, left unrepaired
 
         self._assets = AssetServer(session, self.keys, opts.cache_dir)
         self._stats = StatsPublisher(session, self.keys, zenoh, self.client_id, self.stats, self._cond,
                                      lambda: self._closed, opts.stats_every_s)
         self._discovery = Discovery(session, self.keys, zenoh, self._cond, self._workers, self.audit)
+        # Quarantines shared on the mesh (trainer/labels/quarantine.py): asked for before any job is sent.
+        self._records: dict[str, dict] = {}  # worker id -> the record of its quarantine (ours or adopted)
+        self._quarantine_listeners: list = []
+        self._board = QuarantineBoard(session, self.keys, zenoh, self.adopt, self.quarantine_records)
         self._dispatcher = threading.Thread(target=self._dispatch_loop, name="simpool-dispatch", daemon=True)
         self._dispatcher.start()
         self._local = None
@@ -173,6 +181,82 @@ class SimPool:
         with self._cond:
             self.desk.listeners.append(fn)
 
+    def add_quarantine_listener(self, fn) -> None:
+        """Call ``fn(record)`` for every quarantine this pool learns of (its audit's or another client's)
+        and every lift (``record["quarantined"]`` False): the label cache keeps them."""
+        with self._cond:
+            self._quarantine_listeners.append(fn)
+
+    def ask_quarantines(self, timeout_s: float) -> int:
+        """Ask the mesh's clients again for the quarantine records they hold (a pool asks once at its
+        start); how many answers came."""
+        return self._board.ask(timeout_s)
+
+    def quarantine_records(self) -> list[dict]:
+        """The records of the workers quarantined now (trainer/labels/quarantine.py)."""
+        with self._cond:
+            return [dict(r) for wid, r in sorted(self._records.items())]
+
+    def adopt(self, record: dict, publish: bool = False) -> bool:
+        """Take another client's record (or one the label cache kept): quarantine the worker here (its
+        labels this pool returned are simulated again), or lift its quarantine; whether it changed
+        anything. ``publish``: put it on the mesh as well (records from a file)."""
+        wid = record["worker_id"]
+        with self._cond:
+            if record["quarantined"]:
+                w = self.audit.worker(wid)
+                if w.quarantined:
+                    self._records.setdefault(wid, record)
+                    return False
+                for k in ("host", "cpu_model", "simulator"):
+                    setattr(w, k, getattr(w, k) or record.get(k, ""))
+                w.pid = w.pid or record.get("pid", 0)
+                self._records[wid] = record
+                self.desk.quarantine(wid, adopted=f"{record.get('by') or 'another client'} quarantined it"
+                                                  f"{': ' + record['reason'] if record.get('reason') else ''}")
+            else:
+                self._records.pop(wid, None)
+                if not self.desk.lift(wid):
+                    return False
+            listeners = list(self._quarantine_listeners)
+            self._cond.notify_all()
+        if publish:
+            self._board.publish(record)
+        for fn in listeners:
+            try:
+                fn(record)
+            except Exception:  # noqa: BLE001 - a listener's bug must not stop the pool
+                log.exception("quarantine listener %r failed", fn)
+        return True
+
+    def lift(self, worker_id: str, by: str = "") -> dict:
+        """Lift a worker's quarantine here and on every client of the mesh (``trainer quarantine lift``);
+        the lift's record."""
+        record = {"worker_id": worker_id, "quarantined": False, "by": by or self.client_id, "at_unix": time.time(),
+                  "reason": "lifted by an operator"}
+        self.adopt(record)
+        self._board.publish(record)
+        return record
+
+    def _publish_quarantines(self) -> None:
+        """Put the records of the workers this pool's audit quarantined (outside the lock)."""
+        with self._cond:
+            new, self.desk.new_quarantines = self.desk.new_quarantines, []
+            records = []
+            for wid in new:
+                self._records[wid] = r = make_record(self.audit.worker(wid), self.client_id, "the audit: "
+                                                     f"{self.audit.worker(wid).charged_recently()} disagreements "
+                                                     f"in its last {len(self.audit.worker(wid).recent)} audits")
+                records.append(r)
+            listeners = list(self._quarantine_listeners)
+        for r in records:
+            self._board.publish(r)
+            for fn in listeners:
+                try:
+                    fn(r)
+                except Exception:  # noqa: BLE001 - a listener's bug must not stop the pool
+                    log.exception("quarantine listener %r failed", fn)
+
     def drain_audit(self, timeout_s: float = 60.0) -> bool:
         """Wait until no audit, referee or relabel job is queued or in flight; whether that happened."""
         deadline = time.monotonic() + timeout_s
@@ -183,6 +267,49 @@ class SimPool:
                     return False
                 self._cond.wait(min(left, 0.1))
             return True
+
+    def wait_repairs(self, timeout_s: float | None = None, why: str = "waiting") -> bool:
+        """Wait (up to ``timeout_s``, default ``close_wait_s``) for the audit's jobs still queued or in
+        flight while a worker that may run them is there, saying so on the log; whether none is left."""
+        limit = self.options.close_wait_s if timeout_s is None else timeout_s
+        with self._cond:
+            if not self.desk.work:
+                return True
+            if limit <= 0:
+                return False
+            log.warning("%s: up to %g s for %d of the audit's jobs (labels of a quarantined worker simulated "
+                        "again, audits in flight)", why, limit, self.desk.work)
+            deadline = time.monotonic() + limit
+            while self.desk.work and any(not w.quarantined for w in self._workers.values()):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._cond.wait(min(left, 0.1))
+            if self.desk.work:
+                log.warning("%s: %d of the audit's jobs could not run", why, self.desk.work)
+            return not self.desk.work
+
+    def quarantined(self) -> set[str]:
+        """The ids of the workers quarantined now."""
+        with self._cond:
+            return {wid for wid, w in self.audit.workers.items() if w.quarantined}
+
+    def settle(self, jobs: list[SimJob], results: list[SimResult], wait_s: float | None = 0.0,
+               timeout_s: float | None = None) -> Settled:
+        """Make ``results`` (one per job) safe to write or use (trainer/labels/repairs.py): first wait up to
+        ``wait_s`` (None: ``close_wait_s``) for the audit's repairs still running, then give each row the
+        audit's correction, simulate again every row a quarantined worker answered, and mark (status error)
+        those that could not be. Commands call it before they write; it costs nothing while no worker was
+        ever quarantined and nothing was corrected."""
+        if wait_s != 0.0:
+            self.wait_repairs(wait_s, "before writing")
+        if not len(self.corrections) and not self.quarantined():
+            return Settled(list(results))
+        out = settle(jobs, results, self.corrections, self.quarantined, self.submit_many, timeout_s)
+        with self._cond:
+            self.settled.update(relabelled=len(out.relabelled), resimulated=len(out.resimulated),
+                                unrepaired=len(out.unrepaired))
+        return out
 
     def map(self, jobs: list[SimJob]) -> list[SimResult]:
         """Simulate ``jobs`` and return their results in order (raises on the first failed job)."""
@@ -222,29 +349,13 @@ class SimPool:
                 "retries": self.counts["retries"],
                 "batches": self.counts["batches"],
                 "labels_per_s": round(len(self._done_times) / window, 3),
-                "audit": {**self.audit.summary(self.counts["done"]), "cannot_act": self.desk.limits()},
+                "audit": {**self.audit.summary(self.counts["done"]), "cannot_act": self.desk.limits(),
+                          "outputs": {k: self.settled[k] for k in ("relabelled", "resimulated", "unrepaired")}},
             }
 
-    def _finish_repairs(self) -> None:
-        """Before closing: the audit's jobs still queued or in flight run, up to ``close_wait_s``, while a
-        worker that may run them is there."""
-        limit = self.options.close_wait_s
-        with self._cond:
-            if self._closed or not self.desk.work or limit <= 0:
-                return
-            log.warning("closing: waiting up to %g s for %d of the audit's jobs (labels of a quarantined worker "
-                        "simulated again, audits in flight)", limit, self.desk.work)
-            deadline = time.monotonic() + limit
-            while self.desk.work and any(not w.quarantined for w in self._workers.values()):
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    break
-                self._cond.wait(min(left, 0.1))
-            if self.desk.work:
-                log.warning("closing: %d of the audit's jobs could not run and are dropped", self.desk.work)
-
     def close(self) -> None:
-        self._finish_repairs()
+        if not self._closed:  # the audit's jobs still to run, up to close_wait_s (then dropped)
+            self.wait_repairs(None, "closing")
         with self._cond:
             if self._closed:
                 return
@@ -258,7 +369,7 @@ class SimPool:
         self._dispatcher.join(5.0)
         if self._local is not None:
             self._local.stop()
-        for part in (self._discovery, self._assets, self._stats):
+        for part in (self._discovery, self._assets, self._stats, self._board):
             part.close()
         if self._own_session:
             self.session.close()
@@ -335,7 +446,7 @@ class SimPool:
                     continue
                 r = got.get(j.wire_id)
                 if r is not None:
-                    r.job_id = j.job.job_id
+                    r.job_id, r.worker_id = j.job.job_id, worker.worker_id
                     if j.role == JOB:
                         settle.append((j.future, r, True))
                         self.counts["done"] += 1
@@ -359,8 +470,13 @@ class SimPool:
             if requeue:
                 self.counts["retries"] += len(requeue)
                 self.queues.put_back(requeue)
+            for job, r in relabels:
+                self.corrections.add(job, r)
             listeners = list(self.desk.listeners) if relabels else []
+            new_quarantine = bool(self.desk.new_quarantines)
             self._cond.notify_all()
+        if new_quarantine:
+            self._publish_quarantines()
         for fut, value, ok in settle:
             if ok:
                 fut.set_result(value)

@@ -17,11 +17,24 @@ frame, gravity +y) and metres: ``hand_verts`` (N, V, 3); ``hand_faces`` (F, 3) a
 ``obj_trans`` (N, 3), ``x_sim = obj_rot @ x_obj + obj_trans``. One object per call; calls may overlap.
 The hand topology and the object mesh are sent to the workers once (by content hash), the profile's
 name and hash and the job ids are filled in, and the answers come back in the rows' order.
+
+The audit's repairs reach the caller. A row the audit replaced before ``result()`` is replaced in the
+labels it returns (``labels.relabelled``: those rows; a row of a quarantined worker that could not be
+simulated again is marked error, ``labels.unrepaired``). A row replaced later, when the caller may have
+used it already, is reported: ``service.on_relabel(fn)`` calls ``fn(call, row, result)`` (``call`` is
+``labels.call``), and ``service.settle(labels)`` waits for the repairs still running and returns the
+labels as they stand, so a training loop can replace what it used::
+
+    service.on_relabel(lambda call, row, r: fixes.append((call, row, r.displacement_m)))
+    labels = service.settle(labels)                      # before writing them anywhere
+    labels.relabelled, labels.unrepaired                 # row indices
 """
 
 from __future__ import annotations
 
 import itertools
+import logging
+import re
 from collections.abc import Sequence
 from concurrent.futures import Future
 from dataclasses import dataclass
@@ -29,7 +42,10 @@ from pathlib import Path
 
 import numpy as np
 
-from protocol import DEFAULT_NAMESPACE, DEFAULT_PROFILE_NAME, HandTopology, ObjectMesh, SimResult, get_profile
+from protocol import DEFAULT_NAMESPACE, DEFAULT_PROFILE_NAME, HandTopology, ObjectMesh, SimJob, SimResult, get_profile
+
+log = logging.getLogger("trainer.labels.service")
+_ROW_ID = re.compile(r"^(\d+)-(\d+)$")  # the job ids this service gives: "<call>-<row>"
 
 
 def as_array(x, name: str, shape: tuple, dtype=np.float64) -> np.ndarray:
@@ -59,14 +75,20 @@ class Labels:
     error: np.ndarray  # (N,) why, when the status is not ok
     results: list[SimResult]  # the messages themselves
     arrays: dict[str, np.ndarray]  # the same as RESULTS.npz arrays (docs/protocol.md)
+    call: int = -1  # which submit() of the service these are (on_relabel's first argument)
+    relabelled: np.ndarray = None  # rows whose label the audit replaced since the workers first answered
+    unrepaired: np.ndarray = None  # rows a quarantined worker answered that could not be simulated again
+    jobs: list[SimJob] = None  # the jobs they answer (for settle)
 
     @classmethod
-    def from_results(cls, results: list[SimResult], profile) -> "Labels":
+    def from_results(cls, results: list[SimResult], profile, call: int = -1, relabelled=(), unrepaired=(),
+                     jobs=None) -> "Labels":
         from simworker.results import results_to_arrays
 
         a = results_to_arrays(results, profile)
         return cls(a["displacement"], a["stable"], a["contact"], a["penetration"], a["final_trans"], a["final_rot"],
-                   a["trajectory"], a["status"], a["error"], results, a)
+                   a["trajectory"], a["status"], a["error"], results, a, call, np.asarray(relabelled, np.int64),
+                   np.asarray(unrepaired, np.int64), jobs)
 
     def __len__(self) -> int:
         return len(self.results)
@@ -91,16 +113,22 @@ class Labels:
 class LabelsFuture:
     """The labels of one :meth:`LabelService.submit` call, when they are in."""
 
-    def __init__(self, futures: list[Future], profile):
-        self._futures, self._profile = futures, profile
+    def __init__(self, futures: list[Future], profile, jobs: list[SimJob] | None = None, call: int = -1,
+                 labeller=None):
+        self._futures, self._profile, self._jobs, self.call, self._labeller = futures, profile, jobs, call, labeller
 
     def done(self) -> bool:
         return all(f.done() for f in self._futures)
 
     def result(self, timeout: float | None = None) -> Labels:
         """Wait for every row (``timeout`` seconds per row at most); raises the pool's error if a row
-        could not be simulated at all (no worker, every attempt failed)."""
-        return Labels.from_results([f.result(timeout) for f in self._futures], self._profile)
+        could not be simulated at all (no worker, every attempt failed). Rows the audit has replaced by
+        now are replaced (``relabelled``), a quarantined worker's simulated again (see the module)."""
+        results = [f.result(timeout) for f in self._futures]
+        if self._labeller is None or self._jobs is None:
+            return Labels.from_results(results, self._profile, self.call)
+        s = self._labeller.settle(self._jobs, results, 0.0, timeout)
+        return Labels.from_results(s.results, self._profile, self.call, s.changed, s.unrepaired, self._jobs)
 
 
 class LabelService:
@@ -128,6 +156,33 @@ class LabelService:
             raise
         self._labels = CachedLabeller(self.pool, LabelCache(label_cache) if label_cache else None)
         self._calls = itertools.count()
+        self._relabel_fns: list = []
+        self.pool.add_relabel_listener(self._relabelled)
+
+    def _relabelled(self, job: SimJob, result: SimResult) -> None:
+        m = _ROW_ID.match(job.job_id)
+        if m is None:
+            return
+        for fn in list(self._relabel_fns):
+            try:
+                fn(int(m.group(1)), int(m.group(2)), result)
+            except Exception:  # noqa: BLE001 - the caller's callback must not stop the pool
+                log.exception("on_relabel callback %r failed", fn)
+
+    def on_relabel(self, fn) -> None:
+        """Call ``fn(call, row, result)`` (on a pool thread) whenever the audit replaces a label this
+        service already returned: row ``row`` of the labels whose ``call`` is ``call``."""
+        self._relabel_fns.append(fn)
+
+    def settle(self, labels: Labels, wait_s: float | None = None) -> Labels:
+        """``labels`` as they stand after the audit's repairs: waits up to ``wait_s`` (default: the pool's
+        ``close_wait_s``) for those still running, then replaces the rows the audit corrected and
+        simulates again those of a quarantined worker (``relabelled``, ``unrepaired``: see the module)."""
+        if labels.jobs is None:
+            raise ValueError("settle: these labels were not returned by LabelService.submit/label")
+        s = self._labels.settle(labels.jobs, labels.results, wait_s)
+        changed = sorted(set(s.changed) | set(labels.relabelled.tolist()))
+        return Labels.from_results(s.results, self.profile, labels.call, changed, s.unrepaired, labels.jobs)
 
     def submit(self, hand_verts, hand_faces, hand_parts, obj_verts, obj_faces, obj_rot, obj_trans,
                gravity_mps2=None) -> LabelsFuture:
@@ -147,7 +202,7 @@ class LabelService:
 
         jobs = jobs_of([f"{call}-{i}" for i in range(n)], verts, topology, mesh, rot, trans, self.profile,
                        gravity_mps2=gravity)
-        return LabelsFuture(self._labels.submit_many(jobs), self.profile)
+        return LabelsFuture(self._labels.submit_many(jobs), self.profile, jobs, call, self._labels)
 
     def label(self, hand_verts, hand_faces, hand_parts, obj_verts, obj_faces, obj_rot, obj_trans,
               gravity_mps2=None) -> Labels:

@@ -13,6 +13,7 @@ from scipy.spatial.transform import Rotation
 from protocol import STATUS_OK, HandTopology, get_profile
 
 from ..labels.jobs import stable_flags
+from ..labels.repairs import is_unrepaired
 from .options import CM, N_FINGER_DIMS, Layout, SearchOptions
 from .search import Rows, Screen, _rotvec, needs_rest_pose, search
 
@@ -28,7 +29,7 @@ def rows_of(pred: dict, table, articulation=None) -> Rows:
 
 REPORT_KEYS = ("sd_before_m", "stable_before", "sd_after_m", "stable_after", "obj_moved_mm", "obj_turned_deg",
                "hand_moved_mm", "hand_turned_deg", "fingers_curl_deg", "joints_moved_mm", "simulations", "kept_input",
-               "cost_before_cm", "cost_after_cm", "drive_stable_after")
+               "cost_before_cm", "cost_after_cm", "drive_stable_after", "audit_unrepaired")
 
 
 @dataclass
@@ -158,7 +159,11 @@ def refine_predictions(pred: dict, labels, table, opts: SearchOptions | None = N
               "hand_turned_deg": np.degrees(np.linalg.norm(rigid[:, 9:12], axis=1)),
               "fingers_curl_deg": np.degrees(np.abs(curl).mean(1)), "joints_moved_mm": joints_moved,
               "simulations": s["simulations"], "kept_input": s["keep_input"], "cost_before_cm": s["cost_before_cm"],
-              "cost_after_cm": s["cost_after_cm"], "drive_stable_after": s["answer_drive_stable"]}
+              "cost_after_cm": s["cost_after_cm"], "drive_stable_after": s["answer_drive_stable"],
+              # the audit: a row whose scored label came from a quarantined worker and could not be simulated
+              # again (its SD counts as the cap; the summary's "unrepaired", a non-zero exit of trainer refine)
+              "audit_unrepaired": np.array([is_unrepaired(a) or is_unrepaired(b)
+                                            for a, b in zip(s["before"], s["after"])])}
     wall = time.perf_counter() - t0
     answered = ~s["keep_input"]
     disagree = stable_flags(s["answer_scored"]) != report["drive_stable_after"]
@@ -174,7 +179,7 @@ def refine_predictions(pred: dict, labels, table, opts: SearchOptions | None = N
                "simulations_per_sample": mean("simulations"), "wall_s": wall, "s_per_sample": wall / n,
                "profiles_disagree_pct": 100 * float(disagree.mean()),
                "profiles_disagree_on_moved_pct": 100 * float(disagree[answered].mean()) if answered.any() else 0.0,
-               "surrogate": None, "options": asdict(opts)}
+               "unrepaired": int(report["audit_unrepaired"].sum()), "surrogate": None, "options": asdict(opts)}
     if screen is not None:
         p, q = np.minimum(s["screen_sd_cm"], 20.0), np.minimum(s["sim_sd_cm"], 20.0)  # cm, clamped as DeepSim's AE
         thr = 100 * get_profile(opts.profile).stable_threshold_m
@@ -201,7 +206,9 @@ def format_summary(s: dict) -> str:
             f"{s['options']['score_profile']} scoring; they disagree on {s['profiles_disagree_pct']:.1f}% of the answers)"
             + (f"; surrogate {sur['name']} screened {sur['screened_per_sample']:.0f} candidates per sample "
                f"({sur['s_per_sample']:.3f} s), AE {sur['AE_mm']:.1f} mm on those simulated" if sur else "")
-            + f"; {s['wall_s']:.1f} s in all, {s['s_per_sample']:.3f} s per sample")
+            + f"; {s['wall_s']:.1f} s in all, {s['s_per_sample']:.3f} s per sample"
+            + (f"\n{s['unrepaired']} rows' labels came from a quarantined worker and could not be simulated again: "
+               "marked error (refine_audit_unrepaired)" if s.get("unrepaired") else ""))
 
 
 def save_refined(result: RefineResult, out, report_csv=None, report_json=None) -> None:

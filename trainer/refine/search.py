@@ -46,6 +46,7 @@ from protocol import HandTopology, SimProfile, get_profile
 from protocol.profile import HAND_GEOMETRY_RIGID
 
 from ..labels.jobs import capped_sd_m, jobs_of, stable_flags
+from ..labels.repairs import settle_rows
 from .options import CM, UNSTABLE_COST_CM, Layout, SearchOptions
 
 # ------------------------------------------------------------------------------------------ moves
@@ -165,15 +166,21 @@ class Simulator:
 
     def __init__(self, labels, rows: Rows, topology: HandTopology, progress=None):
         self.labels, self.rows, self.topology, self.progress = labels, rows, topology, progress
+        self.unrepaired = 0  # rows of a quarantined worker that could not be simulated again (marked error)
 
-    def run_moved(self, i: np.ndarray, m: Moved, profile: SimProfile, tag: str):
+    def run_moved(self, i: np.ndarray, m: Moved, profile: SimProfile, tag: str, final: bool = False):
+        """The results of rows ``i`` moved to ``m``, settled by the audit's repairs (a quarantined worker's
+        answers simulated again); ``final``: the scored rows the output reports, after waiting for the
+        repairs still running (trainer/labels/repairs.py)."""
         jobs = jobs_of([f"{tag}-row{r}" for r in i], m.verts, self.topology, [self.rows.obj_hash[r] for r in i],
                        m.obj_rot, m.obj_trans, profile)
         futures = self.labels.submit_many(jobs)
         if self.progress:
             for f in futures:
                 f.add_done_callback(lambda _: self.progress(1))
-        return [f.result() for f in futures]
+        s = settle_rows(self.labels, jobs, [f.result() for f in futures], None if final else 0.0)
+        self.unrepaired += len(s.unrepaired)
+        return s.results
 
     def run(self, i: np.ndarray, d: np.ndarray, profile: SimProfile, tag: str, layout: Layout | None = None):
         return self.run_moved(i, self.rows.move(i, d, layout or Layout(root=d.shape[1] == 12)), profile, tag)
@@ -292,7 +299,7 @@ def search(labels, rows: Rows, topology: HandTopology, opts: SearchOptions, prog
     moves = np.concatenate([np.zeros((n, 1, top_d.shape[2])), top_d], 1)  # (n, 1 + f, dims)
     flat = np.repeat(idx, 1 + f)
     mv = rows.move(flat, moves.reshape(n * (1 + f), -1), lay)
-    res = sim.run_moved(flat, mv, score, f"score{opts.seed}")
+    res = sim.run_moved(flat, mv, score, f"score{opts.seed}", final=True)
     cost = (sd_cm(res, score) + proximity_cm(moves.reshape(n * (1 + f), -1), opts, mv.fingers_sq_cm2)).reshape(n, 1 + f)
     pick = 1 + cost[:, 1:].argmin(1)
     keep_input = cost[idx, pick] > cost[:, 0]
@@ -301,7 +308,8 @@ def search(labels, rows: Rows, topology: HandTopology, opts: SearchOptions, prog
     answer = [res[i * (1 + f) + c] for i, c in enumerate(pick)]
     out = {"d": moves[idx, chosen], "before": res[::1 + f], "after": final, "answer_scored": answer,
            "answer_drive_stable": top_stable[idx, pick - 1], "keep_input": keep_input, "cost_before_cm": cost[:, 0],
-           "cost_after_cm": cost[idx, chosen], "simulations": np.full(n, sum(opts.round_sizes) + 1 + f)}
+           "cost_after_cm": cost[idx, chosen], "simulations": np.full(n, sum(opts.round_sizes) + 1 + f),
+           "unrepaired": sim.unrepaired}
     if screen is not None:
         out["screen_sd_cm"], out["sim_sd_cm"] = cat("screen_sd_cm"), cat("sim_sd_cm")
     return out

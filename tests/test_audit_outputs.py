@@ -1,0 +1,185 @@
+"""The audit's repairs reach every output, and a quarantine outlives the client that found it: a router
+(``simworker router``), two honest workers and one that answers every ok job on the wrong stable side
+(tests/wrong_worker.py --invert), real processes over Zenoh on 127.0.0.1; the labels compared with the
+simulator's offline answers (``simulate_configs``: the same code, in this process)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from concurrent.futures import Future
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from protocol import DEEPSIMHO_V1, STATUS_ERROR, STATUS_OK, Keys, SimResult
+from simworker.batch import simulate_configs
+from simworker.configs import save_configs
+from trainer.labels.cache import LabelCache
+from trainer.labels.pool import PoolOptions, SimPool
+from trainer.labels.repairs import Corrections, is_unrepaired, settle
+from trainer.labels.service import LabelService
+
+from zenoh_helpers import RouterProcess, WorkerProcess, cube_workload, free_loopback_endpoint, unique_namespace
+
+LIAR = (str(Path(__file__).with_name("wrong_worker.py")), "--invert")
+
+
+def offline_stable(batch) -> np.ndarray:
+    return np.array([bool(r.stable) for r in simulate_configs(batch, DEEPSIMHO_V1)])
+
+
+def trainer(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "trainer", *args], capture_output=True, text=True, timeout=timeout)
+
+
+def worker_jobs(session, namespace: str, worker_id: str) -> int:
+    """The jobs a worker says it ran (its stats)."""
+    for reply in session.get(Keys(namespace).worker_stats(worker_id), timeout=10.0):
+        if reply.ok is not None:
+            return int(json.loads(reply.ok.payload.to_bytes())["jobs"])
+    raise AssertionError(f"no stats from {worker_id}")
+
+
+@pytest.fixture
+def mesh(tmp_path):
+    """A router, two honest workers (one process) and the liar, all seen by a client; yields (endpoint,
+    namespace, the liar's process, its worker id)."""
+    endpoint, namespace = free_loopback_endpoint(), unique_namespace()
+    router = RouterProcess(endpoint, tmp_path)
+    started = [WorkerProcess(endpoint, namespace, tmp_path, procs=2)]
+    try:
+        with SimPool(PoolOptions(namespace=namespace, connect=[endpoint], audit_fraction=0.0)) as probe:
+            probe.wait_for_workers(2, 60)
+            honest = set(probe.workers)
+            started.append(WorkerProcess(endpoint, namespace, tmp_path, program=LIAR))
+            probe.wait_for_workers(3, 60)
+            (liar_id,) = set(probe.workers) - honest
+        yield endpoint, namespace, started[1], liar_id
+    finally:
+        for w in started:
+            w.stop()
+        router.stop()
+
+
+def label_cmd(endpoint, namespace, configs, out, *extra):
+    return trainer("label", str(configs), "--out", str(out), "--connect", endpoint, "--namespace", namespace,
+                   "--audit-fraction", "1.0", "--batch-size", "2", "--quiet", *extra)
+
+
+def stats_session(endpoint):
+    from simworker.transport import open_session
+
+    return open_session("client", [endpoint], ())
+
+
+def test_trainer_label_writes_only_honest_rows_and_a_quarantine_outlives_the_client(mesh, tmp_path):
+    endpoint, namespace, liar, liar_id = mesh
+    cache = tmp_path / "labels.sqlite"
+    batches = {name: cube_workload(n, seed=s) for name, n, s in (("a", 48, 11), ("b", 30, 12), ("c", 30, 13))}
+    for name, b in batches.items():
+        save_configs(tmp_path / f"{name}.npz", b)
+
+    def check_output(name):
+        with np.load(tmp_path / f"{name}-out.npz") as d:
+            assert (d["status"] == STATUS_OK).all()
+            assert (d["stable"] == offline_stable(batches[name])).all()  # every row on offline's side
+
+    p = label_cmd(endpoint, namespace, tmp_path / "a.npz", tmp_path / "a-out.npz", "--label-cache", str(cache))
+    assert p.returncode == 0, p.stderr[-3000:]
+    check_output("a")
+    c = LabelCache(cache)
+    records = c.quarantine_records()
+    assert [r["worker_id"] for r in records] == [liar_id] and records[0]["pid"] == liar.pid, records
+    assert len(c) == 48 and c.rows_of(liar_id) == 0  # its rows in the file replaced by honest ones
+    c.close()
+    session = stats_session(endpoint)
+    try:
+        ran = worker_jobs(session, namespace, liar_id)
+        assert ran > 0  # it did answer, and was caught
+
+        # A second run on the same label cache file trusts it with nothing, from its start.
+        p = label_cmd(endpoint, namespace, tmp_path / "b.npz", tmp_path / "b-out.npz", "--label-cache", str(cache))
+        assert p.returncode == 0, p.stderr[-3000:]
+        check_output("b")
+        assert worker_jobs(session, namespace, liar_id) == ran
+
+        # A client without the file learns it from the mesh: a service on the file holds the record.
+        with LabelService(connect=[endpoint], namespace=namespace, label_cache=cache, audit_fraction=0.0) as held:
+            p = label_cmd(endpoint, namespace, tmp_path / "c.npz", tmp_path / "c-out.npz")
+            assert p.returncode == 0, p.stderr[-3000:]
+            check_output("c")
+            assert worker_jobs(session, namespace, liar_id) == ran
+
+            p = trainer("quarantine", "list", "--connect", endpoint, "--namespace", namespace)
+            assert p.returncode == 0 and f"QUARANTINED {liar_id}" in p.stdout and f"pid {liar.pid}" in p.stdout, p
+            p = trainer("status", "--connect", endpoint, "--namespace", namespace)
+            assert p.returncode == 0 and "1 workers quarantined on the mesh" in p.stdout and liar_id in p.stdout, p
+
+            # The operator lifts it: on the mesh (the live service) and in the file.
+            p = trainer("quarantine", "lift", liar_id, "--connect", endpoint, "--namespace", namespace,
+                        "--label-cache", str(cache))
+            assert p.returncode == 0, p.stderr
+            assert held.pool.quarantined() == set()
+            p = trainer("quarantine", "lift", liar_id, "--label-cache", str(cache))
+            assert p.returncode == 2 and "is not quarantined" in p.stderr
+        assert LabelCache(cache).quarantine_records() == []
+    finally:
+        session.close()
+
+
+def test_the_python_api_reports_the_rows_it_replaced(mesh):
+    endpoint, namespace, _, liar_id = mesh
+    batch = cube_workload(48, seed=14)
+    fixes = []
+    with LabelService(connect=[endpoint], namespace=namespace, audit_fraction=1.0, batch_size=2) as service:
+        service.on_relabel(lambda call, row, r: fixes.append((call, row)))
+        service.pool.wait_for_workers(3, 60)
+        labels = service.label(batch.hand_verts, batch.topology.faces, batch.topology.parts, batch.object.verts,
+                               batch.object.faces, batch.obj_rot, batch.obj_trans)
+        settled = service.settle(labels)
+        assert service.pool.quarantined() == {liar_id}
+    assert (settled.stable == offline_stable(batch)).all() and (settled.status == STATUS_OK).all()
+    changed = set(settled.relabelled.tolist())
+    assert changed and set(labels.relabelled.tolist()) <= changed
+    assert {row for call, row in fixes if call == labels.call} <= changed
+    assert len(settled.unrepaired) == 0
+
+
+# ------------------------------------------------------------------------------- settle, without transport
+
+
+def _result(job_id, worker, sd):
+    return SimResult(job_id=job_id, status=STATUS_OK, displacement_m=sd, stable=sd < 0.02, worker_id=worker)
+
+
+def test_settle_takes_corrections_resimulates_a_quarantined_workers_rows_and_marks_what_it_cannot():
+    from protocol import SimJob
+
+    jobs = [SimJob.of(f"j{i}", hand_verts=np.zeros((3, 3)) + i, hand="h" * 64, obj="o" * 64, obj_rot=np.eye(3),
+                      obj_trans=np.zeros(3), profile=DEEPSIMHO_V1) for i in range(4)]
+    first = [_result("j0", "good", 0.001), _result("j1", "liar", 0.5), _result("j2", "liar", 0.5),
+             _result("j3", "good", 0.003)]
+    fixes = Corrections()
+    fixes.add(jobs[1], _result("j1", "good", 0.002))  # the audit's relabel of a row the liar answered
+    resubmitted = []
+
+    def resubmit(js):
+        resubmitted.extend(j.job_id for j in js)
+        out = []
+        for j in js:
+            f = Future()
+            f.set_exception(RuntimeError("no worker")) if j.job_id == "j2" else f.set_result(_result(j.job_id, "b", 0))
+            out.append(f)
+        return out
+
+    s = settle(jobs, first, fixes, lambda: {"liar"}, resubmit)
+    assert s.relabelled == [1] and s.resimulated == [] and s.unrepaired == [2] and s.quarantined == ["liar"]
+    assert s.results[1].displacement_m == 0.002 and s.results[0] is first[0] and s.results[3] is first[3]
+    assert is_unrepaired(s.results[2]) and s.results[2].status == STATUS_ERROR and "liar" in s.results[2].error
+    assert resubmitted.count("j2") == 3  # tried again each round
+    other = SimJob.of("j1", hand_verts=np.full((3, 3), 7.0), hand="h" * 64, obj="o" * 64, obj_rot=np.eye(3),
+                      obj_trans=np.zeros(3), profile=DEEPSIMHO_V1)
+    assert fixes.get(other) is None  # the same id, another job: not its correction
