@@ -64,9 +64,18 @@ def _setup_logging() -> None:
                         format="%(asctime)s %(name)s[%(process)d] %(levelname)s %(message)s")
 
 
-def make_worker_id() -> str:
-    host = re.sub(r"[^A-Za-z0-9_.\-]", "-", socket.gethostname())[:40] or "host"
-    return f"{host}-{os.getpid()}-{secrets.token_hex(2)}"
+def make_worker_id(login: str | None = None) -> str:
+    """``<host>-<pid>-<hex>``; on a mesh with logins, ``<login>.<host>-<pid>-<hex>``: a secure router that
+    binds each login to the ids it begins (deploy/zenoh/router-secure.json5) makes the prefix proof of who
+    answers (docs/operations.md, "Identity")."""
+    prefix = f"{login_chunk(login)}." if login else ""
+    host = re.sub(r"[^A-Za-z0-9_.\-]", "-", socket.gethostname())[:min(40, 50 - len(prefix))] or "host"
+    return f"{prefix}{host}-{os.getpid()}-{secrets.token_hex(2)}"
+
+
+def login_chunk(login: str) -> str:
+    """A login as the first part of a worker id: letters, digits, '_' and '-' (a '.' ends it), 20 at most."""
+    return re.sub(r"[^A-Za-z0-9_\-]", "-", login)[:20]
 
 
 def _pid_alive(pid: int) -> bool:
@@ -115,7 +124,7 @@ def worker_main(opts: ServeOptions, watch_parent: bool = False) -> int:
 
     from .service import JobService
     from .stats import WorkerStats
-    from .transport import ConnectError, open_session
+    from .transport import ConnectError, login_of, open_session
 
     _setup_logging()
     # Zenoh hands queries to a Python callback thread; with the default 5 ms GIL switch interval
@@ -134,7 +143,12 @@ def worker_main(opts: ServeOptions, watch_parent: bool = False) -> int:
         print(f"simworker: error: {exc}", file=sys.stderr)
         return 2
     keys = Keys(opts.namespace)
-    wid = make_worker_id()
+    try:
+        wid = make_worker_id(login_of(opts.zenoh_config))
+    except ConnectError as exc:
+        log.error("%s", exc)
+        print(f"simworker: error: {exc}", file=sys.stderr)
+        return 2
     try:
         session = open_session("client", opts.connect, (), opts.zenoh_config, retry_s=opts.connect_timeout_s)
     except ConnectError as exc:

@@ -54,6 +54,14 @@ def make_config(mode: str, connect=(), listen=(), config_file: str | None = None
     return config
 
 
+def login_of(config_file: str | None = None) -> str | None:
+    """The user name this process logs in with (DEEPSIMHO_ZENOH_USER, else the config file's
+    ``transport.auth.usrpwd.user``), or None on a mesh without logins."""
+    user = make_config("client", (), (), config_file).get_json("transport/auth/usrpwd/user")
+    user = json.loads(user) if user else None
+    return user if isinstance(user, str) and user else None
+
+
 def credentials_from_env(env=None) -> tuple[str | None, str | None]:
     """(user, password) from DEEPSIMHO_ZENOH_USER and the file DEEPSIMHO_ZENOH_PASSWORD_FILE names, or
     (None, None). Raises ConnectError naming what is missing or unreadable."""

@@ -183,3 +183,141 @@ def test_settle_takes_corrections_resimulates_a_quarantined_workers_rows_and_mar
     other = SimJob.of("j1", hand_verts=np.full((3, 3), 7.0), hand="h" * 64, obj="o" * 64, obj_rot=np.eye(3),
                       obj_trans=np.zeros(3), profile=DEEPSIMHO_V1)
     assert fixes.get(other) is None  # the same id, another job: not its correction
+
+
+# ------------------------------------------------------------------------------- every command's output
+
+
+def _predictions(tmp_path, n=12):
+    """``n`` noisy synthetic grasps as a PREDICTIONS file (as tests/test_refine_search.py makes them)."""
+    import copy
+
+    import torch
+
+    from trainer.data.synth import SynthGenerator
+    from trainer.deepsim import bank as bk
+    from trainer.deepsim.noise import Noise
+    from trainer.hand import load_hand
+    from trainer.labels.configs import grasp_arrays
+
+    objects = ["061_foam_brick", "005_tomato_soup_can"]
+    hand = load_hand("procedural")
+    g = grasp_arrays(SynthGenerator(copy.deepcopy(hand), objects, 5, image_size=64), range(n), sorted(objects))
+    cfg, *_ = bk.chunk_configs(hand, g, bk.BankSpec(noisy=1, noisy_wide=0, perturbed=0), Noise(), 5, 0)
+    gt, noisy = cfg.select(slice(0, n)), cfg.select(slice(n, None))
+    with torch.no_grad():
+        out, gt_out = hand(noisy.rot, noisy.betas, noisy.trans), hand(gt.rot, gt.betas, gt.trans)
+    pred = dict(hand_verts=out.verts.double().numpy(), joints3d=out.joints.double().numpy(),
+                hand_faces=hand.faces.numpy(), hand_parts=hand.parts.numpy(),
+                obj_name=np.array(sorted(objects))[noisy.obj_index.numpy()], obj_rot=noisy.obj_rot.double().numpy(),
+                obj_trans=noisy.obj_trans.double().numpy(), gt_joints3d=gt_out.joints.double().numpy(),
+                gt_obj_rot=gt.obj_rot.double().numpy(), gt_obj_trans=gt.obj_trans.double().numpy(),
+                data_kind=np.array("synthetic"), hand_rest_verts=hand.topology().rest_verts)
+    path = tmp_path / "pred.npz"
+    np.savez(path, **pred)
+    return path
+
+
+def _offline(pred_path, profile_name: str, keys=("hand_verts", "obj_rot", "obj_trans")):
+    """The offline stable flags and SDs of a PREDICTIONS file's rows under ``profile_name``."""
+    from protocol import get_profile
+    from simworker.configs import ConfigBatch
+    from trainer.predictions import load_predictions, object_table, topology
+
+    pred = load_predictions(pred_path)
+    table, topo, prof = object_table(pred, None), topology(pred), get_profile(profile_name)
+    out = []
+    for i in range(len(pred["obj_name"])):
+        b = ConfigBatch(topo, table.model_of(str(pred["obj_name"][i])).as_asset(), pred[keys[0]][i:i + 1],
+                        pred[keys[1]][i:i + 1], pred[keys[2]][i:i + 1])
+        out += simulate_configs(b, prof)
+    return np.array([bool(r.stable) for r in out]), np.array([r.displacement_m for r in out])
+
+
+def test_evaluate_refine_and_synth_write_only_honest_labels(mesh, tmp_path):
+    endpoint, namespace, _, liar_id = mesh
+    via = ["--connect", endpoint, "--namespace", namespace, "--audit-fraction", "1.0"]
+    pred = _predictions(tmp_path)
+
+    # trainer refine: the scored SDs it writes (before and after) are the simulator's, as offline
+    out = tmp_path / "refined.npz"
+    p = trainer("refine", str(pred), "--out", str(out), "--budget", "12", "--rounds", "2", "--elite", "2",
+                "--profile", "deepsimho-v1-fast", "--score-profile", "deepsimho-v1-fast", *via)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert f"quarantined: {liar_id}" in p.stderr  # the liar answered and was caught in this run
+    with np.load(out) as d:
+        stable_after, sd_after = d["refine_stable_after"], d["refine_sd_after_m"]
+        stable_before = d["refine_stable_before"]
+        assert not d["refine_audit_unrepaired"].any()
+    np.testing.assert_array_equal(stable_before, _offline(pred, "deepsimho-v1-fast")[0])
+    offline_after = _offline(out, "deepsimho-v1-fast")
+    np.testing.assert_array_equal(stable_after, offline_after[0])
+    np.testing.assert_allclose(sd_after, offline_after[1], rtol=1e-9, atol=1e-12)
+
+    # trainer evaluate: its SR is offline's
+    p = trainer("evaluate", "--predictions", str(pred), "--json", str(tmp_path / "m.json"), *via)
+    assert p.returncode == 0, p.stderr[-3000:]
+    m = next(iter(json.loads((tmp_path / "m.json").read_text()).values()))
+    assert m["SR_pct"] == pytest.approx(100 * _offline(pred, "deepsimho-v1")[0].mean())
+
+    # trainer synth: every sample's label is offline's
+    p = trainer("synth", "--out", str(tmp_path / "synth"), "--num", "12", "--image-size", "32", *via)
+    assert p.returncode == 0, p.stderr[-3000:]
+    from trainer.hand import load_hand
+    from trainer.objects import load_object
+
+    topo = load_hand("procedural").topology()
+    for f in sorted((tmp_path / "synth" / "samples").glob("*.npz")):
+        with np.load(f) as d:
+            from simworker.configs import ConfigBatch
+
+            b = ConfigBatch(topo, load_object(str(d["obj_name"])).as_asset(), d["hand_verts"][None].astype(np.float64),
+                            d["obj_rot"][None].astype(np.float64), d["obj_trans"][None].astype(np.float64))
+            (r,) = simulate_configs(b, DEEPSIMHO_V1)
+            assert str(d["status"]) == STATUS_OK and bool(d["gt_stable"]) == bool(r.stable), f
+
+
+def test_with_proven_logins_a_quarantine_holds_for_the_login_and_its_restarts():
+    from trainer.labels.audit import AuditBook, AuditDesk
+    from trainer.labels.jobqueue import JobQueues
+
+    for logins in (True, False):
+        book = AuditBook(0.5, logins=logins)
+        desk = AuditDesk(book, {}, JobQueues(PoolOptions(), {}), lambda: "0")
+        for wid in ("worker-a.h-1-aa", "worker-a.h-2-bb", "worker-b.h-1-cc"):
+            book.worker(wid)
+        desk.quarantine("worker-a.h-1-aa")
+        quarantined = {w for w, a in book.workers.items() if a.quarantined}
+        restarted = book.worker("worker-a.h-3-dd").quarantined  # the liar again, under a new id
+        if logins:
+            assert quarantined == {"worker-a.h-1-aa", "worker-a.h-2-bb"} and restarted
+            assert desk.new_quarantines == ["worker-a.h-1-aa"]  # the one found is published; the login holds
+            assert desk.lift("worker-a.h-2-bb")
+            assert not any(a.quarantined for a in book.workers.values())
+            assert not book.worker("worker-a.h-4-ee").quarantined
+        else:  # a plain mesh: an id proves nothing, only that id is quarantined
+            assert quarantined == {"worker-a.h-1-aa"} and not restarted
+
+
+def test_the_training_loop_uses_settled_labels():
+    """Algorithm 1's batch (trainer/algorithm.py Pending) takes its labels through the labeller's settle."""
+    from trainer.algorithm import Pending
+
+    jobs = ["j0", "j1"]
+    told = []
+
+    class Labeller:
+        def settle(self, js, results, wait_s):
+            told.append((js, [r.job_id for r in results], wait_s))
+            from trainer.labels.repairs import Settled
+
+            return Settled([results[0], _result("j1", "honest", 0.001)], relabelled=[1])
+
+    futures = []
+    for r in (_result("j0", "a", 0.001), _result("j1", "liar", 0.5)):
+        f = Future()
+        f.set_result(r)
+        futures.append(f)
+    p = Pending(0, "joint", None, *[None] * 5, futures=futures, labels=Labeller(), jobs=jobs)
+    got = p.wait({"waited_s": 0.0})
+    assert told == [(jobs, ["j0", "j1"], 0.0)] and got[1].worker_id == "honest" and got[1].displacement_m == 0.001

@@ -242,3 +242,38 @@ def test_credentials_come_from_a_file_named_by_the_environment(secure_router, tm
                         str(plain)], capture_output=True, text=True, timeout=60, env={**os.environ, **env})
     assert p.returncode == 2
     assert p.stderr.strip().splitlines()[-1].startswith(f"simworker: error: {PASSWORD_FILE_ENV}=")
+
+
+def test_a_worker_answers_only_under_its_own_login(secure_router, tmp_path):
+    """A worker's id begins with the login the router authenticated ("worker.<host>-<pid>-<hex>"): the
+    router lets it serve and announce only such ids, so it cannot answer as a worker of another login."""
+    w = WorkerProcess(secure_router, "default", tmp_path, "--zenoh-config", str(client_cfg(tmp_path)))
+    trainer = session(secure_router, tmp_path, "trainer")
+    worker = session(secure_router, tmp_path, "worker")
+    keys = Keys("default")
+    try:
+        real = wait_until(lambda: [json.loads(r.ok.payload.to_bytes()) for r in session_get(trainer, keys.all_workers_stats)
+                                   if r.ok is not None], 60, "the worker's stats", 0.2)
+        assert [s["worker_id"].split(".", 1)[0] for s in real] == ["worker"]  # its login, then its host
+        forged = [worker.declare_queryable(keys.worker_jobs(wid), lambda q: q.reply(str(q.key_expr), b"forged"))
+                  for wid in ("trainer.host-1-abcd", "host-1-abcd", "workerX.host-1-abcd")]
+        tokens = [worker.liveliness().declare_token(keys.worker_alive(wid)) for wid in ("trainer.host-1-abcd",
+                                                                                        "host-1-abcd")]
+        own = worker.declare_queryable(keys.worker_jobs("worker.host-1-abcd"), lambda q: q.reply(str(q.key_expr), b"own"))
+        time.sleep(0.5)
+        for wid in ("trainer.host-1-abcd", "host-1-abcd", "workerX.host-1-abcd"):
+            assert [r for r in session_get(trainer, keys.worker_jobs(wid)) if r.ok is not None] == []
+        alive = {str(r.ok.key_expr) for r in trainer.liveliness().get(keys.all_workers_alive, timeout=1.0)
+                 if r.ok is not None}
+        assert keys.worker_alive(real[0]["worker_id"]) in alive
+        assert not alive & {keys.worker_alive("trainer.host-1-abcd"), keys.worker_alive("host-1-abcd")}
+        assert [r.ok.payload.to_bytes() for r in session_get(trainer, keys.worker_jobs("worker.host-1-abcd"))
+                if r.ok is not None] == [b"own"]  # under its own login it may (one login shared by all workers)
+        for q in (*forged, own):
+            q.undeclare()
+        for t in tokens:
+            t.undeclare()
+    finally:
+        for s in (trainer, worker):
+            s.close()
+        w.stop()

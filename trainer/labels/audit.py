@@ -123,7 +123,7 @@ class AuditBook:
     def __init__(self, fraction: float, sd_tolerance_m: float = DEFAULT_SD_TOLERANCE_M,
                  sd_rel_tolerance: float = DEFAULT_SD_REL_TOLERANCE, window: int = DEFAULT_WINDOW,
                  quarantine_after: int = DEFAULT_QUARANTINE_AFTER, history: int = DEFAULT_HISTORY,
-                 seed: int | None = None, max_pairs: int = 100_000):
+                 seed: int | None = None, max_pairs: int = 100_000, logins: bool = False):
         if not 0.0 <= fraction <= 1.0:
             raise ValueError(f"audit_fraction must be in [0, 1], got {fraction!r}")
         if not sd_tolerance_m >= 0.0:
@@ -136,6 +136,11 @@ class AuditBook:
             raise ValueError(f"audit_history must be >= 0, got {history!r}")
         self.fraction, self.sd_tolerance_m, self.sd_rel_tolerance = fraction, sd_tolerance_m, sd_rel_tolerance
         self.window, self.quarantine_after, self.history = window, quarantine_after, history
+        # ``logins``: the mesh proves who answers (a worker id begins with its login and the router lets
+        # no login declare another's ids: docs/operations.md, "Identity"), so a quarantine holds for the
+        # login, every worker of it now and later (a restarted liar gets a new id, not a new login)
+        self.logins = logins
+        self.quarantined_logins: set[str] = set()
         self._rng = random.Random(seed)
         self.workers: dict[str, WorkerAudit] = {}
         self.counts = collections.Counter()  # audited, agreed, disagreed, refereed, unresolved, skipped, ...
@@ -146,7 +151,13 @@ class AuditBook:
         w = self.workers.get(wid)
         if w is None:
             w = self.workers[wid] = WorkerAudit(wid, self.window, self.history)
+            if self.login_of(wid) in self.quarantined_logins:
+                w.quarantined = True  # a new worker of a quarantined login: trusted with nothing
         return w
+
+    def login_of(self, wid: str) -> str | None:
+        """The login a worker id begins with (``<login>.<host>-<pid>-<hex>``), when the mesh proves it."""
+        return wid.split(".", 1)[0] if self.logins and "." in wid else None
 
     def sample(self) -> bool:
         """Whether to audit the label just returned."""
@@ -197,6 +208,8 @@ class AuditBook:
         w = self.worker(wid)
         w.quarantined = True
         w.quarantined_after = w.audited
+        if self.login_of(wid):
+            self.quarantined_logins.add(self.login_of(wid))
         jobs = [job for _, job in w.history]
         w.history.clear()
         self.counts["quarantined"] += 1
@@ -349,6 +362,10 @@ class AuditDesk:
         client's record quarantines it (this audit's own finding is published by the pool)."""
         book = self.book.worker(wid)
         jobs = self.book.quarantine(wid)
+        login = self.book.login_of(wid)
+        for other in [o for o in self.book.workers.values() if login and o.worker_id != wid and not o.quarantined
+                      and self.book.login_of(o.worker_id) == login]:  # its login's other workers with it
+            self.quarantine(other.worker_id, adopted=f"the same login ({login}) as {wid}")
         why = adopted or f"{book.charged_recently()} of its last {len(book.recent)} audits went against it"
         if not adopted:
             self.new_quarantines.append(wid)
@@ -370,6 +387,12 @@ class AuditDesk:
         w = self.book.workers.get(wid)
         if w is None or not w.quarantined:
             return False
+        login = self.book.login_of(wid)
+        self.book.quarantined_logins.discard(login)
+        for o in [o for o in self.book.workers.values() if o is not w and login and o.quarantined
+                  and self.book.login_of(o.worker_id) == login]:
+            o.quarantined = False
+            o.recent.clear()
         w.quarantined = False
         w.recent.clear()
         self.book.counts["lifted"] += 1

@@ -88,6 +88,10 @@ class PoolOptions:
     audit_quarantine_after: int = DEFAULT_QUARANTINE_AFTER
     audit_history: int = DEFAULT_HISTORY  # labels kept per worker to simulate again if it is quarantined
     audit_seed: int | None = None  # None: unpredictable, so a worker cannot tell which answers are checked
+    # True only where the router binds each worker login to the ids it begins (docs/operations.md,
+    # "Identity"): a quarantine then holds for the login, the worker's restarts included. With one login
+    # shared by every worker it would quarantine them all: leave it False there and on a plain mesh.
+    audit_logins: bool = False
     # closing waits this long for the audit's jobs still to run (a quarantined worker's labels simulated
     # again, audits and referees in flight), saying so on the log; 0: close at once and drop them
     close_wait_s: float = 120.0
@@ -126,7 +130,8 @@ class SimPool:
         self._done_times: collections.deque = collections.deque(maxlen=100_000)
         self.batch_timings: collections.deque[BatchTiming] = collections.deque(maxlen=100_000)
         self.audit = AuditBook(opts.audit_fraction, opts.audit_sd_tolerance_m, opts.audit_sd_rel_tolerance,
-                               opts.audit_window, opts.audit_quarantine_after, opts.audit_history, opts.audit_seed)
+                               opts.audit_window, opts.audit_quarantine_after, opts.audit_history, opts.audit_seed,
+                               logins=opts.audit_logins)
         self.desk = AuditDesk(self.audit, self._workers, self.queues, lambda: f"{next(self._seq)}",
                               local_only=bool(opts.local_workers and not opts.connect))
         self.corrections = Corrections()  # the audit's replacement labels, by the caller's job id
