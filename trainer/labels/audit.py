@@ -48,6 +48,9 @@ DEFAULT_SD_REL_TOLERANCE = 0.10
 DEFAULT_WINDOW = 10
 DEFAULT_QUARANTINE_AFTER = 3
 DEFAULT_HISTORY = 5000
+# each worker's first labels to a client are all audited (its probation), whatever the fraction: a worker
+# that lies from the start is quarantined on its first answers, not after 3 / fraction of them
+DEFAULT_PROBATION = 3
 
 
 def disagreement(a: SimResult, b: SimResult, sd_tolerance_m: float = DEFAULT_SD_TOLERANCE_M,
@@ -79,6 +82,7 @@ class WorkerAudit:
     cpu_model: str = ""
     backend: str = ""
     simulator: str = ""
+    returned: int = 0  # labels of its that went out
     audited: int = 0  # comparisons it took part in (its label audited, or its answer auditing another's)
     agreed: int = 0
     disagreements: int = 0  # comparisons resolved against it
@@ -123,7 +127,8 @@ class AuditBook:
     def __init__(self, fraction: float, sd_tolerance_m: float = DEFAULT_SD_TOLERANCE_M,
                  sd_rel_tolerance: float = DEFAULT_SD_REL_TOLERANCE, window: int = DEFAULT_WINDOW,
                  quarantine_after: int = DEFAULT_QUARANTINE_AFTER, history: int = DEFAULT_HISTORY,
-                 seed: int | None = None, max_pairs: int = 100_000, logins: bool = False):
+                 seed: int | None = None, max_pairs: int = 100_000, logins: bool = False,
+                 probation: int = DEFAULT_PROBATION):
         if not 0.0 <= fraction <= 1.0:
             raise ValueError(f"audit_fraction must be in [0, 1], got {fraction!r}")
         if not sd_tolerance_m >= 0.0:
@@ -134,6 +139,9 @@ class AuditBook:
             raise ValueError(f"audit_quarantine_after must be in [1, audit_window={window}], got {quarantine_after!r}")
         if history < 0:
             raise ValueError(f"audit_history must be >= 0, got {history!r}")
+        if probation < 0:
+            raise ValueError(f"audit_probation must be >= 0, got {probation!r}")
+        self.probation = probation
         self.fraction, self.sd_tolerance_m, self.sd_rel_tolerance = fraction, sd_tolerance_m, sd_rel_tolerance
         self.window, self.quarantine_after, self.history = window, quarantine_after, history
         # ``logins``: the mesh proves who answers (a worker id begins with its login and the router lets
@@ -159,13 +167,20 @@ class AuditBook:
         """The login a worker id begins with (``<login>.<host>-<pid>-<hex>``), when the mesh proves it."""
         return wid.split(".", 1)[0] if self.logins and "." in wid else None
 
-    def sample(self) -> bool:
-        """Whether to audit the label just returned."""
-        return self.fraction > 0 and self._rng.random() < self.fraction
+    def sample(self, wid: str | None = None) -> bool:
+        """Whether to audit the label worker ``wid`` just returned: one of its first ``probation``, or
+        drawn with probability ``fraction`` (the audit off, fraction 0: never)."""
+        if self.fraction <= 0:
+            return False
+        if wid is not None and self.worker(wid).returned <= self.probation:
+            self.counts["probation"] += 1
+            return True
+        return self._rng.random() < self.fraction
 
     def record_label(self, wid: str, seq: int, job: SimJob) -> None:
         """A label that worker ``wid`` returned (to the trainer or to the label cache)."""
         w = self.worker(wid)
+        w.returned += 1
         if len(w.history) == w.history.maxlen:
             w.history_dropped += 1
         w.history.append((seq, job))
@@ -232,6 +247,7 @@ class AuditBook:
             "refereed": c["refereed"],
             "unresolved": c["unresolved"],
             "skipped": c["skipped"],  # sampled, but no other worker could run it
+            "probation": c["probation"],  # of those audited: a worker's first labels, all audited
             "same_side_fraction": None if not pairs else round(self.same_side["same"] / pairs, 6),
             "dsd_median_m": None if d is None else float(np.median(d)),
             "dsd_p95_m": None if d is None else float(np.percentile(d, 95)),
@@ -268,7 +284,7 @@ class AuditDesk:
         self.book.record_label(worker.worker_id, seq, j.job)
         if self.book.fraction > 0 and seq % 256 == 0:  # now and then: the pool's workers change
             self.warn_limits()
-        if self.book.sample() and not self._queue_check(AuditCase(j.job, worker.worker_id, r, seq), AUDIT,
+        if self.book.sample(worker.worker_id) and not self._queue_check(AuditCase(j.job, worker.worker_id, r, seq), AUDIT,
                                                         {worker.worker_id}, j.gpu):
             self.book.counts["skipped"] += 1
 

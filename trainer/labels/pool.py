@@ -37,6 +37,7 @@ from .assets import AssetServer
 from .audit import (
     DEFAULT_FRACTION,
     DEFAULT_HISTORY,
+    DEFAULT_PROBATION,
     DEFAULT_QUARANTINE_AFTER,
     DEFAULT_SD_REL_TOLERANCE,
     DEFAULT_SD_TOLERANCE_M,
@@ -92,6 +93,7 @@ class PoolOptions:
     # "Identity"): a quarantine then holds for the login, the worker's restarts included. With one login
     # shared by every worker it would quarantine them all: leave it False there and on a plain mesh.
     audit_logins: bool = False
+    audit_probation: int = DEFAULT_PROBATION  # each worker's first labels audited, whatever the fraction
     # closing waits this long for the audit's jobs still to run (a quarantined worker's labels simulated
     # again, audits and referees in flight), saying so on the log; 0: close at once and drop them
     close_wait_s: float = 120.0
@@ -131,7 +133,7 @@ class SimPool:
         self.batch_timings: collections.deque[BatchTiming] = collections.deque(maxlen=100_000)
         self.audit = AuditBook(opts.audit_fraction, opts.audit_sd_tolerance_m, opts.audit_sd_rel_tolerance,
                                opts.audit_window, opts.audit_quarantine_after, opts.audit_history, opts.audit_seed,
-                               logins=opts.audit_logins)
+                               logins=opts.audit_logins, probation=opts.audit_probation)
         self.desk = AuditDesk(self.audit, self._workers, self.queues, lambda: f"{next(self._seq)}",
                               local_only=bool(opts.local_workers and not opts.connect))
         self.corrections = Corrections()  # the audit's replacement labels, by the caller's job id

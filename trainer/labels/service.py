@@ -18,12 +18,13 @@ frame, gravity +y) and metres: ``hand_verts`` (N, V, 3); ``hand_faces`` (F, 3) a
 The hand topology and the object mesh are sent to the workers once (by content hash), the profile's
 name and hash and the job ids are filled in, and the answers come back in the rows' order.
 
-The audit's repairs reach the caller. A row the audit replaced before ``result()`` is replaced in the
-labels it returns (``labels.relabelled``: those rows; a row of a quarantined worker that could not be
-simulated again is marked error, ``labels.unrepaired``). A row replaced later, when the caller may have
-used it already, is reported: ``service.on_relabel(fn)`` calls ``fn(call, row, result)`` (``call`` is
-``labels.call``), and ``service.settle(labels)`` waits for the repairs still running and returns the
-labels as they stand, so a training loop can replace what it used::
+The audit's repairs reach the caller. ``label()`` returns once the audit's work on its rows is done, with
+every row the audit replaced replaced (``labels.relabelled``: those rows; a row of a quarantined worker
+that could not be simulated again is marked error, ``labels.unrepaired``). ``submit(...).result()`` does
+not wait for the audit: it replaces what is known by then, and a row replaced later, when the caller
+may have used it already, is reported: ``service.on_relabel(fn)`` calls ``fn(call, row, result)``
+(``call`` is ``labels.call``), and ``service.settle(labels)`` waits for the repairs still running and
+returns the labels as they stand, so a training loop can replace what it used::
 
     service.on_relabel(lambda call, row, r: fixes.append((call, row, r.displacement_m)))
     labels = service.settle(labels)                      # before writing them anywhere
@@ -206,9 +207,11 @@ class LabelService:
 
     def label(self, hand_verts, hand_faces, hand_parts, obj_verts, obj_faces, obj_rot, obj_trans,
               gravity_mps2=None) -> Labels:
-        """:meth:`submit`, then wait for the labels."""
-        return self.submit(hand_verts, hand_faces, hand_parts, obj_verts, obj_faces, obj_rot, obj_trans,
-                           gravity_mps2).result()
+        """:meth:`submit`, then wait for the labels and for the audit's work still running (its audits of
+        these labels, a quarantined worker's relabels: bounded by ``close_wait_s``), and return them
+        settled (:meth:`settle`): the rows a worker caught lying meanwhile come back repaired."""
+        return self.settle(self.submit(hand_verts, hand_faces, hand_parts, obj_verts, obj_faces, obj_rot, obj_trans,
+                                       gravity_mps2).result())
 
     @property
     def labeller(self):
