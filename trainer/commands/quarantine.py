@@ -11,7 +11,7 @@ def register(sub) -> None:
     p = add_parser(sub, "quarantine", "list the workers the audit quarantined, or lift a quarantine",
                    "The audit's quarantines are shared by every pool client on the mesh and kept in label cache "
                    "files (docs/operations.md, 'The audit'): list them, or lift one everywhere.")
-    p.add_argument("action", choices=("list", "lift"))
+    p.add_argument("action", choices=("list", "lift"), help="list the quarantines, or lift the one of WORKER_ID")
     p.add_argument("worker", nargs="?", metavar="WORKER_ID", help="the worker whose quarantine to lift")
     add_transport_args(p, local=False)
     p.add_argument("--label-cache", metavar="FILE", action="append", default=[],

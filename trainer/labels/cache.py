@@ -18,35 +18,20 @@ the next open); several processes (two trainers) may share one file: writes wait
 
 from __future__ import annotations
 
-import hashlib
 import sqlite3
 import threading
 from concurrent.futures import Future
 from pathlib import Path
 
-import numpy as np
 
 from protocol import STATUS_OK, SimJob, SimResult, packb, unpackb
+
+from .jobs import job_key  # noqa: F401  (the cache's key; tests and callers import it from here)
 
 # Rows of the first schema (a table ``labels`` without the simulator) are never read: they may come
 # from another MuJoCo version. They stay in the file, untouched.
 TABLE = "labels_v2"
 BUSY_TIMEOUT_MS = 60_000  # how long a writer waits for another process's transaction
-
-
-def job_key(job: SimJob) -> str:
-    h = hashlib.sha256()
-    for part in (job.hand_topology, job.object, job.profile, job.profile_hash):
-        h.update(part.encode())
-        h.update(b"|")
-    for a in (job.hand_verts, job.obj_rot, job.obj_trans, job.gravity_mps2):
-        if a is None:
-            h.update(b"none|")
-        else:
-            a = np.ascontiguousarray(a, dtype=np.float64)
-            h.update(f"{a.shape}|".encode())
-            h.update(a.tobytes())
-    return h.hexdigest()
 
 
 def default_simulator() -> str:

@@ -3,11 +3,30 @@
 
 from __future__ import annotations
 
+import hashlib
+
 import numpy as np
 
 from protocol import STATUS_OK, SimJob, SimProfile
 
 # ------------------------------------------------------------------------------------------ results
+
+
+def job_key(job: SimJob) -> str:
+    """What a label depends on, hashed: the job's arrays and asset hashes, its profile's name and hash
+    (never its id): the label cache's key, and how a correction is matched to its job."""
+    h = hashlib.sha256()
+    for part in (job.hand_topology, job.object, job.profile, job.profile_hash):
+        h.update(part.encode())
+        h.update(b"|")
+    for a in (job.hand_verts, job.obj_rot, job.obj_trans, job.gravity_mps2):
+        if a is None:
+            h.update(b"none|")
+        else:
+            a = np.ascontiguousarray(a, dtype=np.float64)
+            h.update(f"{a.shape}|".encode())
+            h.update(a.tobytes())
+    return h.hexdigest()
 
 
 def stable_flags(results) -> np.ndarray:

@@ -84,7 +84,7 @@ class Corrections:
             return None
         fixed_job, result = got
         if fixed_job is not job:
-            from .cache import job_key
+            from .jobs import job_key
 
             if job_key(fixed_job) != job_key(job):  # another caller's job of the same id
                 return None
