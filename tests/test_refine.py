@@ -103,6 +103,52 @@ def test_the_benchmark_runs_end_to_end_quickly(quick_grasps, capsys):
     print(f"refine_gain.py --quick: {time.perf_counter() - t0:.0f} s")
 
 
+def test_the_scale_benchmarks_targets_are_the_searched_answer_only_where_it_was_made_stable():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("refine_scale", ROOT / "benchmarks" / "refine_scale.py")
+    scale = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(scale)
+    g = torch.Generator().manual_seed(0)
+    data = {}
+    for prefix, shift in (("noisy", 0.0), ("answer", 1.0)):
+        data.update({f"{prefix}_rot": torch.eye(3).expand(4, 16, 3, 3).numpy() + shift,
+                     f"{prefix}_betas": np.zeros((4, 10), np.float32),
+                     f"{prefix}_trans": torch.randn(4, 3, generator=g).numpy() + shift,
+                     f"{prefix}_obj_rot": torch.eye(3).expand(4, 3, 3).numpy() + shift,
+                     f"{prefix}_obj_trans": torch.randn(4, 3, generator=g).numpy() + shift,
+                     f"{prefix}_obj_index": np.arange(4)})
+    data["stable_after"] = np.array([True, False, True, False])
+    noisy, target = scale.distill_targets(data, 3)
+    assert len(noisy) == len(target) == 3
+    for k in (0, 2):  # the search made them stable: its answer
+        assert torch.equal(target.trans[k], torch.as_tensor(data["answer_trans"][k]))
+        assert torch.equal(target.obj_rot[k], torch.as_tensor(data["answer_obj_rot"][k]))
+    assert torch.equal(target.trans[1], noisy.trans[1]) and torch.equal(target.rot[1], noisy.rot[1])
+    assert torch.equal(target.obj_trans[1], noisy.obj_trans[1])
+    assert not np.array_equal(data["answer_trans"][1], data["noisy_trans"][1])  # the data set itself is untouched
+
+
+@pytest.mark.timeout(300)
+def test_the_scale_benchmark_runs_end_to_end_quickly(tmp_path, quick_grasps, capsys):
+    """The search data set, the distilled refiner and its baseline, the named JSON (benchmarks/refine_scale.py)."""
+    p = run_benchmark(capsys, "refine_scale", "--quick", "--out", tmp_path, "--grasps-from", quick_grasps)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    report = json.loads((tmp_path / "refine_scale.json").read_text())
+    assert set(report) == {"noisy input", "w/o DeepSim (12 grasps)", "distilled refiner (12 pairs)",
+                           "w/o DeepSim (24 grasps)", "distilled refiner (24 pairs)"}
+    for name, arm in report.items():
+        assert {"SR_pct", "MJE_cm", "SMCE_cm"} <= set(arm), name
+        assert ("pooled" in arm) == name.startswith("distilled"), name
+    assert set(report["distilled refiner (24 pairs)"]["pooled"]) == {"p_value", "gained", "lost"}
+    stats = json.loads((tmp_path / "refine_scale_runs.json").read_text())["search_data"]
+    assert stats["pairs"] == 24 and stats["lost"] == 0 and stats["SR_after_pct"] >= stats["SR_before_pct"]
+    assert stats["sims_per_sample"] == 8
+    # a second run resumes: no chunk searched, no refiner trained again
+    p = run_benchmark(capsys, "refine_scale", "--quick", "--out", tmp_path)
+    assert p.returncode == 0 and "pairs chunk" not in p.stdout and "trained in" not in p.stdout
+
+
 @pytest.mark.timeout(400)
 def test_the_distillation_benchmark_runs_end_to_end_quickly(tmp_path, quick_grasps, capsys):
     """The distilled refiner's arm and the table beside test-time search (benchmarks/refine_distill.py)."""

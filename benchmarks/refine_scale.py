@@ -1,0 +1,366 @@
+"""The amortised method at scale: a search data set made through the service, and a refiner distilled
+from it offline, against the same refiner trained on the accuracy losses alone.
+
+    python benchmarks/refine_scale.py [--out out/refine_scale] [--docs docs] [--train-num 3000]
+        [--sizes 300 1000 3000] [--seeds 0 1 2] [--steps 2000] [--search-budget 16]
+        [--search-moves object+root+fingers] [--lambda-d 1] [--stage data|distill|all] [--quick]
+
+1. **The search data set.** ``--train-num`` training grasps of the synthetic generator (seed 0: the
+   refinement benchmark's training grasps are its first 1,500), one noisy input each at the calibrated
+   noise level (the noise of chunk c drawn from seed ``PAIR_NOISE_SEED + c``, apart from the held-out
+   draws), searched by ``trainer refine`` (``--search-budget`` simulations per sample, both profiles,
+   ``--search-moves``, the default surrogate screening): the cheapest setting of the budget curve that keeps
+   most of its gain (docs/refine_budget_table.md). Kept in chunks of 250 pairs (noisy input -> searched
+   answer, SD and stable side before and after, simulations spent): a stopped run resumes at the first
+   missing chunk, and the label cache answers what a cut-short chunk had simulated.
+2. **Distillation, offline.** The refinement benchmark's refiner (benchmarks/refinement/refiner.py), trained
+   without the simulator for ``--steps`` steps: each step the accuracy losses on a batch of the first S
+   grasps with fresh noise (as the refinement benchmark's w/o DeepSim arm trains), and, for the distilled
+   arm, ``--lambda-d`` times the same losses between its output for a batch of the first S pairs' noisy
+   inputs and their targets: the searched answer where the search made the input stable, the input itself
+   where it did not. The w/o DeepSim arm is the same run without that term (same grasps, batches, seeds).
+   Learning curve over S in ``--sizes``.
+3. **Evaluation.** Every refiner on the refinement benchmark's 348 held-out inputs (ground-truth-stable
+   grasps of seed 1000, the noise of seed 2000), simulated with deepsimho-v1 through the label cache; per S,
+   McNemar's exact test of the distilled arm against w/o DeepSim per seed and pooled over seeds, and the
+   bootstrap interval that keeps a sample's seeds together.
+
+Writes ``refine_scale.json`` (arm name -> ``SR_pct``, ``MJE_cm``, ``SMCE_cm`` and, for every arm but the
+baselines, ``pooled`` against the w/o DeepSim arm of the same size: ``p_value``, ``gained``, ``lost``),
+``refine_scale_runs.json`` (every figure: the data set's statistics, per seed rows, timings) and
+``refine_scale_table.md`` to ``--out`` (and ``--docs``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import trainer  # noqa: E402,F401  (sets MUJOCO_GL before MuJoCo loads)
+from protocol import get_profile  # noqa: E402
+from trainer.batches import ObjectTable  # noqa: E402
+from trainer.data.synth import DEFAULT_OBJECTS  # noqa: E402
+from trainer.hand import load_hand  # noqa: E402
+from trainer.hand.lbs import axis_angle_to_matrix  # noqa: E402
+from trainer.labels import configs as rc  # noqa: E402
+from trainer.labels.cache import CachedLabeller, LabelCache  # noqa: E402
+from trainer.labels.pool import PoolOptions, SimPool  # noqa: E402
+from trainer.deepsim.noise import Noise, calibrate  # noqa: E402
+from trainer.refine import SearchOptions, refine_predictions  # noqa: E402
+from benchmarks.refinement import experiment as rx  # noqa: E402
+from benchmarks.refinement.refiner import (RefineConfig, RefinerBatch, accuracy, build_refine_run,  # noqa: E402
+                                           refiner_inputs, refiner_update, training_batch)
+
+CHUNK = 250  # pairs per chunk file
+PAIR_NOISE_SEED = 30_000  # chunk c's noisy inputs: torch.Generator seed PAIR_NOISE_SEED + c
+BASELINE, DISTILL = "w/o DeepSim", "distilled refiner"
+
+
+def say(m: str) -> None:
+    print(m, flush=True)
+
+
+# ------------------------------------------------------------------------------------------ the grasps and noise
+
+
+def setup_of(out: Path, labels, train_num: int, quick: bool) -> rx.Setup:
+    """The training grasps (seed 0), the refinement benchmark's held-out grasps and noise, its held-out
+    inputs. The noise is read from ``out``/noise.json if there (the refinement benchmark's calibration),
+    else calibrated here once."""
+    hand = load_hand("procedural")
+    objects = DEFAULT_OBJECTS[:4] if quick else DEFAULT_OBJECTS
+    test_num = 24 if quick else 600
+    sets = {}
+    for name, n, seed in (("train", train_num, 0), ("test", test_num, rx.HELDOUT_SEED_OFFSET)):
+        path = out / f"grasps-{name}-{n}-seed{seed}.npz"
+        if not path.is_file():
+            t0 = time.perf_counter()
+            rc.make_grasps(n, seed, objects, hand, labels, get_profile("deepsimho-v1")).save(path)
+            say(f"{name} grasps: {n} in {time.perf_counter() - t0:.0f} s")
+        sets[name] = rc.GraspSet.load(path)
+    names = sorted(set(sets["train"].names) | set(sets["test"].names))
+    for g in sets.values():
+        g.obj_index = np.array([names.index(g.names[i]) for i in g.obj_index])
+        g.names = names
+    table = ObjectTable(names, None, 24 if quick else 48)
+    test = sets["test"].subset(np.flatnonzero(sets["test"].gt_stable))
+    noise_path = out / "noise.json"
+    if noise_path.is_file():
+        noise, cal = Noise(**json.loads(noise_path.read_text())), None
+    else:
+        noise, cal = calibrate(Noise(), hand, table, rc.Config.of_grasps(test, hand), rx.PAPER_MJE_CM, rx.PAPER_SMCE_CM,
+                               rx.NOISE_SEED)
+        noise_path.write_text(json.dumps(noise.to_dict()))
+    gt, noisy = rx.held_out_inputs(test, hand, noise, rx.NOISE_SEED)
+    return rx.Setup(hand, table, sets["train"], test, noise, cal, labels, get_profile("deepsimho-v1-fast"),
+                    get_profile("deepsimho-v1"), gt, noisy)
+
+
+def as_predictions(setup: rx.Setup, noisy: rc.Config, gt: rc.Config) -> dict:
+    """A PREDICTIONS dict of configurations, with the hand's articulation (so the search can move the fingers)."""
+    from scipy.spatial.transform import Rotation
+
+    pred = rx.predictions_of(setup, noisy, gt)
+    n = len(noisy)
+    pred["hand_model"] = np.array(setup.hand.name)
+    pred["hand_pose"] = Rotation.from_matrix(noisy.rot.double().numpy().reshape(-1, 3, 3)).as_rotvec().reshape(n, 16, 3)
+    pred["hand_betas"], pred["hand_trans"] = noisy.betas.double().numpy(), noisy.trans.double().numpy()
+    return pred
+
+
+# ------------------------------------------------------------------------------------------ 1. the search data set
+
+
+def config_arrays(c: rc.Config, prefix: str) -> dict[str, np.ndarray]:
+    return {f"{prefix}_{k}": getattr(c, k).numpy() for k in ("rot", "betas", "trans", "obj_rot", "obj_trans", "obj_index")}
+
+
+def config_of(d, prefix: str, idx=slice(None)) -> rc.Config:
+    t = lambda k: torch.tensor(np.asarray(d[f"{prefix}_{k}"])[idx])  # noqa: E731  (a copy)
+    return rc.Config(t("rot").float(), t("betas").float(), t("trans").float(), t("obj_rot").float(),
+                     t("obj_trans").float(), t("obj_index").long())
+
+
+def search_chunk(setup: rx.Setup, labels, c: int, opts: SearchOptions, surrogate) -> dict[str, np.ndarray]:
+    """Chunk ``c``'s pairs: its grasps' noisy inputs, searched."""
+    idx = np.arange(c * CHUNK, min((c + 1) * CHUNK, len(setup.train)))
+    gt = rc.Config.of_grasps(setup.train, setup.hand, idx)
+    noisy = setup.noise.apply(gt, torch.Generator().manual_seed(PAIR_NOISE_SEED + c))
+    t0 = time.perf_counter()
+    res = refine_predictions(as_predictions(setup, noisy, gt), labels, setup.table, replace(opts, seed=c),
+                             surrogate=surrogate)
+    p, rep = res.predictions, res.report
+    answer = rc.Config(axis_angle_to_matrix(torch.as_tensor(p["hand_pose"], dtype=torch.float32)), noisy.betas,
+                       torch.as_tensor(p["hand_trans"], dtype=torch.float32),
+                       torch.as_tensor(p["obj_rot"], dtype=torch.float32),
+                       torch.as_tensor(p["obj_trans"], dtype=torch.float32), noisy.obj_index)
+    with torch.no_grad():  # the answer's parameters must give the answer's mesh: the hand model round trip
+        err_m = float((setup.hand(answer.rot, answer.betas, answer.trans).verts.numpy() - p["hand_verts"]).__abs__().max())
+    return {"grasp": idx, **config_arrays(noisy, "noisy"), **config_arrays(answer, "answer"),
+            "sd_before_m": rep["sd_before_m"], "stable_before": rep["stable_before"],
+            "sd_after_m": rep["sd_after_m"], "stable_after": rep["stable_after"],
+            "simulations": rep["simulations"], "gt_stable": setup.train.gt_stable[idx],
+            "wall_s": np.array(time.perf_counter() - t0), "mesh_roundtrip_m": np.array(err_m)}
+
+
+def search_data(out: Path, setup: rx.Setup, labels, opts: SearchOptions, surrogate) -> dict[str, np.ndarray]:
+    """Every chunk (made where missing), concatenated; prints each chunk as it finishes."""
+    from simworker.results import write_npz_atomic
+
+    chunks = []
+    for c in range(-(-len(setup.train) // CHUNK)):
+        path = out / f"pairs-{opts.moves}-{opts.budget}-{c:03d}.npz"
+        if not path.is_file():
+            d = search_chunk(setup, labels, c, opts, surrogate)
+            write_npz_atomic(path, d)
+            say(f"  pairs chunk {c}: {len(d['grasp'])} inputs, SR {100 * d['stable_before'].mean():.1f} -> "
+                f"{100 * d['stable_after'].mean():.1f}%, {d['simulations'].mean():.1f} sims and "
+                f"{float(d['wall_s']) / len(d['grasp']):.3f} s per sample; mesh round trip {1e6 * float(d['mesh_roundtrip_m']):.1f} um")
+        with np.load(path) as f:
+            chunks.append({k: f[k] for k in f.files})
+    keys = [k for k in chunks[0] if chunks[0][k].ndim]
+    data = {k: np.concatenate([ch[k] for ch in chunks]) for k in keys}
+    data["wall_s"] = np.array(sum(float(ch["wall_s"]) for ch in chunks))
+    return data
+
+
+def data_stats(data: dict) -> dict:
+    n = len(data["grasp"])
+    made = data["stable_after"] & ~data["stable_before"]
+    return {"pairs": n, "SR_before_pct": 100 * float(data["stable_before"].mean()),
+            "SR_after_pct": 100 * float(data["stable_after"].mean()), "made_stable": int(made.sum()),
+            "lost": int((data["stable_before"] & ~data["stable_after"]).sum()),
+            "SD_before_cm": 100 * float(np.nanmean(data["sd_before_m"])), "SD_after_cm": 100 * float(np.nanmean(data["sd_after_m"])),
+            "sims_per_sample": float(data["simulations"].mean()), "s_per_sample": float(data["wall_s"]) / n,
+            "gt_stable_pct": 100 * float(data["gt_stable"].mean())}
+
+
+# ------------------------------------------------------------------------------------------ 2. distillation
+
+
+def distill_targets(data: dict, size: int) -> tuple[rc.Config, rc.Config]:
+    """(noisy inputs, targets) of the first ``size`` pairs: the searched answer where the search left the
+    input stable (scored by the exact profile), the input itself where it did not."""
+    noisy = config_of(data, "noisy", slice(0, size))
+    target = config_of(data, "answer", slice(0, size))
+    keep = torch.from_numpy(~np.asarray(data["stable_after"][:size], bool))
+    for f in ("rot", "trans", "obj_rot", "obj_trans"):
+        getattr(target, f)[keep] = getattr(noisy, f)[keep]
+    return noisy, target
+
+
+def train_refiner(setup: rx.Setup, data: dict, size: int, seed: int, steps: int, batch: int, lambda_d: float,
+                  distill: bool, quick: bool):
+    """One refiner trained offline on the first ``size`` grasps (and, distilled, their pairs)."""
+    hidden = [64, 64, 64, 32, 16, 8] if quick else [1024, 1024, 1024, 512, 256, 128]  # DeepSim's: built, unused
+    cfg = RefineConfig(arm="none", seed=seed, batch_size=batch, warmup_steps=0, joint_steps=steps,
+                       deepsim_hidden=hidden, sdf_resolution=24 if quick else 48, probe_every=0)
+    grasps = setup.train.subset(np.arange(size))
+    r = build_refine_run(cfg, setup.hand, setup.table, grasps, setup.noise, None, setup.train_profile)
+    noisy, target = distill_targets(data, size)
+    inputs = refiner_inputs(r, noisy)  # the pairs' near-field distances, once
+
+    def pair_loss(step: int):
+        i = torch.from_numpy(np.random.default_rng([seed, step, 29]).choice(size, min(batch, size), replace=False))
+        pred = r.refiner(noisy.select(i), inputs[0][i], inputs[1][i])
+        loss, info = accuracy(r, pred, target.select(i))
+        return lambda_d * loss, {"distill": loss.item()}
+
+    t0 = time.perf_counter()
+    history = []
+    for step in range(steps):
+        idx, gt, nz = training_batch(r, step)
+        b = RefinerBatch(idx, gt, nz, refiner_inputs(r, nz))
+        history.append(refiner_update(r, b, None, extra=(lambda s=step: pair_loss(s)) if distill else None))
+    r.seconds = time.perf_counter() - t0
+    r.history = history
+    return r
+
+
+def evaluate(setup: rx.Setup, r, tag: str) -> dict:
+    m = rx.evaluate_arm(setup, r, tag)
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        from benchmarks.refinement.refiner import refine
+
+        refine(r, setup.noisy_test)
+    m["forward_s_per_sample"] = (time.perf_counter() - t0) / len(setup.test)
+    return m
+
+
+# ------------------------------------------------------------------------------------------ reports
+
+KEYS = ("MJE_cm", "SMCE_cm", "CP_pct", "PD_cm", "SD_cm", "SR_pct")
+
+
+def arm_name(base: str, size: int) -> str:
+    return f"{base} ({size} pairs)" if base == DISTILL else f"{base} ({size} grasps)"
+
+
+def reports(runs: dict, stats: dict, noisy_row: dict, seeds: list[int], sizes: list[int], config: dict) -> tuple[dict, dict, str]:
+    """(refine_scale.json, refine_scale_runs.json, the table) from the per-(arm, size, seed) rows."""
+    summary, detail = {"noisy input": {k: noisy_row[k] for k in ("SR_pct", "MJE_cm", "SMCE_cm")}}, {}
+    lines = ["| arm | S | seeds x n | MJE (cm) | SMCE (cm) | SD (cm) | SR (%) | SR vs w/o DeepSim (pts) | gained / lost | p (pooled) | 95% interval |",
+             "|---|---|---|---|---|---|---|---|---|---|---|",
+             f"| noisy input | - | 1 x {noisy_row['n']} | {noisy_row['MJE_cm']:.3f} | {noisy_row['SMCE_cm']:.3f} | "
+             f"{noisy_row['SD_cm']:.2f} | {noisy_row['SR_pct']:.1f} | - | - | - | - |"]
+    for size in sizes:
+        for base in (BASELINE, DISTILL):
+            done = [s for s in seeds if (base, size, s) in runs]
+            if not done:
+                continue
+            rows = [runs[base, size, s] for s in done]
+            name = arm_name(base, size)
+            mean = {k: float(np.mean([m[k] for m in rows])) for k in KEYS}
+            entry = {"SR_pct": mean["SR_pct"], "MJE_cm": mean["MJE_cm"], "SMCE_cm": mean["SMCE_cm"]}
+            cell = "- | - | - | -"
+            if base != BASELINE and all((BASELINE, size, s) in runs for s in done):
+                a = {s: np.asarray(runs[BASELINE, size, s]["stable"], bool) for s in done}
+                b = {s: np.asarray(runs[base, size, s]["stable"], bool) for s in done}
+                st = rx.mcnemar(np.concatenate(list(a.values())), np.concatenate(list(b.values())))
+                st["sr_diff_95"] = rx.paired_cluster_bootstrap(a, b)
+                st["sr_diff_pts"] = mean["SR_pct"] - float(np.mean([runs[BASELINE, size, s]["SR_pct"] for s in done]))
+                st["seeds"] = len(done)
+                entry["pooled"] = {"p_value": st["p_value"], "gained": st["gained"], "lost": st["lost"]}
+                cell = (f"{st['sr_diff_pts']:+.2f} | {st['gained']} / {st['lost']} | {st['p_value']:.3g} | "
+                        f"[{st['sr_diff_95'][0]:+.2f}, {st['sr_diff_95'][1]:+.2f}]")
+                detail[name] = {"pooled": st}
+            summary[name] = entry
+            detail.setdefault(name, {})["seeds"] = {str(s): {k: v for k, v in runs[base, size, s].items()
+                                                             if k not in ("stable", "sd_m")} for s in done}
+            lines.append(f"| {base} | {size} | {len(done)} x {rows[0]['n']} | {mean['MJE_cm']:.3f} | {mean['SMCE_cm']:.3f} | "
+                         f"{mean['SD_cm']:.2f} | {mean['SR_pct']:.1f} | {cell} |")
+    return summary, {"config": config, "search_data": stats, "arms": detail}, "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--out", default="out/refine_scale")
+    ap.add_argument("--docs", default=None)
+    ap.add_argument("--train-num", type=int, default=3000)
+    ap.add_argument("--sizes", type=int, nargs="+", default=[300, 1000, 3000])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--steps", type=int, default=2000, help="refiner steps (the refinement benchmark's: 200)")
+    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--lambda-d", type=float, default=1.0)
+    ap.add_argument("--search-budget", type=int, default=16)
+    ap.add_argument("--search-moves", default="object+root+fingers")
+    ap.add_argument("--surrogate", default="default", help="the search's screening surrogate ('none': without)")
+    ap.add_argument("--stage", choices=("data", "distill", "all"), default="all")
+    ap.add_argument("--grasps-from", default=None, help="a folder whose grasp sets (grasps-*.npz) to reuse")
+    ap.add_argument("--local-workers", type=int, default=2)
+    ap.add_argument("--quick", action="store_true", help="a tiny run of every stage (the test suite's)")
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.train_num, args.sizes, args.seeds, args.steps, args.search_budget = 24, [12, 24], [0], 4, 8
+        args.batch_size = 4
+    if max(args.sizes) > args.train_num:
+        ap.error(f"--sizes: {max(args.sizes)} is more than --train-num {args.train_num}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.grasps_from:
+        import shutil
+
+        for f in Path(args.grasps_from).glob("grasps-*.npz"):
+            if not (out / f.name).is_file():
+                shutil.copy(f, out / f.name)
+    from trainer.deepsim.surrogates import load_surrogate
+
+    surrogate = None if args.surrogate == "none" else load_surrogate(args.surrogate)
+    t_start = time.perf_counter()
+    with SimPool(PoolOptions(local_workers=args.local_workers)) as pool:
+        pool.wait_for_workers(args.local_workers, 60)
+        labels = CachedLabeller(pool, LabelCache(out / "labels.sqlite"))
+        setup = setup_of(out, labels, args.train_num, args.quick)
+        opts = SearchOptions(budget=args.search_budget, moves=args.search_moves)
+        say(f"{len(setup.train)} training grasps ({100 * setup.train.gt_stable.mean():.1f}% stable), {len(setup.test)} "
+            f"held-out inputs; noise {json.dumps(setup.noise.to_dict())}")
+        data = search_data(out, setup, labels, opts, surrogate)
+        stats = data_stats(data)
+        say(f"search data set: {json.dumps(stats)}")
+        if args.stage == "data":
+            return
+        rows_path = out / f"runs-{args.steps}-{args.lambda_d:g}.jsonl"
+        runs = {}
+        if rows_path.is_file():
+            for line in rows_path.read_text().splitlines():
+                d = json.loads(line)
+                runs[d["arm"], d["size"], d["seed"]] = d
+        noisy_row = rx.evaluate_arm(setup, None, "noisy")
+        for size in args.sizes:
+            for seed in args.seeds:
+                for base in (BASELINE, DISTILL):
+                    if (base, size, seed) in runs:
+                        continue
+                    r = train_refiner(setup, data, size, seed, args.steps, args.batch_size, args.lambda_d,
+                                      base == DISTILL, args.quick)
+                    m = evaluate(setup, r, f"scale-{base}-{size}-{seed}-{args.steps}-{args.lambda_d:g}")
+                    row = {"arm": base, "size": size, "seed": seed, **{k: m[k] for k in (*KEYS, "n")},
+                           "train_s": r.seconds, "forward_s_per_sample": m["forward_s_per_sample"],
+                           "final_distill_m": r.history[-1].get("distill"), "stable": m["stable"].tolist()}
+                    runs[base, size, seed] = row
+                    with open(rows_path, "a") as f:
+                        f.write(json.dumps(row, default=float) + "\n")
+                    say(f"  {base:<18} S {size:>5} seed {seed}: SR {m['SR_pct']:.1f}%, MJE {m['MJE_cm']:.3f}, "
+                        f"SMCE {m['SMCE_cm']:.3f} cm; trained in {r.seconds:.0f} s")
+    summary, detail, md = reports(runs, stats, noisy_row, args.seeds, args.sizes, vars(args))
+    detail["wall_s"] = time.perf_counter() - t_start
+    print("\n" + md)
+    for d in [out] + ([Path(args.docs)] if args.docs else []):
+        d.mkdir(parents=True, exist_ok=True)
+        (d / "refine_scale.json").write_text(json.dumps(summary, indent=1, default=float) + "\n")
+        (d / "refine_scale_runs.json").write_text(json.dumps(detail, indent=1, default=float) + "\n")
+        (d / "refine_scale_table.md").write_text(md)
+
+
+if __name__ == "__main__":
+    main()
