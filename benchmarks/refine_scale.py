@@ -14,12 +14,11 @@ from it offline, against the same refiner trained on the accuracy losses alone.
    answer, SD and stable side before and after, simulations spent): a stopped run resumes at the first
    missing chunk, and the label cache answers what a cut-short chunk had simulated.
 2. **Distillation, offline.** The refinement benchmark's refiner (benchmarks/refinement/refiner.py), trained
-   without the simulator for ``--steps`` steps: each step the accuracy losses on a batch of the first S
-   grasps with fresh noise (as the refinement benchmark's w/o DeepSim arm trains), and, for the distilled
-   arm, ``--lambda-d`` times the same losses between its output for a batch of the first S pairs' noisy
-   inputs and their targets: the searched answer where the search made the input stable, the input itself
-   where it did not. The w/o DeepSim arm is the same run without that term (same grasps, batches, seeds).
-   Learning curve over S in ``--sizes``.
+   without the simulator for ``--steps`` steps on the first S pairs' noisy inputs (fixed: their near-field
+   distances, the refiner's costly input, are computed once): the accuracy losses against the ground truth
+   and, for the distilled arm, ``--lambda-d`` times the same losses against the targets (the searched
+   answer where the search left the input stable, the input itself where it did not). The w/o DeepSim arm
+   is the same run without that term (same inputs, batches, seeds). Learning curve over S in ``--sizes``.
 3. **Evaluation.** Every refiner on the refinement benchmark's 348 held-out inputs (ground-truth-stable
    grasps of seed 1000, the noise of seed 2000), simulated with deepsimho-v1 through the label cache; per S,
    McNemar's exact test of the distilled arm against w/o DeepSim per seed and pooled over seeds, and the
@@ -37,7 +36,7 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -57,8 +56,7 @@ from trainer.labels.pool import PoolOptions, SimPool  # noqa: E402
 from trainer.deepsim.noise import Noise, calibrate  # noqa: E402
 from trainer.refine import SearchOptions, refine_predictions  # noqa: E402
 from benchmarks.refinement import experiment as rx  # noqa: E402
-from benchmarks.refinement.refiner import (RefineConfig, RefinerBatch, accuracy, build_refine_run,  # noqa: E402
-                                           refiner_inputs, refiner_update, training_batch)
+from benchmarks.refinement.refiner import RefineConfig, build_refine_run, refiner_inputs  # noqa: E402
 
 CHUNK = 250  # pairs per chunk file
 PAIR_NOISE_SEED = 30_000  # chunk c's noisy inputs: torch.Generator seed PAIR_NOISE_SEED + c
@@ -198,42 +196,90 @@ def distill_targets(data: dict, size: int) -> tuple[rc.Config, rc.Config]:
     return noisy, target
 
 
-def train_refiner(setup: rx.Setup, data: dict, size: int, seed: int, steps: int, batch: int, lambda_d: float,
-                  distill: bool, quick: bool):
-    """One refiner trained offline on the first ``size`` grasps (and, distilled, their pairs)."""
-    hidden = [64, 64, 64, 32, 16, 8] if quick else [1024, 1024, 1024, 512, 256, 128]  # DeepSim's: built, unused
-    cfg = RefineConfig(arm="none", seed=seed, batch_size=batch, warmup_steps=0, joint_steps=steps,
-                       deepsim_hidden=hidden, sdf_resolution=24 if quick else 48, probe_every=0)
-    grasps = setup.train.subset(np.arange(size))
-    r = build_refine_run(cfg, setup.hand, setup.table, grasps, setup.noise, None, setup.train_profile)
+@dataclass
+class PairSet:
+    """The pairs as the refiner trains on them: noisy inputs with what it reads of them (root joint,
+    near-field distances: the costly part, computed once), the ground truth's and the targets' keypoints
+    and meshes (computed once, so a step poses only its prediction)."""
+
+    noisy: rc.Config
+    root: torch.Tensor
+    dist: torch.Tensor
+    gt: rc.Config
+    gt_joints: torch.Tensor
+    gt_verts: torch.Tensor
+    target: rc.Config
+    target_joints: torch.Tensor
+    target_verts: torch.Tensor
+
+
+def pair_set(setup: rx.Setup, data: dict, size: int, r) -> PairSet:
     noisy, target = distill_targets(data, size)
-    inputs = refiner_inputs(r, noisy)  # the pairs' near-field distances, once
+    gt = rc.Config.of_grasps(setup.train, setup.hand, np.asarray(data["grasp"][:size]))
+    root, dist = refiner_inputs(r, noisy)
+    with torch.no_grad():
+        g, t = setup.hand(gt.rot, gt.betas, gt.trans), setup.hand(target.rot, target.betas, target.trans)
+    return PairSet(noisy, root, dist, gt, g.joints, g.verts, target, t.joints, t.verts)
 
-    def pair_loss(step: int):
-        i = torch.from_numpy(np.random.default_rng([seed, step, 29]).choice(size, min(batch, size), replace=False))
-        pred = r.refiner(noisy.select(i), inputs[0][i], inputs[1][i])
-        loss, info = accuracy(r, pred, target.select(i))
-        return lambda_d * loss, {"distill": loss.item()}
 
+def accuracy_to(r, pred: rc.Config, joints, verts, pj, pv, ref: rc.Config) -> torch.Tensor:
+    """The refinement benchmark's accuracy losses (benchmarks/refinement/refiner.py ``accuracy``) of a
+    prediction (posed: ``pj``, ``pv``) against a reference whose keypoints and mesh are known."""
+    from trainer.losses import mean_distance, symmetric_corner_error
+
+    hand = mean_distance(pj, joints) + mean_distance(pv, verts)
+    o2 = symmetric_corner_error(r.table.corners[ref.obj_index], pred.obj_rot, pred.obj_trans, ref.obj_rot,
+                                ref.obj_trans, r.table.symmetries[ref.obj_index]).mean()
+    return r.rc.lambda_h * hand + r.rc.lambda_o2 * o2
+
+
+def build_refiner(setup: rx.Setup, seed: int, quick: bool):
+    hidden = [64, 64, 64, 32, 16, 8] if quick else [1024, 1024, 1024, 512, 256, 128]  # DeepSim's: built, unused
+    cfg = RefineConfig(arm="none", seed=seed, warmup_steps=0, deepsim_hidden=hidden,
+                       sdf_resolution=24 if quick else 48, probe_every=0)
+    return build_refine_run(cfg, setup.hand, setup.table, setup.train, setup.noise, None, setup.train_profile)
+
+
+def train_refiner(setup: rx.Setup, pairs: PairSet, size: int, seed: int, steps: int, batch: int, lambda_d: float,
+                  distill: bool, quick: bool):
+    """One refiner trained offline on the first ``size`` pairs: each step a batch of their noisy inputs, the
+    accuracy losses against the ground truth, and (distilled) ``lambda_d`` times the same losses against
+    the targets. No simulation."""
+    r = build_refiner(setup, seed, quick)
     t0 = time.perf_counter()
     history = []
     for step in range(steps):
-        idx, gt, nz = training_batch(r, step)
-        b = RefinerBatch(idx, gt, nz, refiner_inputs(r, nz))
-        history.append(refiner_update(r, b, None, extra=(lambda s=step: pair_loss(s)) if distill else None))
+        i = torch.from_numpy(np.random.default_rng([seed, step, 29]).choice(size, min(batch, size), replace=False))
+        pred = r.refiner(pairs.noisy.select(i), pairs.root[i], pairs.dist[i])
+        out = setup.hand(pred.rot, pred.betas, pred.trans)
+        loss = accuracy_to(r, pred, pairs.gt_joints[i], pairs.gt_verts[i], out.joints, out.verts, pairs.gt.select(i))
+        row = {"step": step, "accuracy": loss.item()}
+        if distill:
+            d = accuracy_to(r, pred, pairs.target_joints[i], pairs.target_verts[i], out.joints, out.verts,
+                            pairs.target.select(i))
+            loss = loss + lambda_d * d
+            row["distill"] = d.item()
+        r.opt_ref.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(r.refiner.parameters(), r.rc.grad_clip)
+        r.opt_ref.step()
+        history.append(row)
     r.seconds = time.perf_counter() - t0
     r.history = history
     return r
 
 
-def evaluate(setup: rx.Setup, r, tag: str) -> dict:
-    m = rx.evaluate_arm(setup, r, tag)
+def evaluate(setup: rx.Setup, r, inputs: tuple, tag: str) -> dict:
+    """The refiner's row on the held-out inputs (``inputs``: what it reads of them, computed once)."""
+    from benchmarks.refinement.refiner import refine
+
     t0 = time.perf_counter()
     with torch.no_grad():
-        from benchmarks.refinement.refiner import refine
-
-        refine(r, setup.noisy_test)
-    m["forward_s_per_sample"] = (time.perf_counter() - t0) / len(setup.test)
+        pred = refine(r, setup.noisy_test, inputs).detach()
+    forward = (time.perf_counter() - t0) / len(setup.test)
+    m = rx.evaluate_configs(setup.hand, setup.table, pred, setup.gt_test, setup.labels_eval, setup.eval_profile,
+                            tag=tag)
+    m["forward_s_per_sample"] = forward  # without the near-field distances (about 40 ms a sample on one core)
     return m
 
 
@@ -336,22 +382,27 @@ def main(argv: list[str] | None = None) -> None:
                 d = json.loads(line)
                 runs[d["arm"], d["size"], d["seed"]] = d
         noisy_row = rx.evaluate_arm(setup, None, "noisy")
-        for size in args.sizes:
-            for seed in args.seeds:
-                for base in (BASELINE, DISTILL):
-                    if (base, size, seed) in runs:
-                        continue
-                    r = train_refiner(setup, data, size, seed, args.steps, args.batch_size, args.lambda_d,
-                                      base == DISTILL, args.quick)
-                    m = evaluate(setup, r, f"scale-{base}-{size}-{seed}-{args.steps}-{args.lambda_d:g}")
-                    row = {"arm": base, "size": size, "seed": seed, **{k: m[k] for k in (*KEYS, "n")},
-                           "train_s": r.seconds, "forward_s_per_sample": m["forward_s_per_sample"],
-                           "final_distill_m": r.history[-1].get("distill"), "stable": m["stable"].tolist()}
-                    runs[base, size, seed] = row
-                    with open(rows_path, "a") as f:
-                        f.write(json.dumps(row, default=float) + "\n")
-                    say(f"  {base:<18} S {size:>5} seed {seed}: SR {m['SR_pct']:.1f}%, MJE {m['MJE_cm']:.3f}, "
-                        f"SMCE {m['SMCE_cm']:.3f} cm; trained in {r.seconds:.0f} s")
+        todo = [(size, seed, base) for size in args.sizes for seed in args.seeds for base in (BASELINE, DISTILL)
+                if (base, size, seed) not in runs]
+        if todo:
+            t0 = time.perf_counter()
+            lead = build_refiner(setup, 0, args.quick)
+            pairs = pair_set(setup, data, max(args.sizes), lead)
+            test_inputs = refiner_inputs(lead, setup.noisy_test)
+            say(f"the refiner's inputs of {max(args.sizes)} pairs and {len(setup.test)} held-out inputs: "
+                f"{time.perf_counter() - t0:.0f} s")
+        for size, seed, base in todo:
+            r = train_refiner(setup, pairs, size, seed, args.steps, args.batch_size, args.lambda_d,
+                              base == DISTILL, args.quick)
+            m = evaluate(setup, r, test_inputs, f"scale-{base}-{size}-{seed}-{args.steps}-{args.lambda_d:g}")
+            row = {"arm": base, "size": size, "seed": seed, **{k: m[k] for k in (*KEYS, "n")},
+                   "train_s": r.seconds, "forward_s_per_sample": m["forward_s_per_sample"],
+                   "final_distill_m": r.history[-1].get("distill"), "stable": m["stable"].tolist()}
+            runs[base, size, seed] = row
+            with open(rows_path, "a") as f:
+                f.write(json.dumps(row, default=float) + "\n")
+            say(f"  {base:<18} S {size:>5} seed {seed}: SR {m['SR_pct']:.1f}%, MJE {m['MJE_cm']:.3f}, "
+                f"SMCE {m['SMCE_cm']:.3f} cm; trained in {r.seconds:.0f} s")
     summary, detail, md = reports(runs, stats, noisy_row, args.seeds, args.sizes, vars(args))
     detail["wall_s"] = time.perf_counter() - t_start
     print("\n" + md)
