@@ -25,6 +25,7 @@ scales, ``refine_budget_runs.json`` (every figure), ``refine_budget_table.md`` a
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import sys
@@ -129,6 +130,25 @@ def write_reports(runs: list[dict], dirs: list[Path], plot_it: bool = False) -> 
         (d / "refine_budget_table.md").write_text(table_md(rows))
         if plot_it and rows:
             plot(rows, d / "refine_budget.png")
+
+
+def write_rounds(runs: list[dict], dirs: list[Path]) -> None:
+    """The rounds study: one row per run, every figure, and its table."""
+    head = ("| noise | draw | moves | surrogate | sims/sample | rounds | n | SR before | SR after | gain (pts) | "
+            "gained / lost | p | MJE (cm) | SMCE (cm) | kept input | s/sample |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    order = lambda r: (r["noise_scale"], r["noise_draw"], MOVE_ORDER.index(r["moves"]), r["surrogate"],  # noqa: E731
+                       r["sims_per_sample"], r["rounds"])
+    for r in sorted(runs, key=order):
+        lines.append(f"| x{r['noise_scale']:g} | {r['noise_draw']} | {r['moves']} | {'yes' if r['surrogate'] else 'no'} | "
+                     f"{r['sims_per_sample']:.0f} | {r['rounds']} | {r['n']} | {r['SR_before_pct']:.1f} | "
+                     f"{r['SR_after_pct']:.1f} | {r['SR_after_pct'] - r['SR_before_pct']:+.1f} | {r['gained']} / {r['lost']} | "
+                     f"{r['p_value']:.2g} | {r['MJE_before_cm']:.3f} -> {r['MJE_after_cm']:.3f} | {r['SMCE_before_cm']:.3f} -> "
+                     f"{r['SMCE_after_cm']:.3f} | {r['kept_input']} | {r['s_per_sample']:.3f} |")
+    for d in dirs:
+        d.mkdir(parents=True, exist_ok=True)
+        (d / "refine_rounds.json").write_text(json.dumps(sorted(runs, key=order), indent=1, default=float) + "\n")
+        (d / "refine_rounds_table.md").write_text("\n".join(lines) + "\n")
 
 
 def say(m: str) -> None:
@@ -291,15 +311,18 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--local-workers", type=int, default=2)
     ap.add_argument("--design", type=int, default=0, metavar="N",
                     help="instead of the curve: the allocation study on the first N inputs of the first draw")
+    ap.add_argument("--rounds", type=int, nargs="+", default=None, metavar="R",
+                    help="instead of the curve: the rounds study, every setting with each number of rounds R "
+                         "(kept in --out/rounds.jsonl, written as refine_rounds.json and refine_rounds_table.md)")
     ap.add_argument("--quick", action="store_true", help="a tiny run (the test suite's)")
     args = ap.parse_args(argv)
     if args.quick:
         args.budgets, args.seeds, args.moves = [8], [0], ["object", "object+root+fingers"]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    runs_path = out / "runs.jsonl"
+    runs_path = out / ("rounds.jsonl" if args.rounds else "runs.jsonl")
     runs = [json.loads(line) for line in runs_path.read_text().splitlines()] if runs_path.is_file() else []
-    done = {run_key(r) for r in runs}
+    done = {run_key(r) + ((r["rounds"],) if args.rounds else ()) for r in runs}
     from trainer.deepsim.surrogates import load_surrogate
 
     surrogate = load_surrogate(args.surrogate)
@@ -318,17 +341,20 @@ def main(argv: list[str] | None = None) -> None:
             pred = predictions(hand, table, test, noise, seed)
             for budget in args.budgets:
                 for moves in args.moves:
-                    for sur in {"both": (None, surrogate), "with": (surrogate,), "without": (None,)}[args.arms]:
+                    for sur, rounds in itertools.product(
+                            {"both": (None, surrogate), "with": (surrogate,), "without": (None,)}[args.arms],
+                            args.rounds or [None]):
                         key = (args.noise_scale, seed, moves, sur is not None, float(budget))
-                        if key in done:
+                        if key + ((rounds,) if args.rounds else ()) in done:
                             continue
-                        opts = SearchOptions(budget=budget, moves=moves, seed=seed)
+                        opts = SearchOptions(budget=budget, moves=moves, seed=seed, rounds=rounds)
                         r = run_one(pred, labels, table, opts, sur)
-                        r.update(noise_scale=args.noise_scale, noise_draw=seed)
+                        r.update(noise_scale=args.noise_scale, noise_draw=seed, rounds=opts.n_rounds)
                         runs.append(r)
                         with open(runs_path, "a") as f:
                             f.write(json.dumps(r, default=float) + "\n")
                         say(f"  x{args.noise_scale:g} draw {seed} {moves:<20} surrogate {str(sur is not None):<5} "
+                            f"{opts.n_rounds} round(s) "
                             f"{budget:>3} sims: SR {r['SR_before_pct']:.1f} -> {r['SR_after_pct']:.1f}% "
                             f"(+{r['SR_after_pct'] - r['SR_before_pct']:.1f}; {r['gained']} gained, {r['lost']} lost), "
                             f"MJE {r['MJE_before_cm']:.3f} -> {r['MJE_after_cm']:.3f}, SMCE {r['SMCE_before_cm']:.3f} -> "
@@ -339,6 +365,9 @@ def main(argv: list[str] | None = None) -> None:
 
 def write(args, out: Path, runs: list[dict], final: bool = False) -> None:
     """The files so far (after every run: a stopped benchmark keeps what it measured)."""
+    if args.rounds:
+        write_rounds(runs, [out] + ([Path(args.docs)] if args.docs and final else []))
+        return
     write_reports(runs, [out] + ([Path(args.docs)] if args.docs and final else []), plot_it=final)
 
 
