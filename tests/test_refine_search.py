@@ -225,6 +225,17 @@ def test_wrong_search_options_are_one_line_exit_2(predictions, tmp_path, capsys)
     assert [p.name for p in tmp_path.iterdir()] == ["norest.npz"]
 
 
+def test_the_rounds_follow_the_measured_rule_and_explicit_rounds_win():
+    """docs/refine.md's rounds study: the object alone, one wide round below 128 driving simulations; the
+    hand too, one round at 32 simulations, 2 at 64, 4 at 128; every round's sizes add up to the drive."""
+    rounds = {m: [SearchOptions(budget=b, moves=m).n_rounds for b in (16, 32, 64, 128, 256)]
+              for m in ("object", "object+root", "object+root+fingers")}
+    assert rounds == {"object": [1, 1, 1, 1, 4], "object+root": [1, 1, 2, 4, 4], "object+root+fingers": [1, 1, 2, 4, 4]}
+    o = SearchOptions(budget=128, moves="object+root+fingers")
+    assert sum(o.round_sizes) == o.drive == 128 - 1 - 4 and min(o.round_sizes) > o.n_elite
+    assert SearchOptions(budget=128, moves="object+root", rounds=1).n_rounds == 1
+
+
 def test_check_predictions_accepts_float32_and_carries_other_keys(predictions):
     pred, _ = predictions
     a = {k: (v.astype(np.float32) if v.dtype == np.float64 else v) for k, v in pred.items()}

@@ -50,7 +50,8 @@ def register(sub) -> None:
     p.add_argument("--screen", type=int, default=d.screen, metavar="M",
                    help="with --surrogate: candidates it scores per round, of which the best are simulated")
     p.add_argument("--rounds", type=int, default=None,
-                   help="rounds of the cross-entropy method (default: 1 under 128 driving simulations, else up to 4)")
+                   help="rounds of the cross-entropy method (default: moving the hand, 1 under 48 driving simulations, "
+                        "else 2 to 4 of about 30; moving the object alone, 1 under 128, else up to 4)")
     p.add_argument("--elite", type=int, default=None,
                    help="candidates each round's next mean comes from (default: 3/16 of a round's, at least 2)")
     p.add_argument("--finalists", type=int, default=None, metavar="K",

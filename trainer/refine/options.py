@@ -16,7 +16,9 @@ N_FINGER_DIMS = 5  # one curl per finger (trainer/refine/fingers.py)
 SMALL_BUDGET = 16  # below it, 2 finalists instead of 4
 SCREEN_BY = ("sd", "stable")
 UNSTABLE_COST_CM = 2.0  # screen_by="stable": what a candidate predicted unstable is expected to cost (the noisy inputs' median SD)
-ONE_ROUND_BELOW = 128  # driving simulations under which the search is one round (docs/refine.md: rounds lost at 16-64)
+ONE_ROUND_BELOW = 128  # object moves: driving simulations under which the search is one round (docs/refine.md)
+HAND_ROUNDS_FROM = 48  # moves of the hand: rounds from this many driving simulations (lost at 27, won at 59)
+HAND_ROUND_SIMS = 30  # moves of the hand: about this many driving simulations a round, 2 to 4 rounds
 
 
 @dataclass(frozen=True)
@@ -47,7 +49,7 @@ class SearchOptions:
 
     budget: int = 128  # simulations per sample in all: the input's score, the search's, the finalists'
     moves: str = "object"  # one of MOVES
-    rounds: int | None = None  # None: one round below ONE_ROUND_BELOW driving simulations, else up to 4 of >= 16
+    rounds: int | None = None  # None: the rule of n_rounds
     elite: int | None = None  # candidates the next round's mean and spread come from (None: 3/16 of a round's, >= 2)
     finalists: int | None = None  # the driving profile's best the scoring profile simulates (None: 4; 2 below 16)
     proximity_weight: float = 1.0  # SD centimetres per centimetre squared of move (see the module docstring)
@@ -106,8 +108,16 @@ class SearchOptions:
 
     @property
     def n_rounds(self) -> int:
+        """Rounds of the search: ``rounds``, else by the rule measured in docs/refine.md (the rounds study).
+        Moving the object alone, one wide round below ONE_ROUND_BELOW driving simulations (rounds that
+        narrow it lost at 16 to 64), else up to 4 of at least 16. Moving the hand's root or fingers too
+        (11 to 17 values), one round below HAND_ROUNDS_FROM, else 2 to 4 rounds of about HAND_ROUND_SIMS:
+        there the later rounds find what one round's random spread in many dimensions misses."""
         if self.rounds is not None:
             return self.rounds
+        lay = self.layout
+        if lay.root or lay.fingers:
+            return 1 if self.drive < HAND_ROUNDS_FROM else max(2, min(4, self.drive // HAND_ROUND_SIMS))
         return 1 if self.drive < ONE_ROUND_BELOW else min(4, self.drive // 16)
 
     @property
