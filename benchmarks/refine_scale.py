@@ -216,10 +216,15 @@ class PairSet:
 def pair_set(setup: rx.Setup, data: dict, size: int, r) -> PairSet:
     noisy, target = distill_targets(data, size)
     gt = rc.Config.of_grasps(setup.train, setup.hand, np.asarray(data["grasp"][:size]))
-    root, dist = refiner_inputs(r, noisy)
-    with torch.no_grad():
-        g, t = setup.hand(gt.rot, gt.betas, gt.trans), setup.hand(target.rot, target.betas, target.trans)
-    return PairSet(noisy, root, dist, gt, g.joints, g.verts, target, t.joints, t.verts)
+    parts = []  # in chunks: the near-field distances of thousands of inputs at once do not fit in memory
+    for i in torch.arange(size).split(100):
+        root, dist = refiner_inputs(r, noisy.select(i))
+        with torch.no_grad():
+            g, t = gt.select(i), target.select(i)
+            g, t = setup.hand(g.rot, g.betas, g.trans), setup.hand(t.rot, t.betas, t.trans)
+        parts.append((root, dist, g.joints, g.verts, t.joints, t.verts))
+    root, dist, gj, gv, tj, tv = (torch.cat(x) for x in zip(*parts))
+    return PairSet(noisy, root, dist, gt, gj, gv, target, tj, tv)
 
 
 def accuracy_to(r, pred: rc.Config, joints, verts, pj, pv, ref: rc.Config) -> torch.Tensor:
@@ -388,7 +393,7 @@ def main(argv: list[str] | None = None) -> None:
             t0 = time.perf_counter()
             lead = build_refiner(setup, 0, args.quick)
             pairs = pair_set(setup, data, max(args.sizes), lead)
-            test_inputs = refiner_inputs(lead, setup.noisy_test)
+            test_inputs = refiner_inputs(lead, setup.noisy_test)  # 348: fits
             say(f"the refiner's inputs of {max(args.sizes)} pairs and {len(setup.test)} held-out inputs: "
                 f"{time.perf_counter() - t0:.0f} s")
         for size, seed, base in todo:
