@@ -19,6 +19,8 @@ from it offline, against the same refiner trained on the accuracy losses alone.
    and, for the distilled arm, ``--lambda-d`` times the same losses against the targets (the searched
    answer where the search left the input stable, the input itself where it did not). The w/o DeepSim arm
    is the same run without that term (same inputs, batches, seeds). Learning curve over S in ``--sizes``.
+   The diagnosis (``--alone-sizes``, the largest S by default): the distillation term alone, without the
+   ground truth's losses: whether the refiner learns the search's corrections at all.
 3. **Evaluation.** Every refiner on the refinement benchmark's 348 held-out inputs (ground-truth-stable
    grasps of seed 1000, the noise of seed 2000), simulated with deepsimho-v1 through the label cache; per S,
    McNemar's exact test of the distilled arm against w/o DeepSim per seed and pooled over seeds, and the
@@ -61,6 +63,8 @@ from benchmarks.refinement.refiner import RefineConfig, build_refine_run, refine
 CHUNK = 250  # pairs per chunk file
 PAIR_NOISE_SEED = 30_000  # chunk c's noisy inputs: torch.Generator seed PAIR_NOISE_SEED + c
 BASELINE, DISTILL = "w/o DeepSim", "distilled refiner"
+ALONE = "distilled refiner, targets alone"  # the diagnosis: the distillation term without the ground truth's
+ARMS = (BASELINE, DISTILL, ALONE)
 
 
 def say(m: str) -> None:
@@ -246,10 +250,10 @@ def build_refiner(setup: rx.Setup, seed: int, quick: bool):
 
 
 def train_refiner(setup: rx.Setup, pairs: PairSet, size: int, seed: int, steps: int, batch: int, lambda_d: float,
-                  distill: bool, quick: bool):
-    """One refiner trained offline on the first ``size`` pairs: each step a batch of their noisy inputs, the
-    accuracy losses against the ground truth, and (distilled) ``lambda_d`` times the same losses against
-    the targets. No simulation."""
+                  distill: bool, quick: bool, gt_weight: float = 1.0):
+    """One refiner trained offline on the first ``size`` pairs: each step a batch of their noisy inputs,
+    ``gt_weight`` times the accuracy losses against the ground truth, and (distilled) ``lambda_d`` times the
+    same losses against the targets. No simulation."""
     r = build_refiner(setup, seed, quick)
     t0 = time.perf_counter()
     history = []
@@ -259,6 +263,7 @@ def train_refiner(setup: rx.Setup, pairs: PairSet, size: int, seed: int, steps: 
         out = setup.hand(pred.rot, pred.betas, pred.trans)
         loss = accuracy_to(r, pred, pairs.gt_joints[i], pairs.gt_verts[i], out.joints, out.verts, pairs.gt.select(i))
         row = {"step": step, "accuracy": loss.item()}
+        loss = gt_weight * loss
         if distill:
             d = accuracy_to(r, pred, pairs.target_joints[i], pairs.target_verts[i], out.joints, out.verts,
                             pairs.target.select(i))
@@ -294,7 +299,7 @@ KEYS = ("MJE_cm", "SMCE_cm", "CP_pct", "PD_cm", "SD_cm", "SR_pct")
 
 
 def arm_name(base: str, size: int) -> str:
-    return f"{base} ({size} pairs)" if base == DISTILL else f"{base} ({size} grasps)"
+    return f"{base} ({size} grasps)" if base == BASELINE else f"{base} ({size} pairs)"
 
 
 def reports(runs: dict, stats: dict, noisy_row: dict, seeds: list[int], sizes: list[int], config: dict) -> tuple[dict, dict, str]:
@@ -305,7 +310,7 @@ def reports(runs: dict, stats: dict, noisy_row: dict, seeds: list[int], sizes: l
              f"| noisy input | - | 1 x {noisy_row['n']} | {noisy_row['MJE_cm']:.3f} | {noisy_row['SMCE_cm']:.3f} | "
              f"{noisy_row['SD_cm']:.2f} | {noisy_row['SR_pct']:.1f} | - | - | - | - |"]
     for size in sizes:
-        for base in (BASELINE, DISTILL):
+        for base in ARMS:
             done = [s for s in seeds if (base, size, s) in runs]
             if not done:
                 continue
@@ -343,6 +348,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--steps", type=int, default=2000, help="refiner steps (the refinement benchmark's: 200)")
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--lambda-d", type=float, default=1.0)
+    ap.add_argument("--alone-sizes", type=int, nargs="*", default=None,
+                    help="sizes at which the refiner also learns the targets alone, without the ground truth's "
+                         "accuracy losses: does it learn the search's corrections at all? (default: the largest)")
     ap.add_argument("--search-budget", type=int, default=16)
     ap.add_argument("--search-moves", default="object+root+fingers")
     ap.add_argument("--surrogate", default="default", help="the search's screening surrogate ('none': without)")
@@ -354,7 +362,9 @@ def main(argv: list[str] | None = None) -> None:
     if args.quick:
         args.train_num, args.sizes, args.seeds, args.steps, args.search_budget = 24, [12, 24], [0], 4, 8
         args.batch_size = 4
-    if max(args.sizes) > args.train_num:
+    if args.alone_sizes is None:
+        args.alone_sizes = [max(args.sizes)]
+    if max(args.sizes + args.alone_sizes) > args.train_num:
         ap.error(f"--sizes: {max(args.sizes)} is more than --train-num {args.train_num}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -389,16 +399,17 @@ def main(argv: list[str] | None = None) -> None:
         noisy_row = rx.evaluate_arm(setup, None, "noisy")
         todo = [(size, seed, base) for size in args.sizes for seed in args.seeds for base in (BASELINE, DISTILL)
                 if (base, size, seed) not in runs]
+        todo += [(size, seed, ALONE) for size in args.alone_sizes for seed in args.seeds if (ALONE, size, seed) not in runs]
         if todo:
             t0 = time.perf_counter()
             lead = build_refiner(setup, 0, args.quick)
-            pairs = pair_set(setup, data, max(args.sizes), lead)
+            pairs = pair_set(setup, data, max(args.sizes + args.alone_sizes), lead)
             test_inputs = refiner_inputs(lead, setup.noisy_test)  # 348: fits
-            say(f"the refiner's inputs of {max(args.sizes)} pairs and {len(setup.test)} held-out inputs: "
+            say(f"the refiner's inputs of {max(args.sizes + args.alone_sizes)} pairs and {len(setup.test)} held-out inputs: "
                 f"{time.perf_counter() - t0:.0f} s")
         for size, seed, base in todo:
             r = train_refiner(setup, pairs, size, seed, args.steps, args.batch_size, args.lambda_d,
-                              base == DISTILL, args.quick)
+                              base != BASELINE, args.quick, 0.0 if base == ALONE else 1.0)
             m = evaluate(setup, r, test_inputs, f"scale-{base}-{size}-{seed}-{args.steps}-{args.lambda_d:g}")
             row = {"arm": base, "size": size, "seed": seed, **{k: m[k] for k in (*KEYS, "n")},
                    "train_s": r.seconds, "forward_s_per_sample": m["forward_s_per_sample"],
@@ -408,7 +419,7 @@ def main(argv: list[str] | None = None) -> None:
                 f.write(json.dumps(row, default=float) + "\n")
             say(f"  {base:<18} S {size:>5} seed {seed}: SR {m['SR_pct']:.1f}%, MJE {m['MJE_cm']:.3f}, "
                 f"SMCE {m['SMCE_cm']:.3f} cm; trained in {r.seconds:.0f} s")
-    summary, detail, md = reports(runs, stats, noisy_row, args.seeds, args.sizes, vars(args))
+    summary, detail, md = reports(runs, stats, noisy_row, args.seeds, sorted(set(args.sizes + args.alone_sizes)), vars(args))
     detail["wall_s"] = time.perf_counter() - t_start
     print("\n" + md)
     for d in [out] + ([Path(args.docs)] if args.docs else []):
