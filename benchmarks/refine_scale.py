@@ -19,8 +19,9 @@ from it offline, against the same refiner trained on the accuracy losses alone.
    and, for the distilled arm, ``--lambda-d`` times the same losses against the targets (the searched
    answer where the search left the input stable, the input itself where it did not). The w/o DeepSim arm
    is the same run without that term (same inputs, batches, seeds). Learning curve over S in ``--sizes``.
-   The diagnosis (``--alone-sizes``, the largest S by default): the distillation term alone, without the
-   ground truth's losses: whether the refiner learns the search's corrections at all.
+   The diagnosis (``--alone-sizes``, the largest S by default): the refiner trained on the pairs whose search
+   ended stable only, toward the searched answer alone, without the ground truth's losses: whether it
+   learns the search's corrections at all.
 3. **Evaluation.** Every refiner on the refinement benchmark's 348 held-out inputs (ground-truth-stable
    grasps of seed 1000, the noise of seed 2000), simulated with deepsimho-v1 through the label cache; per S,
    McNemar's exact test of the distilled arm against w/o DeepSim per seed and pooled over seeds, and the
@@ -63,7 +64,7 @@ from benchmarks.refinement.refiner import RefineConfig, build_refine_run, refine
 CHUNK = 250  # pairs per chunk file
 PAIR_NOISE_SEED = 30_000  # chunk c's noisy inputs: torch.Generator seed PAIR_NOISE_SEED + c
 BASELINE, DISTILL = "w/o DeepSim", "distilled refiner"
-ALONE = "distilled refiner, targets alone"  # the diagnosis: the distillation term without the ground truth's
+ALONE = "distilled refiner, targets alone"  # the diagnosis: the searched answers alone, without the ground truth
 ARMS = (BASELINE, DISTILL, ALONE)
 
 
@@ -215,6 +216,7 @@ class PairSet:
     target: rc.Config
     target_joints: torch.Tensor
     target_verts: torch.Tensor
+    searched: np.ndarray  # the pairs whose target is the searched answer (the search ended stable)
 
 
 def pair_set(setup: rx.Setup, data: dict, size: int, r) -> PairSet:
@@ -228,7 +230,7 @@ def pair_set(setup: rx.Setup, data: dict, size: int, r) -> PairSet:
             g, t = setup.hand(g.rot, g.betas, g.trans), setup.hand(t.rot, t.betas, t.trans)
         parts.append((root, dist, g.joints, g.verts, t.joints, t.verts))
     root, dist, gj, gv, tj, tv = (torch.cat(x) for x in zip(*parts))
-    return PairSet(noisy, root, dist, gt, gj, gv, target, tj, tv)
+    return PairSet(noisy, root, dist, gt, gj, gv, target, tj, tv, np.asarray(data["stable_after"][:size], bool))
 
 
 def accuracy_to(r, pred: rc.Config, joints, verts, pj, pv, ref: rc.Config) -> torch.Tensor:
@@ -253,12 +255,14 @@ def train_refiner(setup: rx.Setup, pairs: PairSet, size: int, seed: int, steps: 
                   distill: bool, quick: bool, gt_weight: float = 1.0):
     """One refiner trained offline on the first ``size`` pairs: each step a batch of their noisy inputs,
     ``gt_weight`` times the accuracy losses against the ground truth, and (distilled) ``lambda_d`` times the
-    same losses against the targets. No simulation."""
+    same losses against the targets. No simulation. With ``gt_weight`` 0, only the pairs whose search ended
+    stable, toward the searched answer: can the refiner learn the search's corrections at all?"""
     r = build_refiner(setup, seed, quick)
+    pool = np.flatnonzero(pairs.searched[:size]) if gt_weight == 0 else np.arange(size)
     t0 = time.perf_counter()
     history = []
     for step in range(steps):
-        i = torch.from_numpy(np.random.default_rng([seed, step, 29]).choice(size, min(batch, size), replace=False))
+        i = torch.from_numpy(np.random.default_rng([seed, step, 29]).choice(pool, min(batch, len(pool)), replace=False))
         pred = r.refiner(pairs.noisy.select(i), pairs.root[i], pairs.dist[i])
         out = setup.hand(pred.rot, pred.betas, pred.trans)
         loss = accuracy_to(r, pred, pairs.gt_joints[i], pairs.gt_verts[i], out.joints, out.verts, pairs.gt.select(i))
@@ -408,6 +412,9 @@ def main(argv: list[str] | None = None) -> None:
             say(f"the refiner's inputs of {max(args.sizes + args.alone_sizes)} pairs and {len(setup.test)} held-out inputs: "
                 f"{time.perf_counter() - t0:.0f} s")
         for size, seed, base in todo:
+            if base == ALONE and not pairs.searched[:size].any():
+                say(f"  {base}: no search of the first {size} pairs ended stable; not trained")
+                continue
             r = train_refiner(setup, pairs, size, seed, args.steps, args.batch_size, args.lambda_d,
                               base != BASELINE, args.quick, 0.0 if base == ALONE else 1.0)
             m = evaluate(setup, r, test_inputs, f"scale-{base}-{size}-{seed}-{args.steps}-{args.lambda_d:g}")
