@@ -90,10 +90,13 @@ def run_demo(out: Path, data: Path, pool, num: int = 240, image_size: int = 96, 
 DEMO_MOVES = "object+root"  # the best setting of the budget curve at 16 simulations (docs/refine.md)
 BENCHMARK_VERDICT = (
     "On the full benchmarks (held-out noisy grasps at the paper's error level, MJE 1.12 cm, SMCE 1.70 cm): "
-    "trainer refine --surrogate default --moves object+root --budget 16 raises SR by {gain16} (docs/refine.md); "
-    "training DeepSim into a refiner's weights (Algorithm 1, MLP+S, 3 x 348 inputs) lost 3.07 points against the "
-    "same refiner without it (p = 0.033, docs/refine_gain.md).")
+    "trainer refine --surrogate default --moves object+root --budget 16 raises SR by {gain16}, and with "
+    "--moves object+root+fingers --budget 64 by {gain64} (docs/refine.md); training DeepSim into a refiner's "
+    "weights (Algorithm 1, MLP+S, 3 x 348 inputs) lost 3.07 points against the same refiner without it "
+    "(p = 0.033, docs/refine_gain.md), and a refiner distilled from 3,000 searched grasps stays the identity "
+    "(-5.27 points, p = 1.4e-4, docs/refine_scale.md).")
 BENCHMARK_GAIN_16 = "+34.3 points on 3 x 348 inputs, none lost"  # docs/refine_budget.json: object+root, surrogate, 16
+BENCHMARK_GAIN_64 = "+47.7 points (to 73.6% SR), none lost"  # the same: object+root+fingers, surrogate, 64
 
 
 def refine_demo(out: Path, pool, budget: int, log=print) -> dict:
@@ -114,7 +117,7 @@ def refine_demo(out: Path, pool, budget: int, log=print) -> dict:
     print(f"the same from the command line: trainer refine {out / 'predictions.npz'} --out {out / 'refined.npz'} "
           f"--surrogate default --moves {DEMO_MOVES} --budget {budget} --local-workers 2 "
           f"({time.perf_counter() - t0:.0f} s)")
-    print(BENCHMARK_VERDICT.format(gain16=BENCHMARK_GAIN_16))
+    print(BENCHMARK_VERDICT.format(gain16=BENCHMARK_GAIN_16, gain64=BENCHMARK_GAIN_64))
     s = result.summary
     return {k: s[k] for k in ("n", "SR_before_pct", "SR_after_pct", "gained", "lost", "simulations_per_sample",
                               "s_per_sample")}
