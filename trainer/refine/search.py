@@ -15,8 +15,9 @@ move 0.09 cm: small moves are nearly free, large ones only pay where they stop a
 
 ``budget`` counts every simulation of a sample under both profiles: the scoring profile's of the input
 and of the ``finalists`` (4; 2 below a budget of 16), and the driving profile's of the search, in
-``rounds`` (one round below 128 driving simulations: at 16 to 64 simulations, rounds that narrow the search
-found fewer stable answers than one wide round, whose finalists differ more; else up to 4 of at least 16). The search is the cross-entropy method: each round's candidates are Gaussian about the
+``rounds`` (:attr:`SearchOptions.n_rounds`: moving the object alone, one wide round below 128 driving
+simulations, whose finalists differ more than those of rounds that narrow the search; moving the hand too,
+2 to 4 rounds from 48, which find what one round's spread in 11 to 17 dimensions misses). The search is the cross-entropy method: each round's candidates are Gaussian about the
 elite mean (the first round's about the input); the elite of a round is drawn from its candidates and the
 best one seen so far. With a surrogate (``screen``), every round draws ``screen`` candidates (128), the
 surrogate scores them all in batched forwards (its predicted SD plus the proximity cost), and only the
