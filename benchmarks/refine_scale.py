@@ -21,7 +21,8 @@ from it offline, against the same refiner trained on the accuracy losses alone.
    is the same run without that term (same inputs, batches, seeds). Learning curve over S in ``--sizes``.
    The diagnosis (``--alone-sizes``, the largest S by default): the refiner trained on the pairs whose search
    ended stable only, toward the searched answer alone, without the ground truth's losses: whether it
-   learns the search's corrections at all.
+   learns the search's corrections at all; and the distillation term in squared distances (divided by 1 cm),
+   which, unlike distances, do not hold the refiner at the input where the target is the input.
 3. **Evaluation.** Every refiner on the refinement benchmark's 348 held-out inputs (ground-truth-stable
    grasps of seed 1000, the noise of seed 2000), simulated with deepsimho-v1 through the label cache; per S,
    McNemar's exact test of the distilled arm against w/o DeepSim per seed and pooled over seeds, and the
@@ -65,7 +66,9 @@ CHUNK = 250  # pairs per chunk file
 PAIR_NOISE_SEED = 30_000  # chunk c's noisy inputs: torch.Generator seed PAIR_NOISE_SEED + c
 BASELINE, DISTILL = "w/o DeepSim", "distilled refiner"
 ALONE = "distilled refiner, targets alone"  # the diagnosis: the searched answers alone, without the ground truth
-ARMS = (BASELINE, DISTILL, ALONE)
+SQUARED = "distilled refiner, squared"  # the distillation term as squared distances: no pull at its start
+ARMS = (BASELINE, DISTILL, ALONE, SQUARED)
+CM = 0.01  # the squared term's unit: a squared distance per centimetre, so that at 1 cm it equals the distance
 
 
 def say(m: str) -> None:
@@ -233,15 +236,19 @@ def pair_set(setup: rx.Setup, data: dict, size: int, r) -> PairSet:
     return PairSet(noisy, root, dist, gt, gj, gv, target, tj, tv, np.asarray(data["stable_after"][:size], bool))
 
 
-def accuracy_to(r, pred: rc.Config, joints, verts, pj, pv, ref: rc.Config) -> torch.Tensor:
+def accuracy_to(r, pred: rc.Config, joints, verts, pj, pv, ref: rc.Config, squared: bool = False) -> torch.Tensor:
     """The refinement benchmark's accuracy losses (benchmarks/refinement/refiner.py ``accuracy``) of a
-    prediction (posed: ``pj``, ``pv``) against a reference whose keypoints and mesh are known."""
+    prediction (posed: ``pj``, ``pv``) against a reference whose keypoints and mesh are known; ``squared``:
+    each distance squared and divided by 1 cm (smooth where the prediction is the reference)."""
     from trainer.losses import mean_distance, symmetric_corner_error
 
-    hand = mean_distance(pj, joints) + mean_distance(pv, verts)
     o2 = symmetric_corner_error(r.table.corners[ref.obj_index], pred.obj_rot, pred.obj_trans, ref.obj_rot,
-                                ref.obj_trans, r.table.symmetries[ref.obj_index]).mean()
-    return r.rc.lambda_h * hand + r.rc.lambda_o2 * o2
+                                ref.obj_trans, r.table.symmetries[ref.obj_index])
+    if squared:
+        sq = lambda a, b: ((a - b).square().sum(-1)).mean() / CM  # noqa: E731
+        return r.rc.lambda_h * (sq(pj, joints) + sq(pv, verts)) + r.rc.lambda_o2 * o2.square().mean() / CM
+    hand = mean_distance(pj, joints) + mean_distance(pv, verts)
+    return r.rc.lambda_h * hand + r.rc.lambda_o2 * o2.mean()
 
 
 def build_refiner(setup: rx.Setup, seed: int, quick: bool):
@@ -252,11 +259,13 @@ def build_refiner(setup: rx.Setup, seed: int, quick: bool):
 
 
 def train_refiner(setup: rx.Setup, pairs: PairSet, size: int, seed: int, steps: int, batch: int, lambda_d: float,
-                  distill: bool, quick: bool, gt_weight: float = 1.0):
+                  distill: bool, quick: bool, gt_weight: float = 1.0, squared: bool = False):
     """One refiner trained offline on the first ``size`` pairs: each step a batch of their noisy inputs,
     ``gt_weight`` times the accuracy losses against the ground truth, and (distilled) ``lambda_d`` times the
     same losses against the targets. No simulation. With ``gt_weight`` 0, only the pairs whose search ended
-    stable, toward the searched answer: can the refiner learn the search's corrections at all?"""
+    stable, toward the searched answer: can the refiner learn the search's corrections at all? ``squared``:
+    the distillation term in squared distances, which do not hold the refiner at the input where the target
+    is the input."""
     r = build_refiner(setup, seed, quick)
     pool = np.flatnonzero(pairs.searched[:size]) if gt_weight == 0 else np.arange(size)
     t0 = time.perf_counter()
@@ -270,7 +279,7 @@ def train_refiner(setup: rx.Setup, pairs: PairSet, size: int, seed: int, steps: 
         loss = gt_weight * loss
         if distill:
             d = accuracy_to(r, pred, pairs.target_joints[i], pairs.target_verts[i], out.joints, out.verts,
-                            pairs.target.select(i))
+                            pairs.target.select(i), squared)
             loss = loss + lambda_d * d
             row["distill"] = d.item()
         r.opt_ref.zero_grad()
@@ -353,8 +362,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--lambda-d", type=float, default=1.0)
     ap.add_argument("--alone-sizes", type=int, nargs="*", default=None,
-                    help="sizes at which the refiner also learns the targets alone, without the ground truth's "
-                         "accuracy losses: does it learn the search's corrections at all? (default: the largest)")
+                    help="sizes of the two diagnostic arms: the targets alone, without the ground truth's accuracy "
+                         "losses (does it learn the search's corrections at all?), and the distillation term in "
+                         "squared distances (default: the largest size)")
     ap.add_argument("--search-budget", type=int, default=16)
     ap.add_argument("--search-moves", default="object+root+fingers")
     ap.add_argument("--surrogate", default="default", help="the search's screening surrogate ('none': without)")
@@ -403,7 +413,8 @@ def main(argv: list[str] | None = None) -> None:
         noisy_row = rx.evaluate_arm(setup, None, "noisy")
         todo = [(size, seed, base) for size in args.sizes for seed in args.seeds for base in (BASELINE, DISTILL)
                 if (base, size, seed) not in runs]
-        todo += [(size, seed, ALONE) for size in args.alone_sizes for seed in args.seeds if (ALONE, size, seed) not in runs]
+        todo += [(size, seed, base) for base in (ALONE, SQUARED) for size in args.alone_sizes for seed in args.seeds
+                 if (base, size, seed) not in runs]
         if todo:
             t0 = time.perf_counter()
             lead = build_refiner(setup, 0, args.quick)
@@ -416,7 +427,7 @@ def main(argv: list[str] | None = None) -> None:
                 say(f"  {base}: no search of the first {size} pairs ended stable; not trained")
                 continue
             r = train_refiner(setup, pairs, size, seed, args.steps, args.batch_size, args.lambda_d,
-                              base != BASELINE, args.quick, 0.0 if base == ALONE else 1.0)
+                              base != BASELINE, args.quick, 0.0 if base == ALONE else 1.0, base == SQUARED)
             m = evaluate(setup, r, test_inputs, f"scale-{base}-{size}-{seed}-{args.steps}-{args.lambda_d:g}")
             row = {"arm": base, "size": size, "seed": seed, **{k: m[k] for k in (*KEYS, "n")},
                    "train_s": r.seconds, "forward_s_per_sample": m["forward_s_per_sample"],

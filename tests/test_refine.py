@@ -137,7 +137,7 @@ def test_the_scale_benchmark_runs_end_to_end_quickly(tmp_path, quick_grasps, cap
     report = json.loads((tmp_path / "refine_scale.json").read_text())
     assert set(report) == {"noisy input", "w/o DeepSim (12 grasps)", "distilled refiner (12 pairs)",
                            "w/o DeepSim (24 grasps)", "distilled refiner (24 pairs)",
-                           "distilled refiner, targets alone (24 pairs)"}
+                           "distilled refiner, targets alone (24 pairs)", "distilled refiner, squared (24 pairs)"}
     for name, arm in report.items():
         assert {"SR_pct", "MJE_cm", "SMCE_cm"} <= set(arm), name
         assert ("pooled" in arm) == name.startswith("distilled"), name
