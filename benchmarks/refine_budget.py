@@ -184,16 +184,8 @@ def held_out(out: Path, bank: Path, labels, quick: bool):
 
 def predictions(hand, table, test, noise: Noise, seed: int) -> dict:
     """The noisy inputs of one draw as a PREDICTIONS dict with the ground truth and the articulation."""
-    from scipy.spatial.transform import Rotation
-
     gt, noisy = rx.held_out_inputs(test, hand, noise, rx.NOISE_SEED + seed)
-    setup = type("S", (), {"hand": hand, "table": table})
-    pred = rx.predictions_of(setup, noisy, gt)
-    n = len(noisy)
-    pred["hand_model"] = np.array(hand.name)
-    pred["hand_pose"] = Rotation.from_matrix(noisy.rot.double().numpy().reshape(-1, 3, 3)).as_rotvec().reshape(n, 16, 3)
-    pred["hand_betas"], pred["hand_trans"] = noisy.betas.double().numpy(), noisy.trans.double().numpy()
-    return pred
+    return rx.predictions_of(type("S", (), {"hand": hand, "table": table}), noisy, gt, articulation=True)
 
 
 def run_key(r: dict) -> tuple:

@@ -111,18 +111,6 @@ def setup_of(out: Path, labels, train_num: int, quick: bool) -> rx.Setup:
                     get_profile("deepsimho-v1"), gt, noisy)
 
 
-def as_predictions(setup: rx.Setup, noisy: rc.Config, gt: rc.Config) -> dict:
-    """A PREDICTIONS dict of configurations, with the hand's articulation (so the search can move the fingers)."""
-    from scipy.spatial.transform import Rotation
-
-    pred = rx.predictions_of(setup, noisy, gt)
-    n = len(noisy)
-    pred["hand_model"] = np.array(setup.hand.name)
-    pred["hand_pose"] = Rotation.from_matrix(noisy.rot.double().numpy().reshape(-1, 3, 3)).as_rotvec().reshape(n, 16, 3)
-    pred["hand_betas"], pred["hand_trans"] = noisy.betas.double().numpy(), noisy.trans.double().numpy()
-    return pred
-
-
 # ------------------------------------------------------------------------------------------ 1. the search data set
 
 
@@ -142,7 +130,7 @@ def search_chunk(setup: rx.Setup, labels, c: int, opts: SearchOptions, surrogate
     gt = rc.Config.of_grasps(setup.train, setup.hand, idx)
     noisy = setup.noise.apply(gt, torch.Generator().manual_seed(PAIR_NOISE_SEED + c))
     t0 = time.perf_counter()
-    res = refine_predictions(as_predictions(setup, noisy, gt), labels, setup.table, replace(opts, seed=c),
+    res = refine_predictions(rx.predictions_of(setup, noisy, gt, articulation=True), labels, setup.table, replace(opts, seed=c),
                              surrogate=surrogate)
     p, rep = res.predictions, res.report
     answer = rc.Config(axis_angle_to_matrix(torch.as_tensor(p["hand_pose"], dtype=torch.float32)), noisy.betas,
@@ -150,7 +138,7 @@ def search_chunk(setup: rx.Setup, labels, c: int, opts: SearchOptions, surrogate
                        torch.as_tensor(p["obj_rot"], dtype=torch.float32),
                        torch.as_tensor(p["obj_trans"], dtype=torch.float32), noisy.obj_index)
     with torch.no_grad():  # the answer's parameters must give the answer's mesh: the hand model round trip
-        err_m = float((setup.hand(answer.rot, answer.betas, answer.trans).verts.numpy() - p["hand_verts"]).__abs__().max())
+        err_m = float(np.abs(setup.hand(answer.rot, answer.betas, answer.trans).verts.numpy() - p["hand_verts"]).max())
     return {"grasp": idx, **config_arrays(noisy, "noisy"), **config_arrays(answer, "answer"),
             "sd_before_m": rep["sd_before_m"], "stable_before": rep["stable_before"],
             "sd_after_m": rep["sd_after_m"], "stable_after": rep["stable_after"],
@@ -259,15 +247,16 @@ def build_refiner(setup: rx.Setup, seed: int, quick: bool):
 
 
 def train_refiner(setup: rx.Setup, pairs: PairSet, size: int, seed: int, steps: int, batch: int, lambda_d: float,
-                  distill: bool, quick: bool, gt_weight: float = 1.0, squared: bool = False):
-    """One refiner trained offline on the first ``size`` pairs: each step a batch of their noisy inputs,
-    ``gt_weight`` times the accuracy losses against the ground truth, and (distilled) ``lambda_d`` times the
-    same losses against the targets. No simulation. With ``gt_weight`` 0, only the pairs whose search ended
-    stable, toward the searched answer: can the refiner learn the search's corrections at all? ``squared``:
-    the distillation term in squared distances, which do not hold the refiner at the input where the target
-    is the input."""
+                  arm: str, quick: bool):
+    """One refiner of ``arm`` trained offline on the first ``size`` pairs: each step a batch of their noisy
+    inputs, the accuracy losses against the ground truth, and (every arm but the baseline) ``lambda_d``
+    times the same losses against the targets. No simulation. ALONE: only the pairs whose search ended
+    stable, toward the searched answer, without the ground truth: can the refiner learn the search's
+    corrections at all? SQUARED: the distillation term in squared distances, which do not hold the refiner
+    at the input where the target is the input."""
+    distill, gt_weight, squared = arm != BASELINE, 0.0 if arm == ALONE else 1.0, arm == SQUARED
     r = build_refiner(setup, seed, quick)
-    pool = np.flatnonzero(pairs.searched[:size]) if gt_weight == 0 else np.arange(size)
+    pool = np.flatnonzero(pairs.searched[:size]) if arm == ALONE else np.arange(size)
     t0 = time.perf_counter()
     history = []
     for step in range(steps):
@@ -378,8 +367,9 @@ def main(argv: list[str] | None = None) -> None:
         args.batch_size = 4
     if args.alone_sizes is None:
         args.alone_sizes = [max(args.sizes)]
-    if max(args.sizes + args.alone_sizes) > args.train_num:
-        ap.error(f"--sizes: {max(args.sizes)} is more than --train-num {args.train_num}")
+    largest = max(args.sizes + args.alone_sizes)  # the pairs any arm trains on
+    if largest > args.train_num:
+        ap.error(f"--sizes/--alone-sizes: {largest} is more than --train-num {args.train_num}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if args.grasps_from:
@@ -418,16 +408,15 @@ def main(argv: list[str] | None = None) -> None:
         if todo:
             t0 = time.perf_counter()
             lead = build_refiner(setup, 0, args.quick)
-            pairs = pair_set(setup, data, max(args.sizes + args.alone_sizes), lead)
+            pairs = pair_set(setup, data, largest, lead)
             test_inputs = refiner_inputs(lead, setup.noisy_test)  # 348: fits
-            say(f"the refiner's inputs of {max(args.sizes + args.alone_sizes)} pairs and {len(setup.test)} held-out inputs: "
+            say(f"the refiner's inputs of {largest} pairs and {len(setup.test)} held-out inputs: "
                 f"{time.perf_counter() - t0:.0f} s")
         for size, seed, base in todo:
             if base == ALONE and not pairs.searched[:size].any():
                 say(f"  {base}: no search of the first {size} pairs ended stable; not trained")
                 continue
-            r = train_refiner(setup, pairs, size, seed, args.steps, args.batch_size, args.lambda_d,
-                              base != BASELINE, args.quick, 0.0 if base == ALONE else 1.0, base == SQUARED)
+            r = train_refiner(setup, pairs, size, seed, args.steps, args.batch_size, args.lambda_d, base, args.quick)
             m = evaluate(setup, r, test_inputs, f"scale-{base}-{size}-{seed}-{args.steps}-{args.lambda_d:g}")
             row = {"arm": base, "size": size, "seed": seed, **{k: m[k] for k in (*KEYS, "n")},
                    "train_s": r.seconds, "forward_s_per_sample": m["forward_s_per_sample"],

@@ -23,7 +23,6 @@ import threading
 from concurrent.futures import Future
 from pathlib import Path
 
-
 from protocol import STATUS_OK, SimJob, SimResult, packb, unpackb
 
 from .jobs import job_key  # noqa: F401  (the cache's key; tests and callers import it from here)
