@@ -3,7 +3,8 @@ from it offline, against the same refiner trained on the accuracy losses alone.
 
     python benchmarks/refine_scale.py [--out out/refine_scale] [--docs docs] [--train-num 3000]
         [--sizes 300 1000 3000] [--seeds 0 1 2] [--steps 2000] [--search-budget 16]
-        [--search-moves object+root+fingers] [--lambda-d 1] [--stage data|distill|all] [--quick]
+        [--search-moves object+root+fingers] [--lambda-d 1] [--stage data|distill|all|alg1] [--quick]
+        [--alg1-arms base frozen tuned] [--alg1-marks 200 2000 4000] [--alg1-draws 8]
 
 1. **The search data set.** ``--train-num`` training grasps of the synthetic generator (seed 0: the
    refinement benchmark's training grasps are its first 1,500), one noisy input each at the calibrated
@@ -28,6 +29,20 @@ from it offline, against the same refiner trained on the accuracy losses alone.
    McNemar's exact test of the distilled arm against w/o DeepSim per seed and pooled over seeds, and the
    bootstrap interval that keeps a sample's seeds together.
 
+4. **Algorithm 1 at scale** (``--stage alg1``, apart from ``all``: hours on 2 cores). The refinement
+   benchmark's refiner trained on the ``--train-num`` training grasps for ``max(--alg1-marks)`` steps of
+   ``--batch-size``, evaluated (and its state kept, so that a longer run resumes) at every mark. Its noisy
+   inputs come from a pool of ``--alg1-draws`` draws per grasp at the calibrated noise (draw k from seed
+   ``ALG1_NOISE_SEED + k``), the near-field distances it reads computed once: computed per step they cost
+   0.5 s a batch, ten times the rest of a step. Arms (same seeds, same batches): ``base``, the accuracy
+   losses alone (w/o DeepSim); ``frozen``, plus the stability term of the bank-trained DeepSim (the default
+   surrogate, trainer/deepsim/surrogates/default.pt) held fixed, masked to the grasps whose ground truth is
+   stable, with no simulation (the loss any network can take through ``trainer.deepsim.Stability``);
+   ``tuned``, Algorithm 1's joint stage from the same DeepSim: the three label groups of every batch
+   simulated with the training profile, DeepSim fine-tuned on them online (with replay), the paper's
+   mask. Merged into the JSON files below (names ``<arm> (<steps> steps)``, ``pooled`` against ``base`` at
+   the same steps), its table in ``refine_scale_alg1_table.md``.
+
 Writes ``refine_scale.json`` (arm name -> ``SR_pct``, ``MJE_cm``, ``SMCE_cm`` and, for every arm but the
 baselines, ``pooled`` against the w/o DeepSim arm of the same size: ``p_value``, ``gained``, ``lost``),
 ``refine_scale_runs.json`` (every figure: the data set's statistics, per seed rows, timings) and
@@ -37,6 +52,7 @@ baselines, ``pooled`` against the w/o DeepSim arm of the same size: ``p_value``,
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import sys
 import time
@@ -295,6 +311,211 @@ def evaluate(setup: rx.Setup, r, inputs: tuple, tag: str) -> dict:
     return m
 
 
+# ------------------------------------------------------------------------------------------ 4. Algorithm 1 at scale
+
+ALG1_NOISE_SEED = 40_000  # draw k of the training inputs' pool: torch.Generator seed ALG1_NOISE_SEED + k
+ALG1_ARMS = {"base": "w/o DeepSim, Algorithm 1's batches", "frozen": "Algorithm 1, bank DeepSim frozen",
+             "tuned": "Algorithm 1, bank DeepSim fine-tuned"}
+
+
+@dataclass
+class InputPool:
+    """Noisy inputs of the training grasps (``draws`` per grasp) and what the refiner reads of them."""
+
+    grasp: np.ndarray  # (N,) the training grasp of each input
+    noisy: rc.Config
+    root: torch.Tensor
+    dist: torch.Tensor
+
+
+def input_pool(out: Path, setup: rx.Setup, r, draws: int) -> InputPool:
+    """The pool (made once, kept in ``out``): draw k of every grasp's noise from seed ALG1_NOISE_SEED + k."""
+    path = out / f"alg1-inputs-{len(setup.train)}x{draws}.pt"
+    if path.is_file():
+        d = torch.load(path, weights_only=True)
+        return InputPool(d["grasp"].numpy(), rc.Config(*d["noisy"]), d["root"], d["dist"])
+    t0 = time.perf_counter()
+    n = len(setup.train)
+    gt = rc.Config.of_grasps(setup.train, setup.hand, np.arange(n))
+    noisy, roots, dists = [], [], []
+    for k in range(draws):
+        c = setup.noise.apply(gt, torch.Generator().manual_seed(ALG1_NOISE_SEED + k))
+        for i in torch.arange(n).split(100):  # in chunks: thousands at once do not fit in memory
+            root, dist = refiner_inputs(r, c.select(i))
+            noisy.append(c.select(i)), roots.append(root), dists.append(dist)
+    pool = InputPool(np.tile(np.arange(n), draws), rc.Config.cat(noisy), torch.cat(roots), torch.cat(dists))
+    torch.save({"grasp": torch.from_numpy(pool.grasp), "noisy": [getattr(pool.noisy, f) for f in
+                ("rot", "betas", "trans", "obj_rot", "obj_trans", "obj_index")], "root": pool.root, "dist": pool.dist}, path)
+    say(f"  the training inputs' pool: {n} grasps x {draws} draws in {time.perf_counter() - t0:.0f} s")
+    return pool
+
+
+def alg1_run(setup: rx.Setup, arm: str, seed: int, quick: bool, lambda_s: float, batch: int):
+    """A refiner of ``arm`` and (frozen, tuned) the bank-trained DeepSim it trains against."""
+    from trainer.deepsim.surrogates import DEFAULT_NAME, surrogate_path
+
+    hidden = [64, 64, 64, 32, 16, 8] if quick else [1024, 1024, 1024, 512, 256, 128]
+    cfg = RefineConfig(arm="none" if arm == "base" else "deepsim", variant="point", seed=seed, warmup_steps=0,
+                       joint_steps=0, batch_size=batch, lambda_s=lambda_s, deepsim_hidden=hidden,
+                       init_checkpoint=None if arm == "base" else str(surrogate_path(DEFAULT_NAME)),
+                       sdf_resolution=24 if quick else 48, probe_every=0, grad_norm_every=0)
+    return build_refine_run(cfg, setup.hand, setup.table, setup.train, setup.noise, setup.labels, setup.train_profile)
+
+
+def alg1_state(r) -> dict:
+    return {"refiner": r.refiner.state_dict(), "opt_ref": r.opt_ref.state_dict(), "deepsim": r.deepsim.state_dict(),
+            "opt_sim": r.opt_sim.state_dict(), "replay": None if r.replay is None else r.replay.state_dict(),
+            "labels_used": r.labels_used, "seconds": r.seconds}
+
+
+def alg1_load(r, d: dict) -> None:
+    r.refiner.load_state_dict(d["refiner"]), r.opt_ref.load_state_dict(d["opt_ref"])
+    r.deepsim.load_state_dict(d["deepsim"]), r.opt_sim.load_state_dict(d["opt_sim"])
+    if r.replay is not None and d["replay"]:
+        r.replay.load_state_dict(d["replay"])
+    r.labels_used, r.seconds = d["labels_used"], d["seconds"]
+
+
+def alg1_segment(setup: rx.Setup, pool: InputPool, r, arm: str, start: int, end: int) -> None:
+    """Steps ``start`` to ``end`` of an arm; every batch drawn from (seed, step) alone, so the arms and a
+    resumed run see the same batches. ``tuned``'s labels are in flight one step ahead (the benchmark's
+    lookahead) and all are used before the segment ends."""
+    from benchmarks.refinement.refiner import RefinerBatch, accuracy, posed, refine, refiner_update, request
+    from trainer.algorithm import TrainState, deepsim_update
+    from trainer.deepsim.stability import predicted_sd
+
+    cfg, state, pipeline = r.rc, TrainState(), collections.deque()
+    t0 = time.perf_counter()
+    for step in range(start, end):
+        j = torch.from_numpy(np.random.default_rng([cfg.seed, step, 31]).choice(len(pool.grasp), cfg.batch_size,
+                                                                                replace=False))
+        idx = pool.grasp[j.numpy()]
+        b = RefinerBatch(idx, rc.Config.of_grasps(setup.train, setup.hand, idx), pool.noisy.select(j),
+                         (pool.root[j], pool.dist[j]))
+        if arm == "tuned":
+            pipeline.append(request(r, step, "joint", b))
+            while pipeline and (len(pipeline) > cfg.lookahead or step == end - 1):
+                p = pipeline.popleft()
+                p.wait(state.clock)
+                deepsim_update(r.learner, state, p)
+                refiner_update(r, p.batch, p)
+            continue
+        pred = refine(r, b.noisy, b.inputs)
+        loss, _ = accuracy(r, pred, b.gt)
+        ok = torch.from_numpy(np.asarray(setup.train.gt_stable[idx], bool))
+        if arm == "frozen" and ok.any():  # the mask without a simulator: the grasps whose ground truth is stable
+            verts, root, _ = posed(r, pred)
+            sd = predicted_sd(r.deepsim, r.features, verts, root, pred.obj_rot, pred.obj_trans, pred.obj_index)
+            loss = loss + cfg.lambda_s * sd[ok].mean()
+        r.opt_ref.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(r.refiner.parameters(), cfg.grad_clip)
+        r.opt_ref.step()
+    r.seconds += time.perf_counter() - t0
+
+
+def alg1_stage(args, out: Path, setup: rx.Setup) -> None:
+    """Every (arm, seed) in ``--alg1-arms`` x ``--alg1-seeds`` trained to the last mark (resumed from its
+    latest kept state), a row per mark in ``out``/alg1-runs.jsonl; then the report, merged."""
+    rows_path, runs = out / "alg1-runs.jsonl", {}
+    if rows_path.is_file():
+        for line in rows_path.read_text().splitlines():
+            d = json.loads(line)
+            runs[d["arm"], d["steps"], d["seed"]] = d
+    marks = sorted(args.alg1_marks)
+    todo = [(a, s) for a in args.alg1_arms for s in args.alg1_seeds if any((a, m, s) not in runs for m in marks)]
+    if todo:
+        t0 = time.perf_counter()
+        lead = build_refiner(setup, 0, args.quick)
+        pool = input_pool(out, setup, lead, args.alg1_draws)
+        test_inputs = refiner_inputs(lead, setup.noisy_test)
+        say(f"the pool ({len(pool.grasp)} inputs) and the held-out inputs' distances: {time.perf_counter() - t0:.0f} s")
+    for arm, seed in todo:
+        r = alg1_run(setup, arm, seed, args.quick, args.lambda_s, args.batch_size)
+        r.seconds, done = 0.0, 0
+        kept = [m for m in marks if (out / f"alg1-{arm}-{seed}-{m}.pt").is_file()]
+        if kept:
+            done = kept[-1]
+            alg1_load(r, torch.load(out / f"alg1-{arm}-{seed}-{done}.pt", weights_only=False))
+        for m in [m for m in marks if m > done]:
+            alg1_segment(setup, pool, r, arm, done, m)
+            done = m
+            torch.save(alg1_state(r), out / f"alg1-{arm}-{seed}-{m}.pt")
+            if (arm, m, seed) in runs:
+                continue
+            e = evaluate(setup, r, test_inputs, f"alg1-{arm}-{seed}-{m}")
+            row = {"arm": arm, "steps": m, "seed": seed, **{k: e[k] for k in (*KEYS, "n")}, "train_s": r.seconds,
+                   "labels": r.labels_used, "stable": e["stable"].tolist()}
+            runs[arm, m, seed] = row
+            with open(rows_path, "a") as f:
+                f.write(json.dumps(row, default=float) + "\n")
+            say(f"  {ALG1_ARMS[arm]:<38} seed {seed} at {m:>6} steps: SR {e['SR_pct']:.1f}%, MJE {e['MJE_cm']:.3f}, "
+                f"SMCE {e['SMCE_cm']:.3f} cm; {r.seconds:.0f} s, {r.labels_used} labels")
+    alg1_report(args, out, setup, runs)
+
+
+def alg1_report(args, out: Path, setup: rx.Setup, runs: dict) -> None:
+    """The rows into refine_scale.json / _runs.json (merged with what they hold) and the table."""
+    noisy_row = rx.evaluate_arm(setup, None, "noisy")
+    noisy_stable = np.asarray(noisy_row["stable"], bool)
+    summary, detail = {}, {}
+    lines = ["| arm | steps | seeds x n | MJE (cm) | SMCE (cm) | SD (cm) | SR (%) | SR vs w/o DeepSim (pts) | gained / lost | "
+             "p (pooled) | 95% interval | SR vs input (pts), p | simulations | s per step |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+             f"| noisy input | - | 1 x {noisy_row['n']} | {noisy_row['MJE_cm']:.3f} | {noisy_row['SMCE_cm']:.3f} | "
+             f"{noisy_row['SD_cm']:.2f} | {noisy_row['SR_pct']:.1f} | - | - | - | - | - | - | - |"]
+    for m in sorted({k[1] for k in runs}):
+        for arm, label in ALG1_ARMS.items():
+            done = sorted(s for (a, mm, s) in runs if a == arm and mm == m)
+            if not done:
+                continue
+            rows = [runs[arm, m, s] for s in done]
+            name = f"{label} ({m} steps)"
+            mean = {k: float(np.mean([x[k] for x in rows])) for k in KEYS}
+            entry = {"SR_pct": mean["SR_pct"], "MJE_cm": mean["MJE_cm"], "SMCE_cm": mean["SMCE_cm"]}
+            b = {s: np.asarray(runs[arm, m, s]["stable"], bool) for s in done}
+            vs_in = rx.mcnemar(np.concatenate([noisy_stable] * len(done)), np.concatenate(list(b.values())))
+            vs_in["sr_diff_pts"] = mean["SR_pct"] - noisy_row["SR_pct"]
+            d = {"seeds": {str(s): {k: v for k, v in runs[arm, m, s].items() if k != "stable"} for s in done},
+                 "vs_input": vs_in}
+            cell = "- | - | - | -"
+            paired = [s for s in done if ("base", m, s) in runs]
+            if arm != "base" and paired:
+                a = {s: np.asarray(runs["base", m, s]["stable"], bool) for s in paired}
+                bb = {s: b[s] for s in paired}
+                st = rx.mcnemar(np.concatenate(list(a.values())), np.concatenate(list(bb.values())))
+                st["sr_diff_95"] = rx.paired_cluster_bootstrap(a, bb)
+                st["sr_diff_pts"] = (float(np.mean([runs[arm, m, s]["SR_pct"] for s in paired]))
+                                     - float(np.mean([runs["base", m, s]["SR_pct"] for s in paired])))
+                st["seeds"] = len(paired)
+                entry["pooled"] = {"p_value": st["p_value"], "gained": st["gained"], "lost": st["lost"]}
+                d["pooled"] = st
+                cell = (f"{st['sr_diff_pts']:+.2f} | {st['gained']} / {st['lost']} | {st['p_value']:.3g} | "
+                        f"[{st['sr_diff_95'][0]:+.2f}, {st['sr_diff_95'][1]:+.2f}]")
+            summary[name], detail[name] = entry, d
+            sims = float(np.mean([x["labels"] for x in rows]))
+            per_step = float(np.mean([x["train_s"] for x in rows])) / m
+            lines.append(f"| {label} | {m} | {len(done)} x {rows[0]['n']} | {mean['MJE_cm']:.3f} | {mean['SMCE_cm']:.3f} | "
+                         f"{mean['SD_cm']:.2f} | {mean['SR_pct']:.1f} | {cell} | {vs_in['sr_diff_pts']:+.2f}, "
+                         f"{vs_in['p_value']:.2g} | {sims:,.0f} | {per_step:.3f} |")
+    md = "\n".join(lines) + "\n"
+    print("\n" + md)
+    for where in [out] + ([Path(args.docs)] if args.docs else []):
+        where.mkdir(parents=True, exist_ok=True)
+        js, jr = where / "refine_scale.json", where / "refine_scale_runs.json"
+        s_all = json.loads(js.read_text()) if js.is_file() else {}
+        r_all = json.loads(jr.read_text()) if jr.is_file() else {}
+        s_all = {k: v for k, v in s_all.items() if not k.startswith(tuple(ALG1_ARMS.values()))}
+        s_all.setdefault("noisy input", {k: noisy_row[k] for k in ("SR_pct", "MJE_cm", "SMCE_cm")})
+        s_all.update(summary)
+        r_all["alg1"] = {"config": {k: getattr(args, k) for k in ("train_num", "alg1_arms", "alg1_seeds", "alg1_marks",
+                                                                  "alg1_draws", "batch_size", "lambda_s")},
+                         "arms": detail}
+        js.write_text(json.dumps(s_all, indent=1, default=float) + "\n")
+        jr.write_text(json.dumps(r_all, indent=1, default=float) + "\n")
+        (where / "refine_scale_alg1_table.md").write_text(md)
+
+
 # ------------------------------------------------------------------------------------------ reports
 
 KEYS = ("MJE_cm", "SMCE_cm", "CP_pct", "PD_cm", "SD_cm", "SR_pct")
@@ -357,14 +578,23 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--search-budget", type=int, default=16)
     ap.add_argument("--search-moves", default="object+root+fingers")
     ap.add_argument("--surrogate", default="default", help="the search's screening surrogate ('none': without)")
-    ap.add_argument("--stage", choices=("data", "distill", "all"), default="all")
+    ap.add_argument("--stage", choices=("data", "distill", "all", "alg1"), default="all",
+                    help="alg1: Algorithm 1 at scale (not part of all: hours on 2 cores)")
+    ap.add_argument("--alg1-arms", nargs="+", default=list(ALG1_ARMS), choices=list(ALG1_ARMS))
+    ap.add_argument("--alg1-seeds", type=int, nargs="+", default=None, help="default: --seeds")
+    ap.add_argument("--alg1-marks", type=int, nargs="+", default=[200, 2000, 4000],
+                    help="steps at which the refiners are evaluated (and kept); they train to the last")
+    ap.add_argument("--alg1-draws", type=int, default=8, help="noisy inputs per training grasp in the pool")
+    ap.add_argument("--lambda-s", type=float, default=1.0, help="the stability term's weight (alg1)")
     ap.add_argument("--grasps-from", default=None, help="a folder whose grasp sets (grasps-*.npz) to reuse")
     ap.add_argument("--local-workers", type=int, default=2)
     ap.add_argument("--quick", action="store_true", help="a tiny run of every stage (the test suite's)")
     args = ap.parse_args(argv)
     if args.quick:
         args.train_num, args.sizes, args.seeds, args.steps, args.search_budget = 24, [12, 24], [0], 4, 8
-        args.batch_size = 4
+        args.batch_size, args.alg1_marks, args.alg1_draws = 4, [2, 4], 1
+    if args.alg1_seeds is None:
+        args.alg1_seeds = args.seeds
     if args.alone_sizes is None:
         args.alone_sizes = [max(args.sizes)]
     largest = max(args.sizes + args.alone_sizes)  # the pairs any arm trains on
@@ -389,6 +619,8 @@ def main(argv: list[str] | None = None) -> None:
         opts = SearchOptions(budget=args.search_budget, moves=args.search_moves)
         say(f"{len(setup.train)} training grasps ({100 * setup.train.gt_stable.mean():.1f}% stable), {len(setup.test)} "
             f"held-out inputs; noise {json.dumps(setup.noise.to_dict())}")
+        if args.stage == "alg1":
+            return alg1_stage(args, out, setup)
         data = search_data(out, setup, labels, opts, surrogate)
         stats = data_stats(data)
         say(f"search data set: {json.dumps(stats)}")
