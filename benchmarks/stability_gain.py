@@ -5,7 +5,7 @@
                                         [--lambda-s L] [--joint-lr LR] [--ik-steps N]
                                         [--stability-grad-to hand_and_object|object]
                                         [--seed 0] [--refine-seeds 0 1] [--test-num 1000]
-                                        [--reuse-runs] [--set KEY=VALUE ...]
+                                        [--reuse-runs] [--deepsim-init default|FILE] [--set KEY=VALUE ...]
 
 1. Generate the synthetic data set (if missing) and train the base network once (``--base-steps``,
    accuracy losses only): the shared starting point, as the paper starts both from one pretrained
@@ -22,6 +22,10 @@
    set generated with another seed, every ground-truth-stable sample of it) and print the paper's table
    (MJE, MCE, SMCE, CP, PD, SD, SR, and DeepSim's approximation error), the CPU time used, and write
    the table (JSON and Markdown) and a plot of both runs to ``--out``.
+
+``--deepsim-init``: the with-DeepSim arm starts from a bank-trained surrogate (``default``: the one that
+ships, trainer/deepsim/surrogates/default.pt, a near-field PointNet fitted on 100,000 labels) instead of
+a random MLP+S; its variant is the checkpoint's, and the warm-up and Algorithm 1 train it on as before.
 
 Targets (from the issue): SR up by at least 3 points and SD down with DeepSim, MJE and the object error
 no more than 5% worse.
@@ -51,6 +55,8 @@ from trainer.train import train  # noqa: E402
 
 
 BASELINE, DEEPSIM = "w/o DeepSim", "with DeepSim (MLP+S)"
+VARIANT_NAMES = {"mlp_s": "MLP+S", "mlp_t": "MLP+T", "mlp_rt": "MLP+RT", "lstm_t": "LSTM+T", "point": "PointNet",
+                 "summary": "summary MLP"}
 HELDOUT_SEED_OFFSET = 1000  # the held-out test set's seed, from the data set's: other scenes, same generator
 # The [train] settings the base stage uses (besides all of [data] and [model]); the rest concern the later stages
 BASE_STAGE_KEYS = ("seed", "batch_size", "lr", "jitter", "grad_clip", "lambda_h", "lambda_o1", "lambda_o2",
@@ -85,12 +91,26 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
                     help="a further configuration override for every run (repeatable), e.g. "
                          "train.lambda_contact=100")
+    ap.add_argument("--deepsim-init", default=None, metavar="default|FILE",
+                    help="start the with-DeepSim arm's DeepSim from this bank-trained surrogate (default: the "
+                         "shipped one) instead of a random MLP+S")
     ap.add_argument("--local-workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0, help="seed of the data set and the base network")
     ap.add_argument("--refine-seeds", type=int, nargs="+", default=None,
                     help="seeds of the two refinements, compared one by one and on average "
                          "(default: --seed and --seed + 1)")
     args = ap.parse_args()
+    global DEEPSIM
+    bank = []
+    if args.deepsim_init:
+        from trainer.deepsim.surrogates import load_surrogate, surrogate_path
+
+        path = surrogate_path(args.deepsim_init)
+        if not path.is_file():
+            ap.error(f"--deepsim-init: no surrogate {args.deepsim_init}")
+        variant = load_surrogate(path).variant
+        bank = [f"deepsim.variant={variant}", f"deepsim.init_checkpoint={path}"]
+        DEEPSIM = f"with DeepSim ({VARIANT_NAMES.get(variant, variant)}, bank-trained)"
     seeds = args.refine_seeds or [args.seed, args.seed + 1]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -131,7 +151,7 @@ def main() -> None:
         runs = {}
         for rs in seeds:
             for method, extra in ((BASELINE, ["train.use_deepsim=false", "train.warmup_steps=0"]),
-                                  (DEEPSIM, ["train.use_deepsim=true", f"train.warmup_steps={args.warmup_steps}"])):
+                                  (DEEPSIM, ["train.use_deepsim=true", f"train.warmup_steps={args.warmup_steps}", *bank])):
                 name = method if len(seeds) == 1 else f"{method}, seed {rs}"
                 d = out / (("baseline" if method == BASELINE else "deepsim") + ("" if len(seeds) == 1 else f"-s{rs}"))
                 d.mkdir(parents=True, exist_ok=True)

@@ -140,3 +140,19 @@ def test_imagenet_weights_come_from_torchvisions_cache_and_must_fit(tmp_path, mo
     torch.save(weights, other / name)
     encoder, _ = resnet_encoder("resnet18", str(other))
     assert torch.equal(encoder[0].weight, weights["conv1.weight"])
+
+
+def test_the_shipped_surrogate_starts_an_image_trainers_deepsim(tiny_synth, tmp_path):
+    """benchmarks/stability_gain.py --deepsim-init default: the image trainer's DeepSim is the shipped
+    bank-trained PointNet, weight for weight; another variant is refused with the file named."""
+    from trainer.deepsim.surrogates import DEFAULT_NAME, surrogate_path
+
+    root, _ = tiny_synth
+    path = surrogate_path(DEFAULT_NAME)
+    run = build_run(tiny_config(root, tmp_path / "bank", "deepsim.variant=point", f"deepsim.init_checkpoint={path}"))
+    saved = torch.load(path, map_location="cpu", weights_only=False)["deepsim"]
+    assert saved.keys() == run.deepsim.state_dict().keys()
+    for k, x in run.deepsim.state_dict().items():
+        assert torch.equal(x, saved[k]), k
+    with pytest.raises(ConfigError, match=r"a point DeepSim, but deepsim.variant is mlp_s"):
+        build_run(tiny_config(root, tmp_path / "mlp", f"deepsim.init_checkpoint={path}"))
