@@ -65,7 +65,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import trainer  # noqa: E402,F401  (sets MUJOCO_GL before MuJoCo loads)
-from protocol import get_profile  # noqa: E402
+from protocol import STATUS_OK, get_profile  # noqa: E402
 from trainer.batches import ObjectTable  # noqa: E402
 from trainer.data.synth import DEFAULT_OBJECTS  # noqa: E402
 from trainer.hand import load_hand  # noqa: E402
@@ -318,6 +318,16 @@ ALG1_ARMS = {"base": "w/o DeepSim, Algorithm 1's batches", "frozen": "Algorithm 
              "tuned": "Algorithm 1, bank DeepSim fine-tuned"}
 
 
+def alg1_id(arm: str, lambda_s: float) -> str:
+    """A run's arm as its rows and kept states name it: the kind, and the stability weight where not 1."""
+    return arm if arm == "base" or lambda_s == 1.0 else f"{arm}@{lambda_s:g}"
+
+
+def alg1_label(aid: str) -> str:
+    kind, _, lam = aid.partition("@")
+    return ALG1_ARMS[kind] + (f", lambda_s {lam}" if lam else "")
+
+
 @dataclass
 class InputPool:
     """Noisy inputs of the training grasps (``draws`` per grasp) and what the refiner reads of them."""
@@ -365,7 +375,7 @@ def alg1_run(setup: rx.Setup, arm: str, seed: int, quick: bool, lambda_s: float,
 def alg1_state(r) -> dict:
     return {"refiner": r.refiner.state_dict(), "opt_ref": r.opt_ref.state_dict(), "deepsim": r.deepsim.state_dict(),
             "opt_sim": r.opt_sim.state_dict(), "replay": None if r.replay is None else r.replay.state_dict(),
-            "labels_used": r.labels_used, "seconds": r.seconds}
+            "labels_used": r.labels_used, "labels_failed": r.labels_failed, "seconds": r.seconds}
 
 
 def alg1_load(r, d: dict) -> None:
@@ -373,7 +383,7 @@ def alg1_load(r, d: dict) -> None:
     r.deepsim.load_state_dict(d["deepsim"]), r.opt_sim.load_state_dict(d["opt_sim"])
     if r.replay is not None and d["replay"]:
         r.replay.load_state_dict(d["replay"])
-    r.labels_used, r.seconds = d["labels_used"], d["seconds"]
+    r.labels_used, r.labels_failed, r.seconds = d["labels_used"], d.get("labels_failed", 0), d["seconds"]
 
 
 def alg1_segment(setup: rx.Setup, pool: InputPool, r, arm: str, start: int, end: int) -> None:
@@ -397,6 +407,7 @@ def alg1_segment(setup: rx.Setup, pool: InputPool, r, arm: str, start: int, end:
             while pipeline and (len(pipeline) > cfg.lookahead or step == end - 1):
                 p = pipeline.popleft()
                 p.wait(state.clock)
+                r.labels_failed += sum(x.status != STATUS_OK for x in p.results)
                 deepsim_update(r.learner, state, p)
                 refiner_update(r, p.batch, p)
             continue
@@ -423,33 +434,35 @@ def alg1_stage(args, out: Path, setup: rx.Setup) -> None:
             d = json.loads(line)
             runs[d["arm"], d["steps"], d["seed"]] = d
     marks = sorted(args.alg1_marks)
-    todo = [(a, s) for a in args.alg1_arms for s in args.alg1_seeds if any((a, m, s) not in runs for m in marks)]
+    ids = [alg1_id(a, args.lambda_s) for a in args.alg1_arms]
+    todo = [(a, s) for a in ids for s in args.alg1_seeds if any((a, m, s) not in runs for m in marks)]
     if todo:
         t0 = time.perf_counter()
         lead = build_refiner(setup, 0, args.quick)
         pool = input_pool(out, setup, lead, args.alg1_draws)
         test_inputs = refiner_inputs(lead, setup.noisy_test)
         say(f"the pool ({len(pool.grasp)} inputs) and the held-out inputs' distances: {time.perf_counter() - t0:.0f} s")
-    for arm, seed in todo:
+    for aid, seed in todo:
+        arm = aid.partition("@")[0]
         r = alg1_run(setup, arm, seed, args.quick, args.lambda_s, args.batch_size)
-        r.seconds, done = 0.0, 0
-        kept = [m for m in marks if (out / f"alg1-{arm}-{seed}-{m}.pt").is_file()]
+        r.seconds, r.labels_failed, done = 0.0, 0, 0
+        kept = [m for m in marks if (out / f"alg1-{aid}-{seed}-{m}.pt").is_file()]
         if kept:
             done = kept[-1]
-            alg1_load(r, torch.load(out / f"alg1-{arm}-{seed}-{done}.pt", weights_only=False))
+            alg1_load(r, torch.load(out / f"alg1-{aid}-{seed}-{done}.pt", weights_only=False))
         for m in [m for m in marks if m > done]:
             alg1_segment(setup, pool, r, arm, done, m)
             done = m
-            torch.save(alg1_state(r), out / f"alg1-{arm}-{seed}-{m}.pt")
-            if (arm, m, seed) in runs:
+            torch.save(alg1_state(r), out / f"alg1-{aid}-{seed}-{m}.pt")
+            if (aid, m, seed) in runs:
                 continue
-            e = evaluate(setup, r, test_inputs, f"alg1-{arm}-{seed}-{m}")
-            row = {"arm": arm, "steps": m, "seed": seed, **{k: e[k] for k in (*KEYS, "n")}, "train_s": r.seconds,
-                   "labels": r.labels_used, "stable": e["stable"].tolist()}
-            runs[arm, m, seed] = row
+            e = evaluate(setup, r, test_inputs, f"alg1-{aid}-{seed}-{m}")
+            row = {"arm": aid, "steps": m, "seed": seed, **{k: e[k] for k in (*KEYS, "n")}, "train_s": r.seconds,
+                   "labels": r.labels_used, "labels_failed": r.labels_failed, "lambda_s": args.lambda_s, "stable": e["stable"].tolist()}
+            runs[aid, m, seed] = row
             with open(rows_path, "a") as f:
                 f.write(json.dumps(row, default=float) + "\n")
-            say(f"  {ALG1_ARMS[arm]:<38} seed {seed} at {m:>6} steps: SR {e['SR_pct']:.1f}%, MJE {e['MJE_cm']:.3f}, "
+            say(f"  {alg1_label(aid):<38} seed {seed} at {m:>6} steps: SR {e['SR_pct']:.1f}%, MJE {e['MJE_cm']:.3f}, "
                 f"SMCE {e['SMCE_cm']:.3f} cm; {r.seconds:.0f} s, {r.labels_used} labels")
     alg1_report(args, out, setup, runs)
 
@@ -465,7 +478,9 @@ def alg1_report(args, out: Path, setup: rx.Setup, runs: dict) -> None:
              f"| noisy input | - | 1 x {noisy_row['n']} | {noisy_row['MJE_cm']:.3f} | {noisy_row['SMCE_cm']:.3f} | "
              f"{noisy_row['SD_cm']:.2f} | {noisy_row['SR_pct']:.1f} | - | - | - | - | - | - | - |"]
     for m in sorted({k[1] for k in runs}):
-        for arm, label in ALG1_ARMS.items():
+        present = {k[0] for k in runs}
+        for arm in sorted(present, key=lambda a: (list(ALG1_ARMS).index(a.partition("@")[0]), a)):
+            label = alg1_label(arm)
             done = sorted(s for (a, mm, s) in runs if a == arm and mm == m)
             if not done:
                 continue

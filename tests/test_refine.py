@@ -149,7 +149,9 @@ def test_the_scale_benchmark_runs_end_to_end_quickly(tmp_path, quick_grasps, cap
     p = run_benchmark(capsys, "refine_scale", "--quick", "--out", tmp_path)
     assert p.returncode == 0 and "pairs chunk" not in p.stdout and "trained in" not in p.stdout
     # Algorithm 1 at scale: its rows merged into the same JSON, each arm at each mark, then resumed
-    p = run_benchmark(capsys, "refine_scale", "--quick", "--out", tmp_path, "--stage", "alg1")
+    # the fine-tuned arm first: its labels are the first this process asks for (the assets served by it)
+    p = run_benchmark(capsys, "refine_scale", "--quick", "--out", tmp_path, "--stage", "alg1", "--alg1-arms", "tuned",
+                      "base", "frozen")
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
     merged = json.loads((tmp_path / "refine_scale.json").read_text())
     alg1 = {f"{arm} ({m} steps)" for m in (2, 4) for arm in ("w/o DeepSim, Algorithm 1's batches",
@@ -160,7 +162,8 @@ def test_the_scale_benchmark_runs_end_to_end_quickly(tmp_path, quick_grasps, cap
         assert ("pooled" in merged[name]) == name.startswith("Algorithm 1"), name
     runs = json.loads((tmp_path / "refine_scale_runs.json").read_text())
     tuned = runs["alg1"]["arms"]["Algorithm 1, bank DeepSim fine-tuned (4 steps)"]["seeds"]["0"]
-    assert tuned["labels"] == 4 * 4 * 3  # 4 steps of 4, three label groups each; the other arms simulate nothing
+    assert tuned["labels"] == 4 * 4 * 3 and tuned["labels_failed"] == 0  # 4 steps of 4, three groups each
+    # the other arms simulate nothing
     assert runs["alg1"]["arms"]["Algorithm 1, bank DeepSim frozen (4 steps)"]["seeds"]["0"]["labels"] == 0
     p = run_benchmark(capsys, "refine_scale", "--quick", "--out", tmp_path, "--stage", "alg1")
     assert p.returncode == 0 and " steps: SR" not in p.stdout

@@ -246,6 +246,7 @@ def request(r: RefineRun, step: int, stage: str, batch: RefinerBatch, identity: 
                 torch.cat([batch.gt.obj_index] * 3))
     fd = rc.arm == "finite_difference" and stage == "joint"
     objects = r.table.assets()
+    r.labels.add_assets(r.topology, *objects)  # served before the first job needs them (a run may start here)
     m = len(p.obj_index)
     jobs = jobs_of([f"r{rc.seed}-{step}-{k}" for k in range(m)], p.verts, r.topology,
                    [objects[int(i)].hash for i in p.obj_index], p.obj_rot, p.obj_trans, r.profile,
