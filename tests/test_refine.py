@@ -167,6 +167,10 @@ def test_the_scale_benchmark_runs_end_to_end_quickly(tmp_path, quick_grasps, cap
     assert runs["alg1"]["arms"]["Algorithm 1, bank DeepSim frozen (4 steps)"]["seeds"]["0"]["labels"] == 0
     p = run_benchmark(capsys, "refine_scale", "--quick", "--out", tmp_path, "--stage", "alg1")
     assert p.returncode == 0 and " steps: SR" not in p.stdout
+    # and the distillation's report, written again, keeps Algorithm 1's rows
+    p = run_benchmark(capsys, "refine_scale", "--quick", "--out", tmp_path)
+    assert p.returncode == 0 and set(json.loads((tmp_path / "refine_scale.json").read_text())) == set(merged)
+    assert "alg1" in json.loads((tmp_path / "refine_scale_runs.json").read_text())
 
 
 @pytest.mark.timeout(400)
