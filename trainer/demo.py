@@ -94,7 +94,9 @@ BENCHMARK_VERDICT = (
     "--moves object+root+fingers --budget 64 by {gain64} (docs/refine.md); training DeepSim into a refiner's "
     "weights (Algorithm 1, MLP+S, 3 x 348 inputs) lost 3.07 points against the same refiner without it "
     "(p = 0.033, docs/refine_gain.md), and a refiner distilled from 3,000 searched grasps did not beat it either "
-    "(-5.27 points, p = 1.4e-4; -2.30 with a squared distillation term, docs/refine_scale.md).")
+    "(-5.27 points, p = 1.4e-4; -2.30 with a squared distillation term), nor did Algorithm 1 run for 4,000 "
+    "steps with the bank-trained DeepSim (+0.10 points frozen, +2.01 fine-tuned, p = 0.25; MJE 15-16% worse; "
+    "docs/refine_scale.md).")
 BENCHMARK_GAIN_16 = "+34.3 points on 3 x 348 inputs, none lost"  # docs/refine_budget.json: object+root, surrogate, 16
 BENCHMARK_GAIN_64 = "+47.7 points (to 73.6% SR), none lost"  # the same: object+root+fingers, surrogate, 64
 
