@@ -53,13 +53,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import trainer  # noqa: E402,F401  (sets MUJOCO_GL before MuJoCo loads)
 from protocol import get_profile  # noqa: E402
 from benchmarks import refinement as rf  # noqa: E402
+from benchmarks.refinement import VARIANT_NAMES  # noqa: E402
 from trainer.data.synth import DEFAULT_OBJECTS  # noqa: E402
 from trainer.labels.cache import CachedLabeller, LabelCache  # noqa: E402
 from trainer.labels.pool import PoolOptions, SimPool  # noqa: E402
 
 BASELINE, MAIN = "w/o DeepSim", "with DeepSim (MLP+S)"
-VARIANT_NAMES = {"mlp_s": "MLP+S", "mlp_t": "MLP+T", "mlp_rt": "MLP+RT", "lstm_t": "LSTM+T", "point": "PointNet",
-                 "summary": "summary MLP"}
 KEYS = ("MJE_cm", "SMCE_cm", "CP_pct", "PD_cm", "SD_cm", "SR_pct", "AE_mm", "AE_aggregate_mm")
 
 

@@ -390,7 +390,7 @@ def alg1_segment(setup: rx.Setup, pool: InputPool, r, arm: str, start: int, end:
     """Steps ``start`` to ``end`` of an arm; every batch drawn from (seed, step) alone, so the arms and a
     resumed run see the same batches. ``tuned``'s labels are in flight one step ahead (the benchmark's
     lookahead) and all are used before the segment ends."""
-    from benchmarks.refinement.refiner import RefinerBatch, accuracy, posed, refine, refiner_update, request
+    from benchmarks.refinement.refiner import RefinerBatch, posed, refiner_update, request
     from trainer.algorithm import TrainState, deepsim_update
     from trainer.deepsim.stability import predicted_sd
 
@@ -411,17 +411,16 @@ def alg1_segment(setup: rx.Setup, pool: InputPool, r, arm: str, start: int, end:
                 deepsim_update(r.learner, state, p)
                 refiner_update(r, p.batch, p)
             continue
-        pred = refine(r, b.noisy, b.inputs)
-        loss, _ = accuracy(r, pred, b.gt)
         ok = torch.from_numpy(np.asarray(setup.train.gt_stable[idx], bool))
-        if arm == "frozen" and ok.any():  # the mask without a simulator: the grasps whose ground truth is stable
+
+        def stability(pred, ok=ok):  # the mask without a simulator: the grasps whose ground truth is stable
+            if not ok.any():
+                return None, {}
             verts, root, _ = posed(r, pred)
             sd = predicted_sd(r.deepsim, r.features, verts, root, pred.obj_rot, pred.obj_trans, pred.obj_index)
-            loss = loss + cfg.lambda_s * sd[ok].mean()
-        r.opt_ref.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(r.refiner.parameters(), cfg.grad_clip)
-        r.opt_ref.step()
+            return cfg.lambda_s * sd[ok].mean(), {}
+
+        refiner_update(r, b, None, stability if arm == "frozen" else None)
     r.seconds += time.perf_counter() - t0
 
 

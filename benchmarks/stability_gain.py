@@ -52,11 +52,10 @@ from trainer.hand import load_hand  # noqa: E402
 from trainer.plots import plot_sd_histograms  # noqa: E402
 from trainer.labels.pool import PoolOptions, SimPool  # noqa: E402
 from trainer.train import train  # noqa: E402
+from benchmarks.refinement import VARIANT_NAMES  # noqa: E402
 
 
 BASELINE, DEEPSIM = "w/o DeepSim", "with DeepSim (MLP+S)"
-VARIANT_NAMES = {"mlp_s": "MLP+S", "mlp_t": "MLP+T", "mlp_rt": "MLP+RT", "lstm_t": "LSTM+T", "point": "PointNet",
-                 "summary": "summary MLP"}
 HELDOUT_SEED_OFFSET = 1000  # the held-out test set's seed, from the data set's: other scenes, same generator
 # The [train] settings the base stage uses (besides all of [data] and [model]); the rest concern the later stages
 BASE_STAGE_KEYS = ("seed", "batch_size", "lr", "jitter", "grad_clip", "lambda_h", "lambda_o1", "lambda_o2",

@@ -13,7 +13,7 @@ from trainer.deepsim.noise import Noise, calibrate, errors_cm
 from trainer.labels.configs import Config, GraspSet, make_grasps, simulate_configs, submit_configs
 
 from .experiment import (
-    HELDOUT_SEED_OFFSET, NOISE_SEED, PAPER_MJE_CM, PAPER_SMCE_CM, Setup, bootstrap_sr_diff, evaluate_arm,
+    HELDOUT_SEED_OFFSET, NOISE_SEED, PAPER_MJE_CM, PAPER_SMCE_CM, VARIANT_NAMES, Setup, bootstrap_sr_diff, evaluate_arm,
     evaluate_configs, format_rows, held_out_inputs, mcnemar, paired_cluster_bootstrap, prepare, run_arm,
     warm_up_states,
 )
@@ -21,6 +21,7 @@ from .refiner import RefineConfig, Refiner, RefineRun, build_refine_run, joint, 
 
 __all__ = [
     "Config", "GraspSet", "HELDOUT_SEED_OFFSET", "NOISE_SEED", "Noise", "PAPER_MJE_CM", "PAPER_SMCE_CM", "RefineConfig",
+    "VARIANT_NAMES",
     "RefineRun", "Refiner", "Setup", "bootstrap_sr_diff", "build_refine_run", "calibrate", "errors_cm", "evaluate_arm",
     "evaluate_configs", "format_rows", "held_out_inputs", "joint", "make_grasps", "mcnemar", "paired_cluster_bootstrap",
     "posed", "prepare", "refine", "run_arm", "simulate_configs", "submit_configs", "training_batch", "warm_up",

@@ -135,7 +135,7 @@ def joint(r, start: int, steps: int, on_row=None) -> list[dict]:
         idx, gt, noisy = training_batch(r, step)
         batch = RefinerBatch(idx, gt, noisy, refiner_inputs(r, noisy))
         step_searches(r, step, noisy, batch.inputs, last=step == start + steps - 1)
-        row = {"step": step, **refiner_update(r, batch, None, extra=lambda: distill_loss(r, step))}  # noqa: B023
+        row = {"step": step, **refiner_update(r, batch, None, extra=lambda _: distill_loss(r, step))}  # noqa: B023
         history.append(row)
         if on_row:
             on_row(row)

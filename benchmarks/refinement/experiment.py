@@ -75,6 +75,11 @@ def bootstrap_sr_diff(a: np.ndarray, b: np.ndarray, n: int = 10000, seed: int = 
     return [float(np.percentile(d, 2.5)), float(np.percentile(d, 97.5))]
 
 
+# DeepSim variants as the benchmarks' tables name them (trainer.config's deepsim.variant values)
+VARIANT_NAMES = {"mlp_s": "MLP+S", "mlp_t": "MLP+T", "mlp_rt": "MLP+RT", "lstm_t": "LSTM+T", "point": "PointNet",
+                 "summary": "summary MLP"}
+
+
 def paired_cluster_bootstrap(base: dict, other: dict, n: int = 10000) -> list[float]:
     """95% interval of the SR difference over samples, every seed's pair of a sample kept together."""
     a = np.stack([base[s] for s in base]).astype(float)  # (seeds, N)

@@ -267,12 +267,12 @@ def accuracy(r: RefineRun, pred: Config, gt: Config) -> tuple[torch.Tensor, dict
 
 def refiner_update(r: RefineRun, batch: RefinerBatch, labelled: Pending | None, extra=None) -> dict:
     """One step of the refiner: the accuracy losses, plus (given labels) the stability term, plus
-    ``extra()``'s (loss or None, figures) if given."""
+    ``extra(prediction)``'s (loss or None, figures) if given."""
     rc = r.rc
     pred = refine(r, batch.noisy, batch.inputs)
     loss, row = accuracy(r, pred, batch.gt)
     if extra is not None:
-        more, info = extra()
+        more, info = extra(pred)
         row.update(info)
         if more is not None:
             loss = loss + more
