@@ -466,6 +466,23 @@ def alg1_stage(args, out: Path, setup: rx.Setup) -> None:
     alg1_report(args, out, setup, runs)
 
 
+def pooled_vs(base_rows: dict, arm_rows: dict) -> tuple[dict, str]:
+    """An arm against its baseline over the seeds both ran (seed -> row with ``stable`` and ``SR_pct``): McNemar's
+    exact test pooled over the seeds, the bootstrap interval that resamples inputs with their seeds together, the
+    SR difference; and the table's four cells of it."""
+    seeds = sorted(arm_rows)
+    a = {s: np.asarray(base_rows[s]["stable"], bool) for s in seeds}
+    b = {s: np.asarray(arm_rows[s]["stable"], bool) for s in seeds}
+    st = rx.mcnemar(np.concatenate(list(a.values())), np.concatenate(list(b.values())))
+    st["sr_diff_95"] = rx.paired_cluster_bootstrap(a, b)
+    st["sr_diff_pts"] = (float(np.mean([arm_rows[s]["SR_pct"] for s in seeds]))
+                         - float(np.mean([base_rows[s]["SR_pct"] for s in seeds])))
+    st["seeds"] = len(seeds)
+    cell = (f"{st['sr_diff_pts']:+.2f} | {st['gained']} / {st['lost']} | {st['p_value']:.3g} | "
+            f"[{st['sr_diff_95'][0]:+.2f}, {st['sr_diff_95'][1]:+.2f}]")
+    return st, cell
+
+
 def alg1_report(args, out: Path, setup: rx.Setup, runs: dict) -> None:
     """The rows into refine_scale.json / _runs.json (merged with what they hold) and the table."""
     noisy_row = rx.evaluate_arm(setup, None, "noisy")
@@ -495,17 +512,9 @@ def alg1_report(args, out: Path, setup: rx.Setup, runs: dict) -> None:
             cell = "- | - | - | -"
             paired = [s for s in done if ("base", m, s) in runs]
             if arm != "base" and paired:
-                a = {s: np.asarray(runs["base", m, s]["stable"], bool) for s in paired}
-                bb = {s: b[s] for s in paired}
-                st = rx.mcnemar(np.concatenate(list(a.values())), np.concatenate(list(bb.values())))
-                st["sr_diff_95"] = rx.paired_cluster_bootstrap(a, bb)
-                st["sr_diff_pts"] = (float(np.mean([runs[arm, m, s]["SR_pct"] for s in paired]))
-                                     - float(np.mean([runs["base", m, s]["SR_pct"] for s in paired])))
-                st["seeds"] = len(paired)
+                st, cell = pooled_vs({s: runs["base", m, s] for s in paired}, {s: runs[arm, m, s] for s in paired})
                 entry["pooled"] = {"p_value": st["p_value"], "gained": st["gained"], "lost": st["lost"]}
                 d["pooled"] = st
-                cell = (f"{st['sr_diff_pts']:+.2f} | {st['gained']} / {st['lost']} | {st['p_value']:.3g} | "
-                        f"[{st['sr_diff_95'][0]:+.2f}, {st['sr_diff_95'][1]:+.2f}]")
             summary[name], detail[name] = entry, d
             sims = float(np.mean([x["labels"] for x in rows]))
             per_step = float(np.mean([x["train_s"] for x in rows])) / m
@@ -557,15 +566,8 @@ def reports(runs: dict, stats: dict, noisy_row: dict, seeds: list[int], sizes: l
             entry = {"SR_pct": mean["SR_pct"], "MJE_cm": mean["MJE_cm"], "SMCE_cm": mean["SMCE_cm"]}
             cell = "- | - | - | -"
             if base != BASELINE and all((BASELINE, size, s) in runs for s in done):
-                a = {s: np.asarray(runs[BASELINE, size, s]["stable"], bool) for s in done}
-                b = {s: np.asarray(runs[base, size, s]["stable"], bool) for s in done}
-                st = rx.mcnemar(np.concatenate(list(a.values())), np.concatenate(list(b.values())))
-                st["sr_diff_95"] = rx.paired_cluster_bootstrap(a, b)
-                st["sr_diff_pts"] = mean["SR_pct"] - float(np.mean([runs[BASELINE, size, s]["SR_pct"] for s in done]))
-                st["seeds"] = len(done)
+                st, cell = pooled_vs({s: runs[BASELINE, size, s] for s in done}, {s: runs[base, size, s] for s in done})
                 entry["pooled"] = {"p_value": st["p_value"], "gained": st["gained"], "lost": st["lost"]}
-                cell = (f"{st['sr_diff_pts']:+.2f} | {st['gained']} / {st['lost']} | {st['p_value']:.3g} | "
-                        f"[{st['sr_diff_95'][0]:+.2f}, {st['sr_diff_95'][1]:+.2f}]")
                 detail[name] = {"pooled": st}
             summary[name] = entry
             detail.setdefault(name, {})["seeds"] = {str(s): {k: v for k, v in runs[base, size, s].items()
