@@ -84,7 +84,9 @@ def quick_grasps(tmp_path_factory):
     return tmp_path_factory.mktemp("refine_quick")
 
 
-@pytest.mark.timeout(180)
+# A guard against a hang, not a speed check: the first quick benchmark makes the shared grasp sets (its
+# fixture), and on 2 cores shared with a benchmark the whole took over 180 s.
+@pytest.mark.timeout(360)
 def test_the_benchmark_runs_end_to_end_quickly(quick_grasps, capsys):
     tmp_path = quick_grasps
     t0 = time.perf_counter()
