@@ -156,3 +156,33 @@ def test_the_shipped_surrogate_starts_an_image_trainers_deepsim(tiny_synth, tmp_
         assert torch.equal(x, saved[k]), k
     with pytest.raises(ConfigError, match=r"a point DeepSim, but deepsim.variant is mlp_s"):
         build_run(tiny_config(root, tmp_path / "mlp", f"deepsim.init_checkpoint={path}"))
+
+
+def test_a_bank_surrogate_survives_resuming_a_base_stage_checkpoint(tiny_synth, tmp_path):
+    """stability_gain.py --deepsim-init: the with-DeepSim arm resumes the base stage's checkpoint, which holds
+    an untrained MLP+S; the run keeps its bank-trained PointNet (this crashed with a state_dict error before),
+    whereas a checkpoint whose DeepSim trained is not resumed as another variant."""
+    from trainer.algorithm import TrainState
+    from trainer.deepsim.surrogates import DEFAULT_NAME, surrogate_path
+    from trainer.train import load_checkpoint, save_checkpoint
+
+    root, _ = tiny_synth
+    path = surrogate_path(DEFAULT_NAME)
+    base = build_run(tiny_config(root, tmp_path / "base", "train.use_deepsim=false"))
+    ck = save_checkpoint(base, TrainState(step=3))
+    run = build_run(tiny_config(root, tmp_path / "bank", "deepsim.variant=point", f"deepsim.init_checkpoint={path}"))
+    said = []
+    state = load_checkpoint(run, ck, said.append)
+    assert state.step == 3 and any("untrained mlp_s" in s for s in said)
+    saved = torch.load(path, map_location="cpu", weights_only=False)["deepsim"]
+    for k, x in run.deepsim.state_dict().items():
+        assert torch.equal(x, saved[k]), k
+    for k, x in run.net.state_dict().items():  # the base network is the checkpoint's
+        assert torch.equal(x, base.net.state_dict()[k]), k
+    trained = build_run(tiny_config(root, tmp_path / "joint"))  # use_deepsim true: its DeepSim counts
+    ck2 = save_checkpoint(trained, TrainState(step=3))
+    other = build_run(tiny_config(root, tmp_path / "bank2", "deepsim.variant=point", f"deepsim.init_checkpoint={path}"))
+    with pytest.raises(ConfigError, match=r"holds a trained mlp_s DeepSim, but deepsim.variant is point"):
+        load_checkpoint(other, ck2)
+    for r in (base, run, trained, other):
+        r.close()

@@ -17,7 +17,7 @@ from pathlib import Path
 import torch
 
 from .algorithm import Pending, TrainState, algorithm_1
-from .config import TrainConfig, checkpoint_config, config_diff
+from .config import ConfigError, TrainConfig, checkpoint_config, config_diff
 from .device import device_name
 from .factory import Run, attach_labels, build_run, load_ik_weights, open_pool, read_checkpoint
 from .logs import MetricsPublisher, RunLog
@@ -52,13 +52,24 @@ def load_checkpoint(run: Run, path: Path, say=log.info) -> TrainState:
     checkpoint written with another configuration is resumed with this one, after a warning listing
     the differences; one written on another device resumes on this run's."""
     d = read_checkpoint(path)
-    diff = config_diff(checkpoint_config(d), run.cfg)
+    was = checkpoint_config(d)
+    diff = config_diff(was, run.cfg)
     if diff:
         say(f"warning: resuming {path} with a different configuration: {'; '.join(diff)}")
     run.net.load_state_dict(d["net"])
-    run.deepsim.load_state_dict(d["deepsim"])
     run.opt_base.load_state_dict(d["opt_base"])
-    run.opt_sim.load_state_dict(d["opt_sim"])
+    ds = run.cfg.deepsim
+    if not was.train.use_deepsim and (ds.init_checkpoint or was.deepsim.variant != ds.variant):
+        # The checkpoint's DeepSim never trained (a base stage's, perhaps of another variant): the run keeps
+        # the one it was built with (from deepsim.init_checkpoint, or freshly initialised) and its optimiser.
+        say(f"DeepSim: {ds.variant} from {ds.init_checkpoint or 'its initialisation'}, not {path}'s untrained "
+            f"{was.deepsim.variant}")
+    elif was.deepsim.variant != ds.variant:
+        raise ConfigError(f"{path} holds a trained {was.deepsim.variant} DeepSim, but deepsim.variant is "
+                          f"{ds.variant}: resume it with its own variant or use another out_dir")
+    else:
+        run.deepsim.load_state_dict(d["deepsim"])
+        run.opt_sim.load_state_dict(d["opt_sim"])
     if run.replay is not None and d.get("replay"):
         run.replay.load_state_dict(d["replay"], run.device)
     return TrainState(step=d["step"], pending=collections.deque(Pending.from_state_dict(p, run) for p in d["pending"]),
