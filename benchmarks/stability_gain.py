@@ -21,7 +21,9 @@
 3. Evaluate both on the test split (ground-truth-stable grasps only; with ``--test-num``, on a held-out
    set generated with another seed, every ground-truth-stable sample of it) and print the paper's table
    (MJE, MCE, SMCE, CP, PD, SD, SR, and DeepSim's approximation error), the CPU time used, and write
-   the table (JSON and Markdown) and a plot of both runs to ``--out``.
+   the table (JSON and Markdown) and a plot of both runs to ``--out``; with several refinement seeds, the
+   paired comparison too (McNemar's exact test pooled over the seeds, gained and lost grasps, a bootstrap
+   interval of the SR difference: ``pooled`` in the JSON).
 
 ``--deepsim-init``: the with-DeepSim arm starts from a bank-trained surrogate (``default``: the one that
 ships, trainer/deepsim/surrogates/default.pt, a near-field PointNet fitted on 100,000 labels) instead of
@@ -53,6 +55,7 @@ from trainer.plots import plot_sd_histograms  # noqa: E402
 from trainer.labels.pool import PoolOptions, SimPool  # noqa: E402
 from trainer.train import train  # noqa: E402
 from benchmarks.refinement import VARIANT_NAMES  # noqa: E402
+from benchmarks.refinement.experiment import mcnemar, paired_cluster_bootstrap  # noqa: E402
 
 
 BASELINE, DEEPSIM = "w/o DeepSim", "with DeepSim (MLP+S)"
@@ -196,6 +199,17 @@ def main() -> None:
         sr = {(v["method"], v["seed"]): v["metrics"]["SR_pct"] for v in runs.values()}
         gains = [sr[DEEPSIM, rs] - sr[BASELINE, rs] for rs in seeds]
         print("SR gain per seed: " + ", ".join(f"{g:+.2f}" for g in gains) + " points")
+        # Paired: each seed's two arms score the same held-out grasps; McNemar's exact test pooled over the
+        # seeds, and the bootstrap interval that resamples the grasps with their seeds together
+        threshold_m = get_profile(cfg.pool.profile).stable_threshold_m
+        by = {(v["method"], v["seed"]): np.asarray(v["sd"]) < threshold_m for v in runs.values()}
+        a, b = {rs: by[BASELINE, rs] for rs in seeds}, {rs: by[DEEPSIM, rs] for rs in seeds}
+        pooled = mcnemar(np.concatenate(list(a.values())), np.concatenate(list(b.values())))
+        pooled["sr_diff_95"] = paired_cluster_bootstrap(a, b)
+        pooled["seeds"], pooled["n"] = len(seeds), int(len(a[seeds[0]]))
+        print(f"paired, pooled over {len(seeds)} seeds x {pooled['n']} grasps: {pooled['gained']} gained / "
+              f"{pooled['lost']} lost, McNemar p = {pooled['p_value']:.3g}, SR difference 95% "
+              f"[{pooled['sr_diff_95'][0]:+.2f}, {pooled['sr_diff_95'][1]:+.2f}] points")
     # SD's mean is carried by its tail (an object that loses the hand falls ~20 cm in 0.2 s); the median is not
     med = {k: 100 * float(np.median(v["sd"])) for k, v in runs.items()}
     print("median SD: " + ", ".join(f"{k} {v:.2f} cm" for k, v in med.items()))
@@ -205,7 +219,8 @@ def main() -> None:
     print(f"wall time {wall / 60:.1f} min on 2 cores (this process {cpu / 60:.1f} CPU min, workers not counted); "
           f"waited for labels {max(ds_waited):.1%} of the DeepSim runs' training (the largest)")
     write_json(out / "stability_gain.json", {"table": table, "checks": checks, "wall_s": wall,
-                                             "median_sd_cm": med, "config": vars(args)})
+                                             "median_sd_cm": med, "config": vars(args),
+                                             **({"pooled": pooled} if len(seeds) > 1 else {})})
     (out / "stability_gain.md").write_text(markdown(table))
     first = {v["method"]: v for v in runs.values() if v["seed"] == seeds[0]}
     plot_runs(first, out / "stability_gain.png")
