@@ -680,12 +680,13 @@ def main(argv: list[str] | None = None) -> None:
     for d in [out] + ([Path(args.docs)] if args.docs else []):
         d.mkdir(parents=True, exist_ok=True)
         js, jr = d / "refine_scale.json", d / "refine_scale_runs.json"
-        # Algorithm 1's rows (--stage alg1) are another run's: kept as they are
+        # Algorithm 1's rows (--stage alg1) and the image trainer's (stability_gain.py) are other runs': kept
         kept = {k: v for k, v in (json.loads(js.read_text()) if js.is_file() else {}).items()
-                if k.startswith(tuple(ALG1_ARMS.values()))}
-        alg1 = (json.loads(jr.read_text()) if jr.is_file() else {}).get("alg1")
+                if k.startswith(tuple(ALG1_ARMS.values()) + ("image trainer",))}
+        old = json.loads(jr.read_text()) if jr.is_file() else {}
+        jr_kept = {k: old[k] for k in ("alg1", "image_trainer") if old.get(k)}
         js.write_text(json.dumps({**summary, **kept}, indent=1, default=float) + "\n")
-        jr.write_text(json.dumps({**detail, **({"alg1": alg1} if alg1 else {})}, indent=1, default=float) + "\n")
+        jr.write_text(json.dumps({**detail, **jr_kept}, indent=1, default=float) + "\n")
         (d / "refine_scale_table.md").write_text(md)
 
 
