@@ -471,13 +471,9 @@ def pooled_vs(base_rows: dict, arm_rows: dict) -> tuple[dict, str]:
     exact test pooled over the seeds, the bootstrap interval that resamples inputs with their seeds together, the
     SR difference; and the table's four cells of it."""
     seeds = sorted(arm_rows)
-    a = {s: np.asarray(base_rows[s]["stable"], bool) for s in seeds}
-    b = {s: np.asarray(arm_rows[s]["stable"], bool) for s in seeds}
-    st = rx.mcnemar(np.concatenate(list(a.values())), np.concatenate(list(b.values())))
-    st["sr_diff_95"] = rx.paired_cluster_bootstrap(a, b)
+    st = rx.pooled_mcnemar({s: base_rows[s]["stable"] for s in seeds}, {s: arm_rows[s]["stable"] for s in seeds})
     st["sr_diff_pts"] = (float(np.mean([arm_rows[s]["SR_pct"] for s in seeds]))
                          - float(np.mean([base_rows[s]["SR_pct"] for s in seeds])))
-    st["seeds"] = len(seeds)
     cell = (f"{st['sr_diff_pts']:+.2f} | {st['gained']} / {st['lost']} | {st['p_value']:.3g} | "
             f"[{st['sr_diff_95'][0]:+.2f}, {st['sr_diff_95'][1]:+.2f}]")
     return st, cell

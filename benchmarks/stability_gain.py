@@ -55,7 +55,7 @@ from trainer.plots import plot_sd_histograms  # noqa: E402
 from trainer.labels.pool import PoolOptions, SimPool  # noqa: E402
 from trainer.train import train  # noqa: E402
 from benchmarks.refinement import VARIANT_NAMES  # noqa: E402
-from benchmarks.refinement.experiment import mcnemar, paired_cluster_bootstrap  # noqa: E402
+from benchmarks.refinement.experiment import pooled_mcnemar  # noqa: E402
 
 
 BASELINE, DEEPSIM = "w/o DeepSim", "with DeepSim (MLP+S)"
@@ -203,10 +203,8 @@ def main() -> None:
         # seeds, and the bootstrap interval that resamples the grasps with their seeds together
         threshold_m = get_profile(cfg.pool.profile).stable_threshold_m
         by = {(v["method"], v["seed"]): np.asarray(v["sd"]) < threshold_m for v in runs.values()}
-        a, b = {rs: by[BASELINE, rs] for rs in seeds}, {rs: by[DEEPSIM, rs] for rs in seeds}
-        pooled = mcnemar(np.concatenate(list(a.values())), np.concatenate(list(b.values())))
-        pooled["sr_diff_95"] = paired_cluster_bootstrap(a, b)
-        pooled["seeds"], pooled["n"] = len(seeds), int(len(a[seeds[0]]))
+        pooled = pooled_mcnemar({rs: by[BASELINE, rs] for rs in seeds}, {rs: by[DEEPSIM, rs] for rs in seeds})
+        pooled["n"] = int(len(by[BASELINE, seeds[0]]))
         print(f"paired, pooled over {len(seeds)} seeds x {pooled['n']} grasps: {pooled['gained']} gained / "
               f"{pooled['lost']} lost, McNemar p = {pooled['p_value']:.3g}, SR difference 95% "
               f"[{pooled['sr_diff_95'][0]:+.2f}, {pooled['sr_diff_95'][1]:+.2f}] points")

@@ -14,7 +14,7 @@ from trainer.labels.configs import Config, GraspSet, make_grasps, simulate_confi
 
 from .experiment import (
     HELDOUT_SEED_OFFSET, NOISE_SEED, PAPER_MJE_CM, PAPER_SMCE_CM, VARIANT_NAMES, Setup, bootstrap_sr_diff, evaluate_arm,
-    evaluate_configs, format_rows, held_out_inputs, mcnemar, paired_cluster_bootstrap, prepare, run_arm,
+    evaluate_configs, format_rows, held_out_inputs, mcnemar, paired_cluster_bootstrap, pooled_mcnemar, prepare, run_arm,
     warm_up_states,
 )
 from .refiner import RefineConfig, Refiner, RefineRun, build_refine_run, joint, posed, refine, training_batch, warm_up
@@ -23,7 +23,7 @@ __all__ = [
     "Config", "GraspSet", "HELDOUT_SEED_OFFSET", "NOISE_SEED", "Noise", "PAPER_MJE_CM", "PAPER_SMCE_CM", "RefineConfig",
     "VARIANT_NAMES",
     "RefineRun", "Refiner", "Setup", "bootstrap_sr_diff", "build_refine_run", "calibrate", "errors_cm", "evaluate_arm",
-    "evaluate_configs", "format_rows", "held_out_inputs", "joint", "make_grasps", "mcnemar", "paired_cluster_bootstrap",
+    "evaluate_configs", "format_rows", "held_out_inputs", "joint", "make_grasps", "mcnemar", "paired_cluster_bootstrap", "pooled_mcnemar",
     "posed", "prepare", "refine", "run_arm", "simulate_configs", "submit_configs", "training_batch", "warm_up",
     "warm_up_states",
 ]

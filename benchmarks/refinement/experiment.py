@@ -89,6 +89,15 @@ def paired_cluster_bootstrap(base: dict, other: dict, n: int = 10000) -> list[fl
     return [float(np.percentile(d, 2.5)), float(np.percentile(d, 97.5))]
 
 
+def pooled_mcnemar(base: dict, other: dict) -> dict:
+    """Two arms scored on the same samples with the same seeds (seed -> stable flags): McNemar's exact test
+    pooled over the seeds and the cluster bootstrap's 95% interval of the SR difference."""
+    seeds = sorted(base)
+    a, b = {s: np.asarray(base[s], bool) for s in seeds}, {s: np.asarray(other[s], bool) for s in seeds}
+    return {**mcnemar(np.concatenate(list(a.values())), np.concatenate(list(b.values()))),
+            "sr_diff_95": paired_cluster_bootstrap(a, b), "seeds": len(seeds)}
+
+
 def predictions_of(setup, noisy, gt, articulation: bool = False) -> dict:
     """A PREDICTIONS dict of configurations (trainer/predictions.py), with the ground truth; with
     ``articulation``, the hand's too (``hand_model``, ``hand_pose``, ``hand_betas``, ``hand_trans``: what the
