@@ -185,7 +185,7 @@ def main(argv: list[str] | None = None) -> None:
     say(f"held-out AE {h['AE_mm']:.2f} mm (constant {c['AE_mm']:.2f}, floor {floor['object']['floor_mm']:.2f}), "
         f"aggregate {h['AE_aggregate_mm']:.2f} mm, balanced accuracy {h['balanced_acc_pct']:.1f}%, AUC {h['auc']:.3f}; "
         f"class head {card['heldout_class_head']['balanced_acc_pct']:.1f}%, AUC {card['heldout_class_head']['auc']:.3f}")
-    sf.save_surrogate(out / f"{args.name}.pt", VARIANT, model, {"card": card})
+    sf.save_surrogate(out / f"{args.name}.pt", VARIANT, model, {"card": card}, hand=hand)
     (out / f"{args.name}.md").write_text(card_markdown(card))
     say(f"wrote {out / (args.name + '.pt')} and {out / (args.name + '.md')}")
 

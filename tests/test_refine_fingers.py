@@ -166,16 +166,15 @@ def test_the_default_surrogate_screens_and_never_makes_an_output_worse(predictio
 def test_a_surrogate_for_another_hand_or_profile_is_refused_with_one_line(predictions, tmp_path, capsys):
     pred, path = predictions
     sur = load_surrogate("default")
-    parts = pred["hand_parts"].copy()
-    parts[:5] = (parts[:5] + 1) % 16  # another topology
-    with pytest.raises(SurrogateError, match="trained for the procedural hand"):
+    parts = np.where(pred["hand_parts"] == 15, 14, pred["hand_parts"])  # a hand without the thumb's tip part
+    with pytest.raises(SurrogateError, match="trained for the procedural hand's parts"):
         sur.check(pred["hand_faces"], parts, "deepsimho-v1-fast")
     with pytest.raises(SurrogateError, match="trained on deepsimho-v1-fast labels"):
         sur.check(pred["hand_faces"], pred["hand_parts"], "deepsimho-v1")
     other = {k: v for k, v in np.load(path).items()}
     other["hand_parts"] = parts
     np.savez(tmp_path / "other.npz", **other)
-    for args, msg in (([str(tmp_path / "other.npz")], "trained for the procedural hand"),
+    for args, msg in (([str(tmp_path / "other.npz")], "trained for the procedural hand's parts"),
                       ([str(path), "--profile", "deepsimho-v1"], "trained on deepsimho-v1-fast labels"),
                       ([str(path), "--surrogate", str(tmp_path / "none.pt")], "no such file")):
         extra = [] if "--surrogate" in args else ["--surrogate", "default"]

@@ -10,6 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+
+from protocol import HandTopology
 from test_mano import write_fixture
 
 from trainer.deepsim import Stability, StabilityLoss, object_from_mesh, stability_mask
@@ -103,11 +105,14 @@ def test_a_mano_topology_hand_with_its_own_surrogate(tmp_path):
     mano = load_mano(tmp_path)
     m = load_object("061_foam_brick")
     objects = [object_from_mesh(m.verts, m.faces)]
-    with pytest.raises(SurrogateError, match="trained for the procedural hand"):
-        Stability("default", hand=mano, objects=objects)
+    # the default reads it through the procedural template's points (tests/test_hand_points.py); a hand
+    # with other parts it refuses
+    with pytest.raises(SurrogateError, match="parts"):
+        Stability("default", hand=HandTopology(mano.faces.numpy(), np.minimum(mano.parts.numpy(), 14)),
+                  objects=objects)
     card = {**load_surrogate("default").card, "hand_model": "mano", "hand_verts": 778,
             "hand_topology": topology_key(mano.faces.numpy(), mano.parts.numpy())}
-    save_surrogate(tmp_path / "mano.pt", "point", make_surrogate("point"), {"card": card})
+    save_surrogate(tmp_path / "mano.pt", "point", make_surrogate("point"), {"card": card}, hand=mano)
     loss = StabilityLoss(str(tmp_path / "mano.pt"), hand=mano, objects=objects)
     h = mano(torch.zeros(2, 48), None, torch.tensor([[0.0, 0.0, 0.5]]).repeat(2, 1))
     trans = (h.joints[:, 0] + torch.tensor([0.0, 0.0, 0.05])).requires_grad_(True)

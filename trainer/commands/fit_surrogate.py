@@ -63,7 +63,11 @@ def run(args) -> int:
             model, card = fit(pool)
     else:
         model, card = fit(None)
-    save_surrogate(args.out, args.variant, model, {"card": card})
+    from ..deepsim.bank import BankManifest
+    from ..hand import load_hand
+
+    m = BankManifest.load(args.bank)
+    save_surrogate(args.out, args.variant, model, {"card": card}, hand=load_hand(m.hand, m.mano_dir))
     args.out.with_suffix(".md").write_text(card_markdown(card, args.out.stem))
     args.out.with_suffix(".json").write_text(json.dumps(card, indent=1, default=float) + "\n")
     print("\n".join(card_lines(card)))

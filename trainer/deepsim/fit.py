@@ -132,11 +132,17 @@ def fit(model, feats: torch.Tensor, sd_m: torch.Tensor, steps: int, batch: int =
     return {"history": hist, "best_step": best[2], "best_val_AE_mm": best[0], "seconds": time.perf_counter() - t0}
 
 
-def save_surrogate(path: str | Path, variant: str, model, meta: dict | None = None) -> None:
+def save_surrogate(path: str | Path, variant: str, model, meta: dict | None = None, hand=None) -> None:
     """A bank-trained DeepSim that ``deepsim.init_checkpoint`` starts a run from: the variant, its
-    weights and what it was trained on (plain containers: it loads with weights_only=True)."""
-    torch.save({"kind": "deepsim-surrogate", "variant": variant, "deepsim": model.state_dict(), "meta": meta or {}},
-               path)
+    weights and what it was trained on (plain containers: it loads with weights_only=True); with ``hand``
+    (the hand model of its bank), that hand's mesh as its template, through which it reads any other mesh
+    of a hand with the same parts (trainer/deepsim/hand_points.py)."""
+    from .surrogates import HandTemplate
+
+    d = {"kind": "deepsim-surrogate", "variant": variant, "deepsim": model.state_dict(), "meta": meta or {}}
+    if hand is not None:
+        d["hand_template"] = HandTemplate.of_hand(hand).to_checkpoint()
+    torch.save(d, path)
 
 
 def gradient_moves(obj_trans: np.ndarray, grad: np.ndarray, step_m: float, seed: int = 0) -> dict[str, np.ndarray]:

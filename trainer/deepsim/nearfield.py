@@ -85,11 +85,17 @@ class NearFieldFeatures:
     POINT_CHANNELS values, then N_GLOBAL per-sample values: the root's offset from the object (3), the
     soft counts of hand vertices within 5 mm and inside and the summed depth (3), and the object's
     :func:`object_descriptor` (4). Nothing in the layout depends on which objects a table holds, so a
-    surrogate trained on one set of objects runs on another."""
+    surrogate trained on one set of objects runs on another.
+
+    ``hand_faces`` and ``n_hand_verts`` are the mesh the surrogate reads (its template's); with
+    ``hand_points`` (trainer/deepsim/hand_points.py), the hands given to a call are another mesh of the
+    same parts, read as the template's points found on it. Nothing in the layout then depends on the
+    given mesh's vertex count or order either."""
 
     def __init__(self, objects: list[ObjectGeometry], hand_faces: torch.Tensor, n_hand_verts: int,
-                 k_hand: int = K_HAND, k_obj: int = K_OBJ):
+                 k_hand: int = K_HAND, k_obj: int = K_OBJ, hand_points=None):
         self.objects = objects
+        self.hand_points = hand_points
         self.hand_faces = hand_faces
         self.n_hand_verts = n_hand_verts
         self.k_hand, self.k_obj = k_hand, k_obj
@@ -105,6 +111,11 @@ class NearFieldFeatures:
     @property
     def n_points(self) -> int:
         return self.k_hand + self.k_obj
+
+    @property
+    def n_input_verts(self) -> int:
+        """The vertex count of the hands a call takes."""
+        return self.n_hand_verts if self.hand_points is None else self.hand_points.n_in
 
     @property
     def dim(self) -> int:
@@ -138,6 +149,8 @@ class NearFieldFeatures:
         return F.normalize((fn * (vf >= 0)[..., None]).sum(2), dim=-1)
 
     def __call__(self, hand_verts, root, obj_rot, obj_trans, obj_index) -> torch.Tensor:
+        if self.hand_points is not None:
+            hand_verts = self.hand_points(hand_verts)
         b = hand_verts.shape[0]
         dev = hand_verts.device
         points, normals = self._object_samples(obj_index, hand_verts)  # (B, P, 3) each

@@ -13,10 +13,13 @@ the camera level, the simulator's convention), metres: ``hand_verts`` (B, V, 3),
 the first). The hand root (the wrist joint, which the surrogate reads relative to the object) is
 regressed from the vertices by the hand model's joint regressor unless ``root`` (B, 3) is given.
 
-A surrogate answers for the hand topology it was trained on (the content hash of the faces and part
-labels): the shipped ``default`` is the procedural hand's; a MANO-topology one is made with
-``trainer bank --hand mano`` and ``trainer fit-surrogate``. Anything else is refused with one line
-(:class:`~trainer.deepsim.surrogates.SurrogateError`).
+A surrogate answers for any hand with the part labels of the hand it was trained on (MANO's 16 joints):
+the shipped ``default`` was trained on the procedural hand, and reads MANO or any remeshed hand with the
+same parts through that hand's surface points found on the other mesh (trainer/deepsim/hand_points.py;
+``hand`` then needs a rest pose: a hand model has one, a ``protocol.HandTopology`` its ``rest_verts``).
+A hand whose parts differ is refused with one line
+(:class:`~trainer.deepsim.surrogates.SurrogateError`). A surrogate of its own for another hand is made
+with ``trainer bank --hand mano`` and ``trainer fit-surrogate``.
 
 The paper's mask (:func:`stability_mask`) keeps a sample only if its ground truth is stable and DeepSim
 and the simulator put its prediction on the same side of the threshold; :class:`StabilityLoss` applies
@@ -84,6 +87,8 @@ class Stability(nn.Module):
 
     def __init__(self, surrogate: str | Surrogate = "default", *, hand, objects: list[ObjectGeometry]):
         super().__init__()
+        from protocol import HandTopology
+
         self.surrogate = surrogate if isinstance(surrogate, Surrogate) else load_surrogate(surrogate)
         faces, parts = (np.asarray(_numpy(hand.faces), np.int64), np.asarray(_numpy(hand.parts), np.int64))
         self.surrogate.check_topology(faces, parts)
@@ -96,22 +101,35 @@ class Stability(nn.Module):
                                  f"these objects have {sorted(got)}: object_from_mesh(..., sdf_resolution={want})")
         from .nearfield import NearFieldFeatures
 
-        self.features = NearFieldFeatures(list(objects), torch.as_tensor(faces), len(parts))
+        # another mesh than the surrogate's template is read through the template's points on it
+        topology = hand if isinstance(hand, HandTopology) else hand.topology()
+        points = self.surrogate.hand_points(topology)
+        t = self.surrogate.template
+        self.features = NearFieldFeatures(list(objects), torch.as_tensor(t.faces), len(t.parts), hand_points=points)
         self.model = self.surrogate.model
+        # the root the surrogate reads: the hand's own wrist regressor, else the template's on its points
         reg = getattr(hand, "j_regressor", None)
-        self.register_buffer("root_weights", None if reg is None else torch.as_tensor(_numpy(reg)[0]).float())
+        if reg is not None:
+            weights = torch.as_tensor(_numpy(reg)[0]).float()
+        elif points is None:
+            weights = torch.as_tensor(t.wrist_weights).float()
+        else:  # the template's wrist weights carried onto this mesh's vertices through its points
+            w = torch.zeros(topology.n_verts, dtype=torch.float64)
+            w.index_add_(0, points.corners.reshape(-1), (torch.as_tensor(t.wrist_weights)[:, None]
+                                                         * points.weights.double()).reshape(-1))
+            weights = w.float()
+        self.register_buffer("root_weights", weights)
         self.threshold_m = self.surrogate.threshold_m
 
     def _features(self, hand_verts, obj_rot, obj_trans, obj_index, root) -> torch.Tensor:
         b = hand_verts.shape[0]
-        if hand_verts.ndim != 3 or hand_verts.shape[1:] != (self.features.n_hand_verts, 3):
-            raise ValueError(f"hand_verts must be (B, {self.features.n_hand_verts}, 3), got {tuple(hand_verts.shape)}")
+        n_verts = self.features.n_input_verts
+        if hand_verts.ndim != 3 or hand_verts.shape[1:] != (n_verts, 3):
+            raise ValueError(f"hand_verts must be (B, {n_verts}, 3), got {tuple(hand_verts.shape)}")
         if obj_rot.shape != (b, 3, 3) or obj_trans.shape != (b, 3):
             raise ValueError(f"obj_rot must be (B, 3, 3) and obj_trans (B, 3) for B = {b}, got "
                              f"{tuple(obj_rot.shape)} and {tuple(obj_trans.shape)}")
         if root is None:
-            if self.root_weights is None:
-                raise ValueError("root (B, 3) is needed: this hand has no joint regressor")
             root = torch.einsum("v,bvc->bc", self.root_weights.to(hand_verts), hand_verts)
         if obj_index is None:
             obj_index = torch.zeros(b, dtype=torch.long, device=hand_verts.device)

@@ -41,6 +41,43 @@ def surrogate_path(name_or_path: str | Path) -> Path:
     return Path(name_or_path)
 
 
+@dataclass(frozen=True)
+class HandTemplate:
+    """The hand mesh a surrogate was trained on: faces, part labels, a reference pose (metres) and the
+    weights that regress the wrist joint from its vertices."""
+
+    faces: np.ndarray
+    parts: np.ndarray
+    rest_verts: np.ndarray
+    wrist_weights: np.ndarray
+
+    @classmethod
+    def of_hand(cls, hand) -> "HandTemplate":
+        """From a hand model of trainer.hand."""
+        with torch.no_grad():
+            rest = hand.rest().verts[0].double().numpy()
+        return cls(hand.faces.numpy(), hand.parts.numpy(), rest, hand.j_regressor[0].double().numpy())
+
+    def to_checkpoint(self) -> dict:
+        return {k: torch.as_tensor(getattr(self, k)) for k in ("faces", "parts", "rest_verts", "wrist_weights")}
+
+    @classmethod
+    def of_surrogate(cls, s: "Surrogate") -> "HandTemplate":
+        if s.hand_template is not None:
+            return cls(*(np.asarray(s.hand_template[k].numpy()) for k in ("faces", "parts", "rest_verts",
+                                                                          "wrist_weights")))
+        if s.card.get("hand_model") != "procedural":
+            raise SurrogateError(f"surrogate {s.name}: its checkpoint has no hand_template and its hand "
+                                 f"({s.card.get('hand_model')}) is not the embedded one")
+        from ...hand import load_hand
+
+        t = cls.of_hand(load_hand("procedural"))
+        if topology_key(t.faces, t.parts) != s.card.get("hand_topology"):
+            raise SurrogateError(f"surrogate {s.name}: trained for a procedural hand of topology "
+                                 f"{str(s.card.get('hand_topology'))[:12]}, not today's")
+        return t
+
+
 @dataclass(eq=False)
 class Surrogate:
     """A fitted near-field surrogate and its card (what it was trained on and how well it does)."""
@@ -49,7 +86,10 @@ class Surrogate:
     variant: str
     card: dict
     name: str
+    hand_template: dict | None = None  # the checkpoint's, when it has one
     _features: dict = field(default_factory=dict)
+    _points: dict = field(default_factory=dict)
+    _template: "HandTemplate | None" = None
 
     @property
     def profile(self) -> str:
@@ -63,29 +103,74 @@ class Surrogate:
         return get_profile(self.profile).stable_threshold_m
 
     def check(self, topology_faces: np.ndarray, topology_parts: np.ndarray, profile: str) -> None:
-        """SurrogateError unless this surrogate was trained for this hand topology and on this profile's
-        labels."""
+        """SurrogateError unless this surrogate can read this hand (its parts are the template's: see
+        :meth:`check_topology`) and was trained on this profile's labels."""
         self.check_topology(topology_faces, topology_parts)
         if profile != self.profile:
             raise SurrogateError(f"surrogate {self.name}: trained on {self.profile} labels, but the search is driven "
                                  f"by {profile}; drive it with --profile {self.profile}")
 
     def check_topology(self, topology_faces: np.ndarray, topology_parts: np.ndarray) -> None:
-        """SurrogateError unless this surrogate was trained for this hand topology."""
-        want = self.card.get("hand_topology")
-        got = topology_key(topology_faces, topology_parts)
-        if want != got:
-            raise SurrogateError(f"surrogate {self.name}: trained for the {self.card.get('hand_model', '?')} hand "
-                                 f"({self.card.get('hand_verts', '?')} vertices, topology {str(want)[:12]}), not this "
-                                 f"one ({len(topology_parts)} vertices, topology {got[:12]})")
+        """SurrogateError unless this hand has the part labels of the surrogate's template (MANO's 16
+        joints): any mesh of such a hand is read through its template points (trainer/deepsim/hand_points.py),
+        whatever its vertex count and order."""
+        from ..hand_points import HandPointsError, check_parts
 
-    def features(self, table, hand_faces: np.ndarray, n_verts: int):
-        """The near-field features for ``table``'s objects (an ObjectTable), at the SDF resolution the
-        surrogate was trained with; built once per table."""
+        try:
+            check_parts(np.asarray(topology_parts), self.template.parts,
+                        f"this hand ({len(topology_parts)} vertices)")
+        except HandPointsError as exc:
+            raise SurrogateError(f"surrogate {self.name}: trained for the {self.card.get('hand_model', '?')} hand's "
+                                 f"parts; {exc}") from None
+
+    def is_template(self, topology) -> bool:
+        """Whether ``topology`` (a protocol.HandTopology) is the template's own mesh (read as it is)."""
+        return topology_key(topology.faces, topology.parts) == self.card.get("hand_topology")
+
+    @property
+    def template(self) -> "HandTemplate":
+        """The mesh the surrogate was trained on (its checkpoint's ``hand_template``, or the procedural
+        hand's for a checkpoint of the procedural hand without one)."""
+        if self._template is None:
+            self._template = HandTemplate.of_surrogate(self)
+        return self._template
+
+    def hand_points(self, topology):
+        """The map from ``topology``'s vertices to the template's points (trainer/deepsim/hand_points.py),
+        fitted once per topology; None for the template's own mesh. The topology needs a reference pose
+        (``rest_verts``) unless it is the template's."""
+        from ..hand_points import HandPointsError, fit_hand_points
+
+        self.check_topology(topology.faces, topology.parts)
+        if self.is_template(topology):
+            return None
+        key = topology.hash
+        if key not in self._points:
+            if topology.rest_verts is None:
+                raise SurrogateError(f"surrogate {self.name}: a {topology.n_verts}-vertex hand other than its template "
+                                     "needs a reference pose (hand_rest_verts) to find the template's points on")
+            t = self.template
+            try:
+                self._points[key] = fit_hand_points(t.rest_verts, t.parts, topology.rest_verts, topology.faces,
+                                                    topology.parts)
+            except HandPointsError as exc:
+                raise SurrogateError(f"surrogate {self.name}: {exc}") from None
+        return self._points[key]
+
+    def wrist(self, verts: np.ndarray, hand_points=None) -> np.ndarray:
+        """(K, 3) the wrist joint (the root the surrogate reads) regressed from hand meshes (K, V, 3): the
+        template's joint regressor on the template's points."""
+        pts = np.asarray(verts, np.float64) if hand_points is None else hand_points.numpy(verts)
+        return np.einsum("v,kvc->kc", self.template.wrist_weights, pts)
+
+    def features(self, table, topology):
+        """The near-field features for ``table``'s objects (an ObjectTable) and hands of ``topology`` (a
+        protocol.HandTopology: the template's, or another read through :meth:`hand_points`), at the SDF
+        resolution the surrogate was trained with; built once per table and topology."""
         from ..models import ObjectGeometry
         from ..nearfield import NearFieldFeatures
 
-        key = id(table)
+        key = (id(table), topology.hash)
         if key not in self._features:
             res = int(self.card.get("sdf_resolution", 48))
             geometry = table.geometry
@@ -94,7 +179,9 @@ class Surrogate:
 
                 geometry = [ObjectGeometry(m.name, torch.tensor(m.surface_points, dtype=torch.float32),
                                            SDFGrid.from_mesh(m.verts, m.faces, res)) for m in table.models]
-            self._features[key] = NearFieldFeatures(geometry, torch.as_tensor(hand_faces, dtype=torch.long), n_verts)
+            t = self.template
+            self._features[key] = NearFieldFeatures(geometry, torch.as_tensor(t.faces, dtype=torch.long),
+                                                    len(t.parts), hand_points=self.hand_points(topology))
         return self._features[key]
 
     def predict(self, features, verts: np.ndarray, root: np.ndarray, obj_rot: np.ndarray, obj_trans: np.ndarray,
@@ -137,7 +224,7 @@ def load_surrogate(name_or_path: str | Path) -> Surrogate:
         raise SurrogateError(f"surrogate {name_or_path}: its weights do not fit a {d['variant']} surrogate "
                              f"({str(exc).splitlines()[0]})") from None
     model.eval().requires_grad_(False)
-    return Surrogate(model, d["variant"], card, str(name_or_path))
+    return Surrogate(model, d["variant"], card, str(name_or_path), d.get("hand_template"))
 
 
-__all__ = ["DEFAULT_NAME", "Surrogate", "SurrogateError", "load_surrogate", "surrogate_path", "topology_key"]
+__all__ = ["DEFAULT_NAME", "HandTemplate", "Surrogate", "SurrogateError", "load_surrogate", "surrogate_path", "topology_key"]
