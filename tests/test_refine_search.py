@@ -213,16 +213,7 @@ def test_wrong_search_options_are_one_line_exit_2(predictions, tmp_path, capsys)
         assert trainer_main(args) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and msg in err[0], err
-    # the fast profile compiles the hand's parts from the rest pose: a file without one cannot drive it
-    a = {k: v for k, v in np.load(path).items() if k != "hand_rest_verts"}
-    np.savez(tmp_path / "norest.npz", **a)
-    args = ["refine", str(tmp_path / "norest.npz"), "--out", str(tmp_path / "r.npz"), "--local-workers", "1",
-            "--profile", "deepsimho-v1-fast"]
-    for profiles in (["--profile", "deepsimho-v1-fast"], ["--score-profile", "deepsimho-v1-fast"]):  # auto drives
-        assert trainer_main(args[:-2] + profiles) == 2
-        err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and "hand_rest_verts" in err[0], err
-    assert [p.name for p in tmp_path.iterdir()] == ["norest.npz"]
+    assert list(tmp_path.iterdir()) == []  # nothing written (a file without a rest pose: test_refine_any_file.py)
 
 
 def test_the_rounds_follow_the_measured_rule_and_explicit_rounds_win():
@@ -270,14 +261,20 @@ def test_the_budget_benchmark_runs_end_to_end_quickly(tmp_path, capsys):
     p = run_benchmark(capsys, "refine_budget", "--quick", "--out", tmp_path, "--bank", tmp_path)
     assert p.returncode == 0, p.stderr[-2000:]
     entries = json.loads((tmp_path / "refine_budget.json").read_text())
-    keys = {"moves", "surrogate", "sims_per_sample", "n", "SR_before_pct", "SR_after_pct", "MJE_before_cm",
+    keys = {"moves", "surrogate", "start", "sims_per_sample", "n", "SR_before_pct", "SR_after_pct", "MJE_before_cm",
             "MJE_after_cm", "SMCE_before_cm", "SMCE_after_cm", "gained", "lost", "s_per_sample"}
-    assert len(entries) == 4 and all(set(e) == keys for e in entries)
-    assert {(e["moves"], e["surrogate"]) for e in entries} == {(m, s) for m in ("object", "object+root+fingers")
-                                                                 for s in (False, True)}
+    assert all(set(e) == keys for e in entries)
+    moves = ("object", "object+root+fingers")
+    assert sorted((e["moves"], e["surrogate"], e["start"], e["sims_per_sample"]) for e in entries) == sorted(
+        [(m, s, "input", 8) for m in moves for s in (False, True)] + [(m, True, "deepsim", 8) for m in moves]
+        + [(m, True, "deepsim", 0) for m in moves])
     for e in entries:
-        assert e["sims_per_sample"] == 8 and e["lost"] == 0 and e["SR_after_pct"] >= e["SR_before_pct"]
-    # a second run resumes: nothing is redone
+        if e["sims_per_sample"]:  # the search keeps the input where its answer scores worse
+            assert e["lost"] == 0 and e["SR_after_pct"] >= e["SR_before_pct"]
+    # a second run resumes: nothing is redone, the runs kept as they were
+    kept = (tmp_path / "runs.jsonl").read_text()
     p = run_benchmark(capsys, "refine_budget", "--quick", "--out", tmp_path, "--bank", tmp_path)
-    assert p.returncode == 0 and "sims: SR" not in p.stdout
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert (tmp_path / "runs.jsonl").read_text() == kept and len(kept.splitlines()) == len(entries)
+    assert json.loads((tmp_path / "refine_budget.json").read_text()) == entries
     assert (tmp_path / "refine_budget_table.md").read_text().startswith("| noise |")

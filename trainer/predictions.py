@@ -160,6 +160,49 @@ def topology(pred: dict[str, np.ndarray]):
     return HandTopology(pred["hand_faces"], pred["hand_parts"], pred.get("hand_rest_verts"))
 
 
+REST_FROM_FILE, REST_FROM_FIRST_ROW = "the file", "the first row"
+
+
+def known_hand(pred: dict, mano_dir=None):
+    """The hand model of the file's mesh when the project knows it, else None: the procedural hand when
+    its faces and parts are the file's; MANO (from ``mano_dir``) when the file names it (``hand_model``)
+    or when ``mano_dir`` is given and MANO's faces and parts are the file's."""
+    from .hand import load_hand
+
+    name = str(pred["hand_model"]) if "hand_model" in pred else None
+    same = lambda h: (h.n_verts == len(pred["hand_parts"]) and np.array_equal(h.faces.numpy(), pred["hand_faces"])  # noqa: E731
+                      and np.array_equal(h.parts.numpy(), pred["hand_parts"]))
+    if name in (None, "procedural"):
+        h = load_hand("procedural")
+        if same(h):
+            return h
+    if mano_dir is not None and (name is None or name.startswith("mano")):
+        side = "left" if name is not None and name.endswith("left") else "right"
+        h = load_hand("mano", mano_dir, side=side)
+        if same(h):
+            return h
+    return None
+
+
+def with_rest_pose(pred: dict, mano_dir=None) -> tuple[dict, str]:
+    """(``pred`` with ``hand_rest_verts``, where that pose came from): the file's own; else the rest pose of
+    the hand model of its mesh where the project knows it (:func:`known_hand`: the procedural hand, MANO
+    with ``mano_dir``); else the first row's vertices (every row is finite once checked). The fast
+    profile compiles the hand's rigid parts from that pose."""
+    if "hand_rest_verts" in pred:
+        return pred, REST_FROM_FILE
+    out = dict(pred)
+    hand = known_hand(pred, mano_dir)
+    if hand is not None:
+        import torch
+
+        with torch.no_grad():
+            out["hand_rest_verts"] = hand.rest().verts[0].double().numpy()
+        return out, f"the {hand.name} hand's rest pose"
+    out["hand_rest_verts"] = np.asarray(pred["hand_verts"][0], np.float64)
+    return out, REST_FROM_FIRST_ROW
+
+
 def data_kind(pred: dict) -> str | None:
     """The data set kind a predictions file names (``data_kind``), or None."""
     return str(pred["data_kind"]) if "data_kind" in pred else None

@@ -23,7 +23,7 @@ from .common import (
 
 
 def register(sub) -> None:
-    from ..refine.options import MOVES, SearchOptions
+    from ..refine.options import MOVES, STARTS, SearchOptions
 
     d = SearchOptions()
     p = add_parser(sub, "refine", "make predictions more stable by searching their poses through the simulator",
@@ -37,9 +37,16 @@ def register(sub) -> None:
     p.add_argument("--out", required=True, metavar="REFINED.npz", help="where the refined predictions go")
     p.add_argument("--report", metavar="FILE.csv", default=None,
                    help="the per-sample report (default: REFINED.csv beside --out); the summary goes to FILE.json")
-    add_transport_args(p)
+    add_transport_args(p, required=False)
     p.add_argument("--budget", type=int, default=d.budget, metavar="N",
-                   help="simulations per sample in all, both profiles: the input's score, the search's, the finalists'")
+                   help="simulations per sample in all, both profiles: the input's score, the search's, the finalists'; "
+                        "0: DeepSim's descent alone (with --surrogate; no workers needed: with them, the input and the "
+                        "answer are scored)")
+    p.add_argument("--start", choices=STARTS, default=None,
+                   help="where the search starts: the input, or DeepSim's answer (its descent first; with --surrogate) "
+                        "(default: deepsim at --budget 0, else input)")
+    p.add_argument("--descent-steps", type=int, default=d.descent_steps, metavar="K",
+                   help="DeepSim's descent: gradient steps per sample")
     p.add_argument("--moves", choices=MOVES, default=None,
                    help="what the search may move: the object, the hand's root, each finger's curl (through the hand "
                         f"model) (default: {d.moves})")
@@ -66,8 +73,9 @@ def register(sub) -> None:
     p.add_argument("--lever", type=float, default=d.lever_m, metavar="M",
                    help="a turn costs as the arc it sweeps at this radius (m)")
     p.add_argument("--profile", default="auto", choices=["auto", *profile_names()],
-                   help=f"the profile driving the search (auto: {d.profile} when the file has 'hand_rest_verts', "
-                        "which its rigid parts are compiled from, else deepsimho-v1)")
+                   help=f"the profile driving the search (auto: the surrogate's, else {d.profile}; its rigid parts "
+                        "come from 'hand_rest_verts', else the hand model's rest pose where the mesh is one the "
+                        "project knows, else the first row)")
     p.add_argument("--score-profile", default=d.score_profile, choices=profile_names(),
                    help="the profile that scores the input and the answer")
     p.add_argument("--seed", type=int, default=d.seed, help="the candidates' seed (each row draws its own)")
@@ -97,48 +105,54 @@ def _options(args, profile: str):
         return SearchOptions(budget=args.budget, moves=_moves(args), rounds=args.rounds, elite=args.elite,
                              finalists=args.finalists, proximity_weight=args.proximity_weight,
                              finger_weight=args.finger_weight, lever_m=args.lever, screen=args.screen, profile=profile,
-                             score_profile=args.score_profile, seed=args.seed)
+                             score_profile=args.score_profile, seed=args.seed, start=args.start,
+                             descent_steps=args.descent_steps)
     except ValueError as exc:
         raise CliError(str(exc).replace("search: ", "--")) from None
 
 
-def _driving_profile(args, pred) -> str:
-    """The profile driving the search (``auto`` resolved), after checking that the file has the rest pose
-    any rigid-part profile of the two needs."""
-    from protocol import DEFAULT_PROFILE_NAME
-
-    from ..refine.options import SearchOptions
-    from ..refine.search import needs_rest_pose
-
-    has_rest = "hand_rest_verts" in pred
-    profile = args.profile
-    if profile == "auto":
-        profile = SearchOptions.profile if has_rest else DEFAULT_PROFILE_NAME
-    for name, flag in ((profile, "--profile"), (args.score_profile, "--score-profile")):
-        if needs_rest_pose(name) and not has_rest:
-            raise CliError(f"{flag} {name} compiles the hand's rigid parts from its rest pose: {args.predictions} has "
-                           "no 'hand_rest_verts' (V, 3); add it, or choose deepsimho-v1")
-    return profile
-
-
-def _hand_and_surrogate(args, pred, opts):
-    """The hand model finger moves go through (None without them) and the surrogate (None without one),
-    each checked against the predictions before any worker starts."""
-    from ..predictions import topology
-    from ..refine.run import hand_for_fingers
+def _surrogate(args):
+    """The surrogate (None without --surrogate), loaded before the profile is chosen: ``auto`` drives with
+    its profile."""
+    if not args.surrogate:
+        return None
     from ..deepsim.surrogates import SurrogateError, load_surrogate
 
-    hand = surrogate = None
+    try:
+        return load_surrogate(args.surrogate)
+    except SurrogateError as exc:
+        raise CliError(str(exc).splitlines()[0]) from None
+
+
+def _driving_profile(args, surrogate) -> str:
+    """The profile driving the search, ``auto`` resolved: the surrogate's, else the fast profile (every
+    file has a rest pose for its rigid parts once :func:`trainer.predictions.with_rest_pose` has run)."""
+    from ..refine.options import SearchOptions
+
+    if args.profile != "auto":
+        return args.profile
+    return surrogate.profile if surrogate is not None else SearchOptions.profile
+
+
+def _hand_and_screen(args, pred, opts, surrogate):
+    """The hand model finger moves go through (None without them), after checking the surrogate against
+    the predictions' hand and the driving profile (its template's points found on another mesh), before
+    any worker starts."""
+    from ..predictions import topology
+    from ..refine.run import hand_for_fingers
+    from ..deepsim.surrogates import SurrogateError
+
+    hand = None
     try:
         if opts.layout.fingers:
             hand = hand_for_fingers(pred, None, args.mano_dir)
-        if args.surrogate:
-            surrogate = load_surrogate(args.surrogate)
+        if surrogate is not None:
             topo = topology(pred)
             surrogate.check(topo.faces, topo.parts, opts.profile)
+            surrogate.hand_points(topo)
     except (SurrogateError, ValueError, FileNotFoundError) as exc:
         raise CliError(str(exc).splitlines()[0]) from None
-    return hand, surrogate
+    return hand
 
 
 def _outputs(args) -> tuple[Path, Path, Path]:
@@ -159,12 +173,18 @@ def run(args) -> int:
     from tqdm import tqdm
 
     from ..labels.pool import PoolError
-    from ..predictions import PredictionsError, data_kind, load_predictions, object_table
+    from ..predictions import PredictionsError, data_kind, load_predictions, object_table, with_rest_pose
     from ..refine.options import SearchOptions
     from ..refine.run import format_summary, refine_predictions, save_refined
 
     check_transport(args)
-    _options(args, SearchOptions.profile)  # the options' own checks first, before reading anything
+    first = _options(args, SearchOptions.profile)  # the options' own checks first, before reading anything
+    pooled = bool(args.connect or args.local_workers)
+    if first.budget > 0 and not pooled:
+        raise CliError(f"--budget {first.budget} simulates: give --local-workers N or --connect ENDPOINT "
+                       "(--budget 0 --surrogate default needs neither)")
+    if first.starts_from == "deepsim" and not args.surrogate:
+        raise CliError("DeepSim's descent (--budget 0 or --start deepsim) needs --surrogate (default: the one that ships)")
     out, report_csv, report_json = _outputs(args)
     try:
         pred = load_predictions(args.predictions)
@@ -176,29 +196,44 @@ def run(args) -> int:
         table = object_table(pred, ycb_root, args.predictions)
     except PredictionsError as exc:
         raise CliError(str(exc)) from None
-    opts = _options(args, _driving_profile(args, pred))
-    hand, surrogate = _hand_and_surrogate(args, pred, opts)
+    try:
+        full, _ = with_rest_pose(pred, args.mano_dir)  # the checks below see the rest pose the run derives
+    except (FileNotFoundError, ValueError) as exc:
+        raise CliError(str(exc).splitlines()[0]) from None
+    surrogate = _surrogate(args)
+    opts = _options(args, _driving_profile(args, surrogate))
+    hand = _hand_and_screen(args, full, opts, surrogate)
     n = len(pred["obj_name"])
     t0 = time.perf_counter()
-    with open_pool(args) as pool:
-        labels = pool
-        if args.label_cache:
-            from ..labels.cache import CachedLabeller, LabelCache
 
-            labels = CachedLabeller(pool, LabelCache(args.label_cache))
-        if args.local_workers:  # spread the work over all of them, not over the first one up
-            pool.wait_for_workers(args.local_workers, 60)
-        with tqdm(total=n * opts.budget, unit="sim", desc="refine", file=sys.stderr, disable=args.quiet or None) as bar:
+    def refined(labels, sims: int):
+        with tqdm(total=n * sims, unit="sim", desc="refine", file=sys.stderr,
+                  disable=args.quiet or not sims or None) as bar:
             try:
-                result = refine_predictions(pred, labels, table, opts, progress=bar.update, surrogate=surrogate,
-                                            hand=hand)
+                return refine_predictions(pred, labels, table, opts, progress=bar.update, surrogate=surrogate,
+                                          hand=hand, mano_dir=args.mano_dir)
             except PoolError as exc:
                 raise CliError(str(exc)) from None
+
+    code = 0
+    if not pooled:  # DeepSim alone, nothing simulated
+        result = refined(None, 0)
         summary = result.summary
-        summary["workers"] = pool.stats()["workers"]
-        code = audit_verdict(pool, args.quiet)
-        if result.summary.get("unrepaired"):
-            code = EXIT_UNREPAIRED
+    else:
+        with open_pool(args) as pool:
+            labels = pool
+            if args.label_cache:
+                from ..labels.cache import CachedLabeller, LabelCache
+
+                labels = CachedLabeller(pool, LabelCache(args.label_cache))
+            if args.local_workers:  # spread the work over all of them, not over the first one up
+                pool.wait_for_workers(args.local_workers, 60)
+            result = refined(labels, opts.budget or 2)
+            summary = result.summary
+            summary["workers"] = pool.stats()["workers"]
+            code = audit_verdict(pool, args.quiet)
+            if result.summary.get("unrepaired"):
+                code = EXIT_UNREPAIRED
     summary["wall_s"] = time.perf_counter() - t0
     save_refined(result, out, report_csv, report_json)
     print(format_summary(summary))

@@ -132,6 +132,14 @@ class Articulation:
         return dv, dj
 
 
+    def displacement_torch(self, i: np.ndarray, curl: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`displacement` differentiable in ``curl`` (K, 5) float64: (K, V, 3) and (K, 21, 3) float64."""
+        out = self.hand(self.curled(i, curl).float(), torch.as_tensor(self.betas[i], dtype=torch.float32),
+                        torch.as_tensor(self.trans[i], dtype=torch.float32))
+        bv, bj = self.base()
+        return out.verts.double() - torch.as_tensor(bv[i]), out.joints.double() - torch.as_tensor(bj[i])
+
+
 def articulation_of(pred: dict, hand) -> Articulation:
     """The rows' articulation: from the PREDICTIONS file's ``hand_pose``/``hand_betas``/``hand_trans``, or
     fitted to its ``hand_verts``."""

@@ -19,6 +19,7 @@ UNSTABLE_COST_CM = 2.0  # screen_by="stable": what a candidate predicted unstabl
 ONE_ROUND_BELOW = 128  # object moves: driving simulations under which the search is one round (docs/refine.md)
 HAND_ROUNDS_FROM = 48  # moves of the hand: rounds from this many driving simulations (lost at 27, won at 59)
 HAND_ROUND_SIMS = 30  # moves of the hand: about this many driving simulations a round, 2 to 4 rounds
+STARTS = ("input", "deepsim")  # where the search starts: the input, or DeepSim's answer (trainer/refine/descent.py)
 
 
 @dataclass(frozen=True)
@@ -47,7 +48,7 @@ class Layout:
 class SearchOptions:
     """How the search runs (docs/refine.md). Lengths in metres, angles in radians."""
 
-    budget: int = 128  # simulations per sample in all: the input's score, the search's, the finalists'
+    budget: int = 128  # simulations per sample in all: the input's score, the search's, the finalists'; 0: DeepSim alone
     moves: str = "object"  # one of MOVES
     rounds: int | None = None  # None: the rule of n_rounds
     elite: int | None = None  # candidates the next round's mean and spread come from (None: 3/16 of a round's, >= 2)
@@ -66,6 +67,9 @@ class SearchOptions:
     profile: str = "deepsimho-v1-fast"  # drives the search
     score_profile: str = "deepsimho-v1"  # scores the input and the answer
     seed: int = 0
+    start: str | None = None  # one of STARTS; None: "deepsim" at a budget of 0, else "input"
+    descent_steps: int = 40  # DeepSim's descent (start="deepsim"): Adam steps per sample
+    descent_lr: float = 0.15  # its step, in units of the first round's spread
     chunk: int = 32  # rows searched together: each round's candidates of a chunk go out in one submission
     parallel_chunks: int = 2  # chunks in flight, so that the workers do not wait at the end of a round
 
@@ -73,13 +77,23 @@ class SearchOptions:
         Layout.of(self.moves)
         if self.screen_by not in SCREEN_BY:
             raise ValueError(f"search: screen_by must be one of {', '.join(SCREEN_BY)}, got {self.screen_by!r}")
-        for name in ("budget", "chunk", "parallel_chunks", "screen"):
+        if self.start is not None and self.start not in STARTS:
+            raise ValueError(f"search: start must be one of {', '.join(STARTS)}, got {self.start!r}")
+        if self.budget < 0:
+            raise ValueError(f"search: budget must be at least 0 (0: DeepSim alone), got {self.budget}")
+        if self.budget == 0 and self.start == "input":
+            raise ValueError("search: a budget of 0 simulations is DeepSim's descent alone: it starts from DeepSim")
+        for name in ("chunk", "parallel_chunks", "screen", "descent_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"search: {name} must be at least 1, got {getattr(self, name)}")
         for name in ("rounds", "finalists", "elite"):
             if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise ValueError(f"search: {name} must be at least 1, got {getattr(self, name)}")
-        if self.drive < self.n_rounds:
+        if not (np.isfinite(self.descent_lr) and self.descent_lr > 0):
+            raise ValueError(f"search: descent_lr must be a finite number > 0, got {self.descent_lr}")
+        if self.budget == 0:
+            pass  # no search: nothing below applies
+        elif self.drive < self.n_rounds:
             raise ValueError(f"search: a budget of {self.budget} simulations cannot fill {self.n_rounds} round(s) "
                              f"beside the input's score and {self.n_finalists} finalists")
         if self.n_rounds > 1 and self.n_elite >= min(self.round_sizes):
@@ -98,13 +112,20 @@ class SearchOptions:
         return Layout.of(self.moves)
 
     @property
+    def starts_from(self) -> str:
+        """Where the search starts (``start`` resolved): DeepSim's answer at a budget of 0, else the input."""
+        return self.start or ("deepsim" if self.budget == 0 else "input")
+
+    @property
     def n_finalists(self) -> int:
+        if self.budget == 0:
+            return 0
         return self.finalists if self.finalists is not None else (4 if self.budget >= SMALL_BUDGET else 2)
 
     @property
     def drive(self) -> int:
         """Simulations per sample under the driving profile."""
-        return self.budget - 1 - self.n_finalists
+        return max(0, self.budget - 1 - self.n_finalists)
 
     @property
     def n_rounds(self) -> int:
@@ -113,6 +134,8 @@ class SearchOptions:
         narrow it lost at 16 to 64), else up to 4 of at least 16. Moving the hand's root or fingers too
         (11 to 17 values), one round below HAND_ROUNDS_FROM, else 2 to 4 rounds of about HAND_ROUND_SIMS:
         there the later rounds find what one round's random spread in many dimensions misses."""
+        if self.budget == 0:
+            return 0
         if self.rounds is not None:
             return self.rounds
         lay = self.layout
@@ -122,12 +145,16 @@ class SearchOptions:
 
     @property
     def round_sizes(self) -> list[int]:
+        if self.budget == 0:
+            return []
         r = max(1, self.n_rounds)
         return [self.drive // r + (1 if k < self.drive % r else 0) for k in range(r)]
 
     @property
     def n_elite(self) -> int:
-        return self.elite if self.elite is not None else max(2, round(3 * min(self.round_sizes) / 16))
+        if self.elite is not None or not self.round_sizes:
+            return self.elite or 0
+        return max(2, round(3 * min(self.round_sizes) / 16))
 
     @property
     def dims(self) -> int:

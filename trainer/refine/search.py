@@ -200,26 +200,31 @@ class Screen:
     seconds: float = 0.0
     _lock: object = field(default_factory=threading.Lock)
 
+    def count(self, scored: int, seconds: float) -> None:
+        with self._lock:
+            self.scored += scored
+            self.seconds += seconds
+
     def score(self, i: np.ndarray, m: Moved, by: str = "sd") -> tuple[np.ndarray, np.ndarray]:
         """(the SD head's prediction, the guess the candidates are ranked by), cm, of each moved row: the
         guess is the SD head's, or with ``by="stable"`` UNSTABLE_COST_CM times the class head's probability
         of "unstable"."""
         t0 = time.perf_counter()
         sd, logit = self.surrogate.predict(self.features, m.verts, m.root, m.obj_rot, m.obj_trans, self.obj_index[i])
-        with self._lock:
-            self.scored += len(i)
-            self.seconds += time.perf_counter() - t0
+        self.count(len(i), time.perf_counter() - t0)
         sd = np.minimum(sd / CM, self.cap_cm)
         return sd, (UNSTABLE_COST_CM / (1.0 + np.exp(np.clip(logit, -50, 50))) if by == "stable" else sd)
 
 
 def cem(sim: Simulator, rows_idx: np.ndarray, opts: SearchOptions, screen: Screen | None = None,
-        sizes: list[int] | None = None, include_input: bool = False) -> dict:
+        sizes: list[int] | None = None, include_input: bool = False, start: np.ndarray | None = None) -> dict:
     """The cross-entropy search of the rows ``rows_idx`` under the driving profile alone, in rounds of
     ``sizes`` simulations per row (default: the options' round sizes). With a ``screen``, each round draws
     ``opts.screen`` candidates (at least the round's size), the surrogate scores them (predicted SD + the
     proximity cost) and only the best are simulated; the simulated costs alone steer the next round.
-    ``include_input``: the first candidate of the first round is the input itself. Returns the best moves
+    ``include_input``: the first candidate of the first round is the input itself. ``start`` (n, dims): the
+    first round's mean (default: the input), and, unless ``include_input``, its first candidate, always
+    simulated (DeepSim's answer, trainer/refine/descent.py). Returns the best moves
     ``d`` and their stable flags (``drive_stable``), the input's own cost when simulated
     (``drive_input_cost``, cm, else NaN), the ``finalists`` best simulated candidates (``top_d``,
     ``top_stable``), and, with a screen, what it predicted for the candidates simulated (``screen_sd_cm``,
@@ -228,7 +233,8 @@ def cem(sim: Simulator, rows_idx: np.ndarray, opts: SearchOptions, screen: Scree
     sizes = sizes or opts.round_sizes
     n, dims = len(rows_idx), opts.dims
     gens = [np.random.default_rng([opts.seed, int(r), 1]) for r in rows_idx]
-    mu, sigma = np.zeros((n, dims)), np.tile(opts.sigma0(), (n, 1))
+    mu, sigma = (np.zeros((n, dims)) if start is None else np.array(start, np.float64)), np.tile(opts.sigma0(), (n, 1))
+    first = include_input or start is not None  # the first candidate of the first round is given, not drawn
     floor = 0.02 * opts.sigma0()  # the spread never collapses below 2% of the first round's
     best_d, best_cost = np.zeros((n, dims)), np.full(n, np.inf)
     best_stable, input_cost = np.zeros(n, bool), np.full(n, np.nan)
@@ -236,15 +242,15 @@ def cem(sim: Simulator, rows_idx: np.ndarray, opts: SearchOptions, screen: Scree
     for rnd, k in enumerate(sizes):
         m, spread = (max(opts.screen, k), opts.screen_spread) if screen is not None else (k, 1.0)
         cand = mu[:, None] + spread * sigma[:, None] * np.stack([g.standard_normal((m, dims)) for g in gens])
-        if rnd == 0 and include_input:
-            cand[:, 0] = 0.0  # the input itself
+        if rnd == 0 and first:
+            cand[:, 0] = 0.0 if include_input else mu  # the input itself, or the start
         if screen is not None:
             flat = np.repeat(rows_idx, m)
             mv = sim.rows.move(flat, cand.reshape(n * m, dims), lay)
             guess_sd, guess = (x.reshape(n, m) for x in screen.score(flat, mv, opts.screen_by))
             guess = guess + proximity_cm(cand.reshape(n * m, dims), opts, mv.fingers_sq_cm2).reshape(n, m)
-            if rnd == 0 and include_input:
-                guess[:, 0] = -np.inf  # the input is always simulated
+            if rnd == 0 and first:
+                guess[:, 0] = -np.inf  # the input (or the start) is always simulated
             pick = np.argsort(guess, 1, kind="stable")[:, :k]
             cand = np.take_along_axis(cand, pick[..., None], 1)
             predicted.append(np.take_along_axis(guess_sd, pick, 1).reshape(-1))
@@ -283,14 +289,15 @@ def cem(sim: Simulator, rows_idx: np.ndarray, opts: SearchOptions, screen: Scree
 
 
 def search(labels, rows: Rows, topology: HandTopology, opts: SearchOptions, progress=None,
-           screen: Screen | None = None) -> dict:
+           screen: Screen | None = None, start: np.ndarray | None = None) -> dict:
     """The search of every row (see the module docstring): per-row arrays of the answer's move ``d``
-    (N, layout.dims), its scores under both profiles, and the simulations spent."""
+    (N, layout.dims), its scores under both profiles, and the simulations spent. ``start`` (N, dims): where
+    each row's search starts (default: the input; see :func:`cem`)."""
     n, lay = len(rows.verts), opts.layout
     sim = Simulator(labels, rows, topology, progress)
     chunks = [np.arange(a, min(a + opts.chunk, n)) for a in range(0, n, opts.chunk)]
     with ThreadPoolExecutor(opts.parallel_chunks) as ex:
-        parts = list(ex.map(lambda c: cem(sim, c, opts, screen), chunks))
+        parts = list(ex.map(lambda c: cem(sim, c, opts, screen, start=None if start is None else start[c]), chunks))
     cat = lambda k: np.concatenate([p[k] for p in parts])  # noqa: E731
     top_d, top_stable = cat("top_d"), cat("top_stable")
     # the scoring profile: the input and the finalists, in one submission (the pool spreads it); the

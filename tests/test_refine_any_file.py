@@ -1,0 +1,199 @@
+"""Refinement for every estimator's output: a PREDICTIONS file of the required keys only, a mesh the project
+does not know, DeepSim alone with no simulator, the tensor API and its example, and the README's refine
+lines run as printed."""
+
+import copy
+import json
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from helpers import run_trainer
+
+from trainer.deepsim import bank as bk
+from trainer.deepsim.noise import Noise
+from trainer.hand import load_hand
+from trainer.hand.remesh import remeshed_hand
+from trainer.labels.configs import grasp_arrays
+from trainer.predictions import REQUIRED, REST_FROM_FIRST_ROW, check_predictions, object_table, with_rest_pose
+from trainer.refine import SearchOptions, refine, refine_predictions
+
+ROOT = Path(__file__).resolve().parents[1]
+OBJECTS = ["061_foam_brick", "005_tomato_soup_can", "025_mug"]
+N = 10
+pytestmark = pytest.mark.timeout(600)
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return load_hand("procedural")
+
+
+@pytest.fixture(scope="module")
+def full(hand):
+    """N noisy synthetic grasps (the refinement benchmark's noise) as a PREDICTIONS dict with every key."""
+    from trainer.data.synth import SynthGenerator
+
+    gen = SynthGenerator(copy.deepcopy(hand), OBJECTS, 13, image_size=64)
+    g = grasp_arrays(gen, range(N), sorted(OBJECTS))
+    cfg, *_ = bk.chunk_configs(hand, g, bk.BankSpec(noisy=1, noisy_wide=0, perturbed=0), Noise(), 13, 0)
+    noisy = cfg.select(slice(N, None))
+    with torch.no_grad():
+        out = hand(noisy.rot, noisy.betas, noisy.trans)
+    return dict(hand_verts=out.verts.double().numpy(), joints3d=out.joints.double().numpy(),
+                hand_faces=hand.faces.numpy(), hand_parts=hand.parts.numpy(),
+                obj_name=np.array(sorted(OBJECTS))[noisy.obj_index.numpy()], obj_rot=noisy.obj_rot.double().numpy(),
+                obj_trans=noisy.obj_trans.double().numpy(), pose=noisy.rot, betas=noisy.betas, trans=noisy.trans)
+
+
+@pytest.fixture(scope="module")
+def required(full, tmp_path_factory):
+    """The same predictions with the required keys only (no joints, no rest pose, no articulation), and
+    the file."""
+    pred = {k: full[k] for k in REQUIRED}
+    path = tmp_path_factory.mktemp("required") / "PREDICTIONS.npz"
+    np.savez(path, **pred)
+    return check_predictions(pred), path
+
+
+def _run(capsys, *args):
+    p = run_trainer(capsys, *args)
+    return p.returncode, p.stdout, p.stderr
+
+
+def _summary(path: Path) -> dict:
+    return json.loads(path.with_suffix(".json").read_text())
+
+
+def test_a_file_of_required_keys_gets_the_rest_pose_of_the_hand_it_is(required, hand):
+    pred, _ = required
+    done, where = with_rest_pose(pred)
+    np.testing.assert_allclose(done["hand_rest_verts"], hand.topology().rest_verts)
+    assert "procedural" in where and "hand_rest_verts" not in pred  # the caller's dict untouched
+    other = dict(pred, hand_parts=np.roll(pred["hand_parts"], 1))  # a mesh the project does not know
+    done, where = with_rest_pose(other)
+    assert where == REST_FROM_FIRST_ROW and np.array_equal(done["hand_rest_verts"], pred["hand_verts"][0])
+
+
+def test_the_readme_refine_lines_run_as_printed_on_a_file_of_required_keys(required, tmp_path, capsys, monkeypatch):
+    """Every ``trainer refine`` line of the README's code blocks, with its own file names, in a folder
+    that holds a PREDICTIONS.npz of the required keys only."""
+    _, path = required
+    text = (ROOT / "README.md").read_text()
+    blocks = re.findall(r"```(?:bash|sh)\n(.*?)```", text, re.S)  # command lines; the synopsis is ```text
+    lines = [line.split("#")[0].strip() for b in blocks for line in b.splitlines() if line.startswith("trainer refine ")]
+    assert lines, "the README prints no trainer refine line"
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "PREDICTIONS.npz").write_bytes(path.read_bytes())
+    for line in lines:
+        args = shlex.split(line)[1:]
+        assert "PREDICTIONS.npz" in args, line
+        code, out, err = _run(capsys, *args, "--quiet")
+        assert code == 0, (line, err)
+        outp = Path(args[args.index("--out") + 1])
+        assert outp.is_file() and _summary(outp)["n"] == N, line
+
+
+def test_deepsim_alone_needs_no_simulator_and_says_sr_was_not_simulated(required, tmp_path, capsys):
+    pred, path = required
+    out = tmp_path / "r.npz"
+    code, stdout, err = _run(capsys, "refine", str(path), "--out", str(out), "--procedural-objects", "--budget", "0", "--surrogate",
+                                    "default", "--moves", "object+root", "--quiet")
+    assert code == 0, err
+    assert "SR not simulated" in stdout
+    s = _summary(out)
+    assert s["simulated"] is False and s["SR_after_pct"] is None and s["simulations_per_sample"] == 0
+    assert s["predicted_SD_after_cm"] < s["predicted_SD_before_cm"]
+    assert s["rest_pose"] == "the procedural hand's rest pose"
+    r = np.load(out)
+    # the predicted cost never rises (the input is the first point the descent sees), and it moved something
+    assert (r["refine_cost_after_cm"] <= r["refine_cost_before_cm"] + 1e-9).all()
+    assert (r["refine_cost_after_cm"] < r["refine_cost_before_cm"] - 0.05).sum() >= N // 2
+    assert np.abs(r["obj_trans"] - pred["obj_trans"]).max() > 1e-4
+    assert set(r.files) >= set(pred) and "hand_rest_verts" not in r.files  # the input's keys, nothing derived
+
+
+def test_deepsim_alone_with_workers_scores_its_output_and_evaluate_agrees(required, tmp_path, capsys):
+    """With workers the input and DeepSim's answer are simulated, the input kept where the answer scores
+    worse: checked against an independent scoring of the written file by ``trainer evaluate``."""
+    pred, path = required
+    out = tmp_path / "r.npz"
+    code, stdout, err = _run(capsys, "refine", str(path), "--out", str(out), "--procedural-objects", "--budget", "0", "--surrogate",
+                                    "default", "--moves", "object+root", "--local-workers", "2", "--quiet")
+    assert code == 0, err
+    s = _summary(out)
+    assert s["simulated"] and s["simulations_per_sample"] == 2 and s["lost"] == 0
+    r = np.load(out)
+    assert (r["refine_cost_after_cm"] <= r["refine_cost_before_cm"] + 1e-9).all()
+    metrics = tmp_path / "m.json"
+    code, _, err = _run(capsys, "evaluate", "--predictions", str(out), "--procedural-objects", "--local-workers", "2", "--json",
+                               str(metrics))
+    assert code == 0, err
+    assert json.loads(metrics.read_text())["r"]["SR_pct"] == pytest.approx(s["SR_after_pct"])
+
+
+def test_what_cannot_run_is_one_line_and_exit_2(required, tmp_path, capsys, hand):
+    pred, path = required
+    base = ["refine", str(path), "--out", str(tmp_path / "r.npz"), "--procedural-objects"]
+    bad_parts = dict(pred, hand_parts=np.where(pred["hand_parts"] == 15, 14, pred["hand_parts"]))
+    np.savez(tmp_path / "parts.npz", **bad_parts)
+    for args, msg in ((base + ["--budget", "16", "--surrogate", "default"], "--local-workers"),
+                      (base + ["--budget", "0"], "needs --surrogate"),
+                      (["refine", str(tmp_path / "parts.npz"), "--out", str(tmp_path / "r.npz"), "--budget", "0", "--procedural-objects",
+                        "--surrogate", "default"], "parts")):
+        code, _, err = _run(capsys, *args)
+        lines = [ln for ln in err.strip().splitlines() if not ln.startswith("warning:")]  # the look-alikes' warning
+        assert code == 2 and len(lines) == 1 and msg in lines[0], (args, err)
+    assert not (tmp_path / "r.npz").exists()
+
+
+def test_a_mesh_the_project_does_not_know_is_refined_with_the_default_surrogate(full, hand, tmp_path, capsys):
+    """A remeshed hand (four times the vertices, another face list and order), required keys only: its rest
+    pose from the first row, the default surrogate reading it through the template's points, searched."""
+    rhand = remeshed_hand(hand)
+    with torch.no_grad():
+        v = rhand(full["pose"], full["betas"], full["trans"]).verts.double().numpy()
+    topo = rhand.topology()
+    pred = dict(hand_verts=v, hand_faces=topo.faces, hand_parts=topo.parts,
+                **{k: full[k] for k in ("obj_name", "obj_rot", "obj_trans")})
+    np.savez(tmp_path / "remeshed.npz", **pred)
+    out = tmp_path / "r.npz"
+    code, _, err = _run(capsys, "refine", str(tmp_path / "remeshed.npz"), "--out", str(out), "--procedural-objects", "--budget", "8",
+                               "--surrogate", "default", "--local-workers", "2", "--quiet")
+    assert code == 0, err
+    s = _summary(out)
+    assert s["rest_pose"] == REST_FROM_FIRST_ROW and s["options"]["profile"] == "deepsimho-v1-fast"
+    assert s["surrogate"]["screened_per_sample"] >= 128 and s["lost"] == 0
+    assert np.load(out)["hand_verts"].shape == v.shape
+
+
+def test_the_tensor_function_is_the_one_under_the_file(required, hand):
+    """``refine`` on tensors and ``refine_predictions`` on the same rows give the same answer (DeepSim
+    alone: no simulator), in the caller's dtype and device."""
+    pred, _ = required
+    table = object_table(pred, None)
+    names = list(table.names)
+    idx = torch.tensor([names.index(n) for n in pred["obj_name"]])
+    t = lambda a: torch.tensor(a, dtype=torch.float32)  # noqa: E731
+    out = refine(t(pred["hand_verts"]), t(pred["obj_rot"]), t(pred["obj_trans"]), names, hand=hand, obj_index=idx,
+                 budget=0, moves="object+root")
+    assert out.obj_trans.dtype == torch.float32 and out.hand_verts.shape == (N, hand.n_verts, 3)
+    ref = refine_predictions(pred, None, table, SearchOptions(budget=0, moves="object+root", profile="deepsimho-v1-fast"),
+                             surrogate="default")
+    np.testing.assert_allclose(out.obj_trans.numpy(), ref.predictions["obj_trans"], atol=2e-4)
+    np.testing.assert_allclose(out.report["predicted_sd_after_m"], ref.report["predicted_sd_after_m"], atol=2e-4)
+    with pytest.raises(ValueError, match="label service"):
+        refine(t(pred["hand_verts"]), t(pred["obj_rot"]), t(pred["obj_trans"]), names, hand=hand, obj_index=idx,
+               budget=16)
+
+
+def test_the_tensor_example_runs():
+    r = subprocess.run([sys.executable, str(ROOT / "examples" / "refine_tensors.py"), "--grasps", "4", "--budget", "8"],
+                       capture_output=True, text=True, timeout=400, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "DeepSim alone: predicted SD" in r.stdout and "with the simulator: SR" in r.stdout
