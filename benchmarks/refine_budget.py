@@ -40,16 +40,18 @@ import trainer  # noqa: E402,F401  (sets MUJOCO_GL before MuJoCo loads)
 from protocol import get_profile  # noqa: E402
 from trainer.batches import ObjectTable  # noqa: E402
 from trainer.data.synth import DEFAULT_OBJECTS  # noqa: E402
-from trainer.evaluate import accuracy_metrics  # noqa: E402
+from trainer.evaluate import accuracy_metrics, simulate  # noqa: E402
 from trainer.hand import load_hand  # noqa: E402
 from trainer.labels.cache import CachedLabeller, LabelCache  # noqa: E402
 from trainer.labels.pool import PoolOptions, SimPool  # noqa: E402
 from trainer.labels import configs as rc  # noqa: E402
 from benchmarks.refinement import experiment as rx  # noqa: E402
 from trainer.deepsim.noise import Noise, calibrate  # noqa: E402
+from trainer.predictions import topology, with_rest_pose  # noqa: E402
 from trainer.refine import SearchOptions, refine_predictions  # noqa: E402
+from trainer.labels.jobs import stable_flags  # noqa: E402
 
-KEYS = ("moves", "surrogate", "sims_per_sample", "n", "SR_before_pct", "SR_after_pct", "MJE_before_cm", "MJE_after_cm",
+KEYS = ("moves", "surrogate", "start", "sims_per_sample", "n", "SR_before_pct", "SR_after_pct", "MJE_before_cm", "MJE_after_cm",
         "SMCE_before_cm", "SMCE_after_cm", "gained", "lost", "s_per_sample")
 
 
@@ -58,15 +60,15 @@ def aggregate(runs: list[dict]) -> list[dict]:
     summed, the gain's spread over draws."""
     groups: dict[tuple, list[dict]] = {}
     for r in runs:
-        groups.setdefault((r["noise_scale"], r["moves"], r["surrogate"], r["sims_per_sample"]), []).append(r)
+        groups.setdefault((r["noise_scale"], r["moves"], r["surrogate"], start_of(r), r["sims_per_sample"]), []).append(r)
     rows = []
-    for (scale, moves, sur, sims), rs in sorted(groups.items(), key=lambda kv: (kv[0][0], MOVE_ORDER.index(kv[0][1])
-                                                                                if kv[0][1] in MOVE_ORDER else 9,
-                                                                                kv[0][2], kv[0][3])):
+    for (scale, moves, sur, start, sims), rs in sorted(groups.items(), key=lambda kv: (
+            kv[0][0], MOVE_ORDER.index(kv[0][1]) if kv[0][1] in MOVE_ORDER else 9, kv[0][2], kv[0][3], kv[0][4])):
         m = lambda k: float(np.mean([r[k] for r in rs]))  # noqa: E731
         gains = [r["SR_after_pct"] - r["SR_before_pct"] for r in rs]
-        rows.append({"noise_scale": scale, "moves": moves, "surrogate": sur, "sims_per_sample": sims, "draws": len(rs),
-                     "n": sum(r["n"] for r in rs), **{k: m(k) for k in KEYS[4:10]}, "gain_pts": float(np.mean(gains)),
+        rows.append({"noise_scale": scale, "moves": moves, "surrogate": sur, "start": start, "sims_per_sample": sims,
+                     "draws": len(rs),
+                     "n": sum(r["n"] for r in rs), **{k: m(k) for k in KEYS[5:11]}, "gain_pts": float(np.mean(gains)),
                      "gain_sd": float(np.std(gains, ddof=1)) if len(rs) > 1 else None,
                      "gained": sum(r["gained"] for r in rs), "lost": sum(r["lost"] for r in rs),
                      "s_per_sample": m("s_per_sample"), "core_s_per_sample": m("core_s_per_sample")})
@@ -76,14 +78,20 @@ def aggregate(runs: list[dict]) -> list[dict]:
 MOVE_ORDER = ("object", "object+root", "object+fingers", "object+root+fingers")
 
 
+def start_of(r: dict) -> str:
+    """Where a run's search started: "input", or "deepsim" (DeepSim's descent first; alone at 0 simulations).
+    Runs kept before the key existed started from the input."""
+    return r.get("start", "input")
+
+
 def table_md(rows: list[dict]) -> str:
-    head = ("| noise | moves | surrogate | sims/sample | draws x n | SR before | SR after | gain (pts) | gained / lost | "
+    head = ("| noise | moves | surrogate | start | sims/sample | draws x n | SR before | SR after | gain (pts) | gained / lost | "
             "MJE (cm) | SMCE (cm) | s/sample | core-s/sample |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         sd = f" (sd {r['gain_sd']:.1f})" if r["gain_sd"] is not None else ""
-        lines.append(f"| x{r['noise_scale']:g} | {r['moves']} | {'yes' if r['surrogate'] else 'no'} | {r['sims_per_sample']:.0f} "
-                     f"| {r['draws']} x {r['n'] // r['draws']} | {r['SR_before_pct']:.1f} | {r['SR_after_pct']:.1f} | "
+        lines.append(f"| x{r['noise_scale']:g} | {r['moves']} | {'yes' if r['surrogate'] else 'no'} | {r['start']} | "
+                     f"{r['sims_per_sample']:.0f} | {r['draws']} x {r['n'] // r['draws']} | {r['SR_before_pct']:.1f} | {r['SR_after_pct']:.1f} | "
                      f"{r['gain_pts']:+.1f}{sd} | {r['gained']} / {r['lost']} | {r['MJE_before_cm']:.3f} -> "
                      f"{r['MJE_after_cm']:.3f} | {r['SMCE_before_cm']:.3f} -> {r['SMCE_after_cm']:.3f} | "
                      f"{r['s_per_sample']:.3f} | {r['core_s_per_sample']:.3f} |")
@@ -98,21 +106,26 @@ def plot(rows: list[dict], path: Path) -> None:
 
     scales = sorted({r["noise_scale"] for r in rows})
     fig, axes = plt.subplots(1, len(scales), figsize=(7 * len(scales), 4.8), squeeze=False)
+    zero_x = 4  # where the runs of no simulation sit on the log axis
     for ax, scale in zip(axes[0], scales):
         for c, moves in enumerate(MOVE_ORDER):
-            for sur in (False, True):
-                rs = [r for r in rows if r["noise_scale"] == scale and r["moves"] == moves and r["surrogate"] == sur]
-                if not rs:
-                    continue
-                ax.plot([r["sims_per_sample"] for r in rs], [r["SR_after_pct"] for r in rs], "o-" if sur else "s--",
-                        color=f"C{c}", label=f"{moves}{', surrogate' if sur else ''}")
+            for sur, start in ((False, "input"), (True, "input"), (True, "deepsim")):
+                rs = [r for r in rows if r["noise_scale"] == scale and r["moves"] == moves and r["surrogate"] == sur
+                      and r["start"] == start and r["sims_per_sample"] > 0]
+                if rs:
+                    ax.plot([r["sims_per_sample"] for r in rs], [r["SR_after_pct"] for r in rs],
+                            {"input": "o-" if sur else "s--", "deepsim": "^:"}[start], color=f"C{c}",
+                            label=f"{moves}{', surrogate' if sur else ''}{', DeepSim first' if start == 'deepsim' else ''}")
+            zero = [r for r in rows if r["noise_scale"] == scale and r["moves"] == moves and r["sims_per_sample"] == 0]
+            if zero:
+                ax.plot([zero_x], [zero[0]["SR_after_pct"]], "*", ms=12, color=f"C{c}", label=f"{moves}, DeepSim alone")
         before = [r["SR_before_pct"] for r in rows if r["noise_scale"] == scale]
         if before:
             ax.axhline(np.mean(before), color="k", lw=1, ls=":", label="the input")
-        ax.set(xscale="log", xlabel="simulations per sample (both profiles)", ylabel="SR after (%)",
-               title=f"trainer refine on 348 held-out noisy inputs, noise x{scale:g}")
-        ax.set_xticks([8, 16, 32, 64, 128, 256], ["8", "16", "32", "64", "128", "256"])
-        ax.legend(fontsize=8)
+        ax.set(xscale="log", xlabel="simulations per sample (both profiles; 0: DeepSim alone, nothing simulated)",
+               ylabel="SR after (%)", title=f"trainer refine on 348 held-out noisy inputs, noise x{scale:g}")
+        ax.set_xticks([zero_x, 8, 16, 32, 64, 128, 256], ["0", "8", "16", "32", "64", "128", "256"])
+        ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -124,7 +137,7 @@ def write_reports(runs: list[dict], dirs: list[Path], plot_it: bool = False) -> 
         d.mkdir(parents=True, exist_ok=True)
         for scale in sorted({r["noise_scale"] for r in runs}):
             name = "refine_budget.json" if scale == 1 else f"refine_budget_x{scale:g}.json"
-            entries = [{k: r[k] for k in KEYS} for r in runs if r["noise_scale"] == scale]
+            entries = [{k: start_of(r) if k == "start" else r[k] for k in KEYS} for r in runs if r["noise_scale"] == scale]
             (d / name).write_text(json.dumps(entries, indent=1, default=float) + "\n")
         (d / "refine_budget_runs.json").write_text(json.dumps({"runs": runs, "table": rows}, indent=1, default=float) + "\n")
         (d / "refine_budget_table.md").write_text(table_md(rows))
@@ -189,20 +202,31 @@ def predictions(hand, table, test, noise: Noise, seed: int) -> dict:
 
 
 def run_key(r: dict) -> tuple:
-    return (r["noise_scale"], r["noise_draw"], r["moves"], r["surrogate"], r["sims_per_sample"])
+    return (r["noise_scale"], r["noise_draw"], r["moves"], r["surrogate"], start_of(r), r["sims_per_sample"])
 
 
 def run_one(pred: dict, labels, table, opts: SearchOptions, surrogate) -> dict:
+    """One setting on one draw. At a budget of 0 the refinement runs with no label service at all (DeepSim's
+    descent alone, as ``trainer refine --budget 0`` without workers) and its raw answers are then scored
+    apart, input and answer under the scoring profile: the honest figure of no simulation (with workers the
+    command would also keep the input where the answer scores worse, at 2 simulations a sample)."""
     before = accuracy_metrics(pred, table)
     t0, c0 = time.perf_counter(), _cpu_s()
-    res = refine_predictions(pred, labels, table, opts, surrogate=surrogate)
+    res = refine_predictions(pred, None if opts.budget == 0 else labels, table, opts, surrogate=surrogate)
     wall, cpu = time.perf_counter() - t0, _cpu_s() - c0
     after = accuracy_metrics(res.predictions, table)
     s, rep = res.summary, res.report
-    st = rx.mcnemar(rep["stable_before"], rep["stable_after"])
     n = s["n"]
-    return {"moves": opts.moves, "surrogate": surrogate is not None, "sims_per_sample": float(rep["simulations"].mean()),
-            "n": n, "SR_before_pct": s["SR_before_pct"], "SR_after_pct": s["SR_after_pct"],
+    if opts.budget == 0:
+        prof = get_profile(opts.score_profile)
+        stable_before, stable_after = (stable_flags(simulate(labels, p, topology(with_rest_pose(p)[0]), table, prof))
+                                       for p in (pred, res.predictions))
+        sims = 0.0
+    else:
+        stable_before, stable_after, sims = rep["stable_before"], rep["stable_after"], float(rep["simulations"].mean())
+    st = rx.mcnemar(stable_before, stable_after)
+    return {"moves": opts.moves, "surrogate": surrogate is not None, "start": opts.starts_from, "sims_per_sample": sims,
+            "n": n, "SR_before_pct": 100 * float(np.mean(stable_before)), "SR_after_pct": 100 * float(np.mean(stable_after)),
             "MJE_before_cm": before["MJE_cm"], "MJE_after_cm": after["MJE_cm"], "SMCE_before_cm": before["SMCE_cm"],
             "SMCE_after_cm": after["SMCE_cm"], "gained": st["gained"], "lost": st["lost"], "s_per_sample": wall / n,
             # beyond the named keys (refine_budget_runs.json): the paired test, the cores, what moved
@@ -210,7 +234,8 @@ def run_one(pred: dict, labels, table, opts: SearchOptions, surrogate) -> dict:
             "hand_moved_mm": s["hand_moved_mm"], "joints_moved_mm": s["joints_moved_mm"],
             "fingers_curl_deg": s["fingers_curl_deg"], "kept_input": s["kept_input"],
             "profiles_disagree_pct": s["profiles_disagree_pct"], "surrogate_stats": s["surrogate"],
-            "options": s["options"]}
+            "predicted_SD_before_cm": s["predicted_SD_before_cm"], "predicted_SD_after_cm": s["predicted_SD_after_cm"],
+            "descent_s_per_sample": s["descent_s_per_sample"], "options": s["options"]}
 
 
 def _cpu_s() -> float:
@@ -306,14 +331,28 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--rounds", type=int, nargs="+", default=None, metavar="R",
                     help="instead of the curve: the rounds study, every setting with each number of rounds R "
                          "(kept in --out/rounds.jsonl, written as refine_rounds.json and refine_rounds_table.md)")
+    ap.add_argument("--starts", nargs="+", choices=("input", "deepsim"), default=["input"],
+                    help="where the search starts: the input, or DeepSim's answer (with the surrogate only); "
+                         "a budget of 0 is DeepSim alone")
+    ap.add_argument("--from-runs", default=None, metavar="FILE",
+                    help="an earlier refine_budget_runs.json whose runs count as done (seeds an empty --out)")
     ap.add_argument("--quick", action="store_true", help="a tiny run (the test suite's)")
     args = ap.parse_args(argv)
     if args.quick:
-        args.budgets, args.seeds, args.moves = [8], [0], ["object", "object+root+fingers"]
+        args.budgets, args.seeds, args.moves = [0, 8], [0], ["object", "object+root+fingers"]
+        args.starts = ["input", "deepsim"]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     runs_path = out / ("rounds.jsonl" if args.rounds else "runs.jsonl")
     runs = [json.loads(line) for line in runs_path.read_text().splitlines()] if runs_path.is_file() else []
+    if not runs and args.from_runs and not args.rounds:
+        runs = [dict(r, start=start_of(r)) for r in json.loads(Path(args.from_runs).read_text())["runs"]]
+        runs_path.write_text("".join(json.dumps(r, default=float) + "\n" for r in runs))
+        say(f"{len(runs)} runs taken from {args.from_runs}")
+    elif not runs and args.from_runs and args.rounds:
+        runs = json.loads(Path(args.from_runs).read_text())
+        runs_path.write_text("".join(json.dumps(r, default=float) + "\n" for r in runs))
+        say(f"{len(runs)} runs taken from {args.from_runs}")
     done = {run_key(r) + ((r["rounds"],) if args.rounds else ()) for r in runs}
     from trainer.deepsim.surrogates import load_surrogate
 
@@ -333,19 +372,25 @@ def main(argv: list[str] | None = None) -> None:
             pred = predictions(hand, table, test, noise, seed)
             for budget in args.budgets:
                 for moves in args.moves:
-                    for sur, rounds in itertools.product(
-                            {"both": (None, surrogate), "with": (surrogate,), "without": (None,)}[args.arms],
-                            args.rounds or [None]):
-                        key = (args.noise_scale, seed, moves, sur is not None, float(budget))
+                    arms = {"both": (None, surrogate), "with": (surrogate,), "without": (None,)}[args.arms]
+                    for sur, start, rounds in itertools.product(arms, args.starts, args.rounds or [None]):
+                        if budget == 0:  # no simulation is DeepSim alone, once per move set
+                            if sur is None or start != args.starts[0]:
+                                continue
+                            start = "deepsim"
+                        elif sur is None and start == "deepsim":
+                            continue  # DeepSim first needs the surrogate
+                        key = (args.noise_scale, seed, moves, sur is not None, start, 0.0 if budget == 0 else float(budget))
                         if key + ((rounds,) if args.rounds else ()) in done:
                             continue
-                        opts = SearchOptions(budget=budget, moves=moves, seed=seed, rounds=rounds)
+                        opts = SearchOptions(budget=budget, moves=moves, seed=seed, rounds=rounds,
+                                             start=None if budget == 0 else start)
                         r = run_one(pred, labels, table, opts, sur)
                         r.update(noise_scale=args.noise_scale, noise_draw=seed, rounds=opts.n_rounds)
                         runs.append(r)
                         with open(runs_path, "a") as f:
                             f.write(json.dumps(r, default=float) + "\n")
-                        say(f"  x{args.noise_scale:g} draw {seed} {moves:<20} surrogate {str(sur is not None):<5} "
+                        say(f"  x{args.noise_scale:g} draw {seed} {moves:<20} surrogate {str(sur is not None):<5} start {start} "
                             f"{opts.n_rounds} round(s) "
                             f"{budget:>3} sims: SR {r['SR_before_pct']:.1f} -> {r['SR_after_pct']:.1f}% "
                             f"(+{r['SR_after_pct'] - r['SR_before_pct']:.1f}; {r['gained']} gained, {r['lost']} lost), "
