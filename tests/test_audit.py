@@ -301,3 +301,19 @@ def test_a_quarantined_workers_labels_go_ahead_of_the_queued_work():
     assert [q.role for q in queues.cpu] == ["relabel"] * 3 + ["job"]
     assert [q.job.job_id for q in queues.cpu][:3] == ["j0", "j1", "j2"] and desk.work == 3
     assert all(q.exclude == {"bad"} for q in list(queues.cpu)[:3])
+
+
+def test_the_wait_before_writing_says_what_it_waits_for():
+    """Routine audits in flight are not called a quarantined worker's repairs (the line a newcomer read with
+    nobody quarantined); repairs are named as repairs."""
+    from trainer.labels.audit import AuditDesk
+    from trainer.labels.jobqueue import AUDIT, REFEREE, RELABEL
+
+    desk = AuditDesk(AuditBook(0.01), {}, None, lambda: 0)
+    assert desk.describe_work() == "nothing"
+    desk.work_by_role.update({AUDIT: 1})
+    assert desk.describe_work() == "1 audit of a returned label"
+    desk.work_by_role.update({AUDIT: 1, RELABEL: 3, REFEREE: 1})
+    words = desk.describe_work()
+    assert words.startswith("3 labels of quarantined workers being simulated again") and "2 audits" in words
+    assert "referee" in words

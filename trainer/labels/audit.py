@@ -274,8 +274,19 @@ class AuditDesk:
         self._label_seq = itertools.count()  # orders the labels workers returned, for the audit's history
         self.listeners: list = []  # relabel listeners: fn(job, result) for every label that replaces one
         self.work = 0  # audit, referee and relabel jobs not yet finished
+        self.work_by_role = collections.Counter()  # the same by role (AUDIT, REFEREE, RELABEL)
         self._warned: set[str] = set()  # the limits already warned of
         self.new_quarantines: list[str] = []  # quarantined by this audit, for the pool to publish
+
+    def describe_work(self) -> str:
+        """What the unfinished internal jobs are, in words: "2 audits of returned labels in flight", "5 labels
+        of a quarantined worker being simulated again", ..."""
+        words = {AUDIT: ("audit of a returned label", "audits of returned labels"),
+                 REFEREE: ("referee's third simulation of a disagreement", "referees' third simulations of disagreements"),
+                 RELABEL: ("label of a quarantined worker being simulated again",
+                           "labels of quarantined workers being simulated again")}
+        parts = [f"{k} {words[r][k != 1]}" for r in (RELABEL, REFEREE, AUDIT) if (k := self.work_by_role[r]) > 0]
+        return ", ".join(parts) or "nothing"
 
     def label_returned(self, worker, j, r: SimResult) -> None:
         """A label went out (to the caller or a relabel listener): note it in the worker's history and
@@ -303,6 +314,7 @@ class AuditDesk:
     def end(self, j, count: str | None = None) -> None:
         """An internal job is finished (answered, failed: ``count``, or skipped)."""
         self.work -= 1
+        self.work_by_role[j.role] -= 1
         if count:
             self.book.counts[count] += 1
         if not j.future.done():
@@ -310,6 +322,7 @@ class AuditDesk:
 
     def _internal_job(self, job: SimJob, role: str, gpu: bool, **kw):
         self.work += 1
+        self.work_by_role[role] += 1
         self.book.counts[SIMS_COUNTER[role]] += 1
         return QueuedJob.of(self._new_id(), job, time.monotonic(), gpu=gpu, role=role, **kw)
 

@@ -47,7 +47,7 @@ from .audit import (
 )
 from .discovery import Discovery, StatsPublisher
 from .dispatch import BatchTiming, send_batch
-from .jobqueue import FAILED_COUNTER, JOB, JobQueues, NoWorkersError, PoolError, QueuedJob, WorkerState, needs_gpu
+from .jobqueue import FAILED_COUNTER, JOB, RELABEL, JobQueues, NoWorkersError, PoolError, QueuedJob, WorkerState, needs_gpu
 from .local import LocalWorkers
 from .quarantine import QuarantineBoard, make_record
 from .repairs import Corrections, Settled, settle
@@ -284,8 +284,9 @@ class SimPool:
                 return True
             if limit <= 0:
                 return False
-            log.warning("%s: up to %g s for %d of the audit's jobs (labels of a quarantined worker simulated "
-                        "again, audits in flight)", why, limit, self.desk.work)
+            # a label of a quarantined worker is a repair (a warning); an audit in flight is routine (info)
+            (log.warning if self.desk.work_by_role[RELABEL] else log.info)(
+                "%s: up to %g s for the audit's work: %s", why, limit, self.desk.describe_work())
             deadline = time.monotonic() + limit
             while self.desk.work and any(not w.quarantined for w in self._workers.values()):
                 left = deadline - time.monotonic()
@@ -293,7 +294,7 @@ class SimPool:
                     break
                 self._cond.wait(min(left, 0.1))
             if self.desk.work:
-                log.warning("%s: %d of the audit's jobs could not run", why, self.desk.work)
+                log.warning("%s: the audit's work could not finish: %s", why, self.desk.describe_work())
             return not self.desk.work
 
     def quarantined(self) -> set[str]:
@@ -369,6 +370,7 @@ class SimPool:
             self._closed = True
             pending = self.queues.clear()
             self.desk.work = 0
+            self.desk.work_by_role.clear()
             self._cond.notify_all()
         for j in pending:
             if not j.future.done():
