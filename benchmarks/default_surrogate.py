@@ -63,8 +63,10 @@ def card_markdown(card: dict) -> str:
 `trainer refine --surrogate default` and `trainer.deepsim.surrogates.load_surrogate("default")` load it.
 
 - **For**: the {card['hand_model']} hand ({card['hand_verts']} vertices, topology `{card['hand_topology'][:16]}`), labels of
-  `{card['profile']}` (hash `{card['profile_hash']}`, {card['simulator']}); another hand topology or driving
-  profile is refused with one line.
+  `{card['profile']}` (hash `{card['profile_hash']}`, {card['simulator']}). Any other mesh with MANO's 16
+  parts (MANO, a remeshed hand) is read through this hand's points found on it
+  (`trainer/deepsim/hand_points.py`; measured: `docs/surrogate_topology.json`); a hand with other parts,
+  or another driving profile, is refused with one line.
 - **Trained on**: a label bank of {b['grasps']:,} grasps of the synthetic generator (seed {b['seed']}, the {len(card['objects'])}
   default objects), {b['labels']:,} labels: per grasp the ground truth, {b['spec']['noisy']} noisy inputs at the
   refinement benchmark's calibrated noise (MJE 1.12 cm, SMCE 1.70 cm), {b['spec']['noisy_wide']} at 0.5-2x of it and

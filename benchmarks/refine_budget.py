@@ -158,10 +158,41 @@ def write_rounds(runs: list[dict], dirs: list[Path]) -> None:
                      f"{r['SR_after_pct']:.1f} | {r['SR_after_pct'] - r['SR_before_pct']:+.1f} | {r['gained']} / {r['lost']} | "
                      f"{r['p_value']:.2g} | {r['MJE_before_cm']:.3f} -> {r['MJE_after_cm']:.3f} | {r['SMCE_before_cm']:.3f} -> "
                      f"{r['SMCE_after_cm']:.3f} | {r['kept_input']} | {r['s_per_sample']:.3f} |")
+    checks = rounds_rule_check(runs)
+    lines += ["", "The rounds rule (trainer/refine/options.py) against the rounds measured at each budget it decides:", ""]
+    lines += [c["line"] for c in checks]
     for d in dirs:
         d.mkdir(parents=True, exist_ok=True)
         (d / "refine_rounds.json").write_text(json.dumps(sorted(runs, key=order), indent=1, default=float) + "\n")
         (d / "refine_rounds_table.md").write_text("\n".join(lines) + "\n")
+        (d / "refine_rounds_check.json").write_text(json.dumps(checks, indent=1, default=float) + "\n")
+
+
+def rounds_rule_check(runs: list[dict]) -> list[dict]:
+    """Per (noise, draw, moves, surrogate, budget) with two or more round counts measured: the rounds the
+    default rule picks, its SR, the best measured, and whether the rule's pick is the best (``ok``); a rule
+    whose pick was not measured says so. The check the issue asks of every default the search picks by budget."""
+    groups: dict[tuple, dict[int, float]] = {}
+    for r in runs:
+        key = (r["noise_scale"], r["noise_draw"], r["moves"], r["surrogate"], round(r["sims_per_sample"]))
+        groups.setdefault(key, {})[r["rounds"]] = r["SR_after_pct"]
+    out = []
+    for (scale, draw, moves, sur, budget), by in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1],
+                                                                                      MOVE_ORDER.index(kv[0][2]), kv[0][3], kv[0][4])):
+        if len(by) < 2:
+            continue
+        rule = SearchOptions(budget=budget, moves=moves).n_rounds
+        best = max(by, key=by.get)
+        ok = rule in by and by[rule] >= by[best]
+        where = "; ".join(f"{k} round(s) {v:.1f}%" for k, v in sorted(by.items()))
+        verdict = ("not measured" if rule not in by else "ok: the best measured" if ok
+                   else f"WORSE by {by[best] - by[rule]:.1f} points than {best} round(s)")
+        out.append({"noise_scale": scale, "noise_draw": draw, "moves": moves, "surrogate": sur, "budget": budget,
+                    "rule_rounds": rule, "SR_by_rounds": {str(k): v for k, v in sorted(by.items())},
+                    "best_rounds": best, "ok": bool(ok),
+                    "line": f"- x{scale:g} draw {draw}, {moves}, {'with' if sur else 'without'} the surrogate, {budget} "
+                            f"simulations: the rule picks {rule} round(s): {verdict} ({where})"})
+    return out
 
 
 def say(m: str) -> None:

@@ -1,6 +1,7 @@
 """The worker pool over real Zenoh sessions and real `simworker serve` processes on 127.0.0.1."""
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -149,15 +150,17 @@ def test_a_thousand_malformed_messages_over_zenoh_then_a_valid_batch(endpoint, n
 
 def test_sigterm_finishes_the_batch_in_flight_then_exits(endpoint, namespace, workers):
     """Two batches reach the worker: it finishes the one it is simulating, hands the queued one back
-    (the pool resends it to another worker) and exits cleanly."""
-    batch = cube_workload(300, seed=3)
+    (the pool resends it to another worker) and exits cleanly. Whichever batch it is simulating when the
+    signal lands (the first, or a later one when the signal comes after a batch ended), it ends on a whole
+    batch and everything else is done elsewhere, with the same results."""
+    batch = cube_workload(400, seed=3)
     with make_pool(endpoint, namespace, batch_size=100, max_in_flight_per_worker=2) as pool:
         pool.add_assets(batch.topology, batch.object)
         w = workers(endpoint, namespace)
         pool.wait_for_workers(1, 60)
         futures = pool.submit_many(batch.jobs(DEEPSIMHO_V1))
-        # SIGTERM while the worker simulates the first batch with the second queued behind it: its stats
-        # (answered by another thread during the simulation) say one request waits
+        # SIGTERM while the worker simulates a batch with the next queued behind it: its stats (answered by
+        # another thread during the simulation) say one request waits
         wid = pool.workers[0]
         wait_until(lambda: worker_stats(pool, wid).get("queue_depth") == 1, 30, "the second batch queued")
         w.signal(signal.SIGTERM)
@@ -165,11 +168,13 @@ def test_sigterm_finishes_the_batch_in_flight_then_exits(endpoint, namespace, wo
         workers(endpoint, namespace)
         got = [f.result(timeout=60) for f in futures]
         stats = pool.stats()
-    # The one in flight was finished (100 jobs simulated), the queued one handed back (100 retries). A batch
-    # the pool sends the stopping worker after its first reply and before it exits is refused and resent too.
-    assert "stopped after 100 jobs (1 queued requests handed back)" in w.log()
-    assert stats["retries"] >= 100
-    assert stats["done"] == 300 and stats["failed"] == 0
+    m = re.search(r"stopped after (\d+) jobs \((\d+) queued requests handed back\)", w.log())
+    assert m, w.log()[-2000:]
+    done_here, handed_back = int(m.group(1)), int(m.group(2))
+    # whole batches only, not all of them: the one in flight finished, the rest simulated by the other worker
+    assert done_here % 100 == 0 and 100 <= done_here < 400, done_here
+    assert stats["retries"] >= 100 * handed_back
+    assert stats["done"] == 400 and stats["failed"] == 0
     assert_same_results(got, simulate_configs(batch, DEEPSIMHO_V1))
 
 

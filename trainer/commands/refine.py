@@ -69,7 +69,8 @@ def register(sub) -> None:
     p.add_argument("--finger-weight", type=float, default=d.finger_weight, metavar="W",
                    help="cm of SD that the fingers' moves cost per cm^2 of mean squared keypoint move")
     p.add_argument("--mano-dir", metavar="DIR", default=None,
-                   help="the MANO model, for finger moves of predictions whose 'hand_model' is mano")
+                   help="the MANO model folder: a MANO mesh's rest pose, wrist and finger moves (predictions "
+                        "whose 'hand_model' is mano, or whose mesh is MANO's)")
     p.add_argument("--lever", type=float, default=d.lever_m, metavar="M",
                    help="a turn costs as the arc it sweeps at this radius (m)")
     p.add_argument("--profile", default="auto", choices=["auto", *profile_names()],
