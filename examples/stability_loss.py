@@ -6,8 +6,10 @@ The network here is the user's, not the project's: a small MLP that corrects a n
 the hand's joints (a stand-in for any pose network whose output is hand vertices and an object pose).
 It is trained on grasps of the embedded synthetic generator with an accuracy loss, and the stability
 loss is added in three lines (marked ``# stability``): the shipped DeepSim surrogate's predicted
-displacement of the object, differentiable in the predicted pose. Your MANO hand needs a surrogate of its
-own topology (``trainer bank --hand mano`` then ``trainer fit-surrogate``); the loss is the same.
+displacement of the object, differentiable in the predicted pose. Your MANO hand works with the same
+surrogate (``hand=load_hand("mano", DIR)``: it reads any mesh with MANO's 16 parts through its own hand's
+points found on that mesh); a surrogate fitted on your hand's own bank (``trainer bank --hand mano`` then
+``trainer fit-surrogate``) is the same loss.
 
 Frames: the camera frame (gravity +y), metres.
 """

@@ -197,3 +197,34 @@ def test_the_tensor_example_runs():
                        capture_output=True, text=True, timeout=400, cwd=ROOT)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "DeepSim alone: predicted SD" in r.stdout and "with the simulator: SR" in r.stdout
+
+
+def test_mano_predictions_with_mano_dir_get_mano_s_rest_pose_and_the_default_surrogate(full, tmp_path, capsys):
+    """MANO's code path with the fixture file (nobody here has MANO's): a file of MANO's mesh, required keys
+    only; ``--mano-dir`` gives it MANO's rest pose and wrist, and the default surrogate reads it."""
+    from test_mano import write_fixture
+    from trainer.hand.mano import load_mano
+
+    write_fixture(tmp_path / "MANO_RIGHT.pkl")
+    mano = load_mano(tmp_path)
+    n = 4
+    with torch.no_grad():
+        h = mano(0.1 * torch.randn(n, 48, generator=torch.Generator().manual_seed(0)), None, torch.zeros(n, 3))
+    # the file's objects placed against the palm, about where a grasp would hold them
+    trans = h.joints[:, 0].double().numpy() + np.array([0.0, 0.03, 0.04])
+    pred = dict(hand_verts=h.verts.double().numpy(), hand_faces=mano.faces.numpy(), hand_parts=mano.parts.numpy(),
+                obj_name=full["obj_name"][:n], obj_rot=full["obj_rot"][:n], obj_trans=trans)
+    np.savez(tmp_path / "mano.npz", **pred)
+    out = tmp_path / "r.npz"
+    code, stdout, err = _run(capsys, "refine", str(tmp_path / "mano.npz"), "--out", str(out), "--procedural-objects",
+                             "--budget", "0", "--surrogate", "default", "--moves", "object+root", "--mano-dir",
+                             str(tmp_path), "--quiet")
+    assert code == 0, err
+    s = _summary(out)
+    assert s["rest_pose"] == "the mano-right hand's rest pose" and s["simulated"] is False
+    assert s["predicted_SD_after_cm"] <= s["predicted_SD_before_cm"]
+    # without --mano-dir the mesh is one the project does not know: the first row is its rest pose
+    code, _, err = _run(capsys, "refine", str(tmp_path / "mano.npz"), "--out", str(out), "--procedural-objects",
+                        "--budget", "0", "--surrogate", "default", "--quiet")
+    assert code == 0, err
+    assert _summary(out)["rest_pose"] == REST_FROM_FIRST_ROW

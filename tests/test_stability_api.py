@@ -95,7 +95,7 @@ def test_the_loss_keeps_what_the_mask_keeps_and_is_zero_when_none(setup):
         loss(h.verts, rot, trans, sim_sd_m=other)
 
 
-def test_a_mano_topology_hand_with_its_own_surrogate(tmp_path):
+def test_a_mano_topology_hand_with_the_default_and_with_its_own_surrogate(tmp_path):
     from trainer.hand.mano import load_mano
     from trainer.deepsim.nearfield import make_surrogate
     from trainer.deepsim.fit import save_surrogate
@@ -110,6 +110,12 @@ def test_a_mano_topology_hand_with_its_own_surrogate(tmp_path):
     with pytest.raises(SurrogateError, match="parts"):
         Stability("default", hand=HandTopology(mano.faces.numpy(), np.minimum(mano.parts.numpy(), 14)),
                   objects=objects)
+    default = StabilityLoss("default", hand=mano, objects=objects)  # MANO's mesh through the template's points
+    h = mano(torch.zeros(2, 48), None, torch.tensor([[0.0, 0.0, 0.5]]).repeat(2, 1))
+    trans = (h.joints[:, 0] + torch.tensor([0.0, 0.0, 0.05])).requires_grad_(True)
+    value = default(h.verts, torch.eye(3).repeat(2, 1, 1), trans)
+    value.backward()
+    assert torch.isfinite(value) and trans.grad.abs().sum() > 0
     card = {**load_surrogate("default").card, "hand_model": "mano", "hand_verts": 778,
             "hand_topology": topology_key(mano.faces.numpy(), mano.parts.numpy())}
     save_surrogate(tmp_path / "mano.pt", "point", make_surrogate("point"), {"card": card}, hand=mano)
