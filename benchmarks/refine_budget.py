@@ -133,13 +133,20 @@ def plot(rows: list[dict], path: Path) -> None:
 
 def write_reports(runs: list[dict], dirs: list[Path], plot_it: bool = False) -> None:
     rows = aggregate(runs)
+    paired = paired_starts(runs)
+    if plot_it:
+        for c in paired:
+            say(f"DeepSim first against the input's search, {c['moves']}, {c['sims_per_sample']:.0f} simulations, draws "
+                f"{c['draws']}: SR {c['SR_input_start_pct']:.1f} -> {c['SR_deepsim_start_pct']:.1f}% ({c['gained']} gained, "
+                f"{c['lost']} lost, p = {c['p_value']:.2g}, 95% [{c['sr_diff_95'][0]:+.1f}, {c['sr_diff_95'][1]:+.1f}])")
     for d in dirs:
         d.mkdir(parents=True, exist_ok=True)
         for scale in sorted({r["noise_scale"] for r in runs}):
             name = "refine_budget.json" if scale == 1 else f"refine_budget_x{scale:g}.json"
             entries = [{k: start_of(r) if k == "start" else r[k] for k in KEYS} for r in runs if r["noise_scale"] == scale]
             (d / name).write_text(json.dumps(entries, indent=1, default=float) + "\n")
-        (d / "refine_budget_runs.json").write_text(json.dumps({"runs": runs, "table": rows}, indent=1, default=float) + "\n")
+        (d / "refine_budget_runs.json").write_text(json.dumps({"runs": runs, "table": rows, "paired_starts": paired},
+                                                              indent=1, default=float) + "\n")
         (d / "refine_budget_table.md").write_text(table_md(rows))
         if plot_it and rows:
             plot(rows, d / "refine_budget.png")
@@ -266,7 +273,35 @@ def run_one(pred: dict, labels, table, opts: SearchOptions, surrogate) -> dict:
             "fingers_curl_deg": s["fingers_curl_deg"], "kept_input": s["kept_input"],
             "profiles_disagree_pct": s["profiles_disagree_pct"], "surrogate_stats": s["surrogate"],
             "predicted_SD_before_cm": s["predicted_SD_before_cm"], "predicted_SD_after_cm": s["predicted_SD_after_cm"],
-            "descent_s_per_sample": s["descent_s_per_sample"], "options": s["options"]}
+            "descent_s_per_sample": s["descent_s_per_sample"], "options": s["options"],
+            # per sample, for the paired comparisons of two settings on the same draw
+            "stable_before_flags": flags(stable_before), "stable_after_flags": flags(stable_after)}
+
+
+def flags(a) -> str:
+    return "".join("1" if x else "0" for x in np.asarray(a, bool))
+
+
+def paired_starts(runs: list[dict]) -> list[dict]:
+    """DeepSim first against the search from the input (both screened), at each budget where the same
+    draws have both with their per-sample flags: McNemar's exact test pooled over the draws and the
+    cluster bootstrap's 95% interval of the SR difference."""
+    by: dict[tuple, dict[str, dict[int, np.ndarray]]] = {}
+    for r in runs:
+        if r["surrogate"] and r["sims_per_sample"] > 0 and "stable_after_flags" in r:
+            key = (r["noise_scale"], r["moves"], r["sims_per_sample"])
+            by.setdefault(key, {}).setdefault(start_of(r), {})[r["noise_draw"]] = np.array(
+                [c == "1" for c in r["stable_after_flags"]])
+    out = []
+    for (scale, moves, sims), arms in sorted(by.items(), key=lambda kv: (kv[0][0], MOVE_ORDER.index(kv[0][1]), kv[0][2])):
+        draws = sorted(set(arms.get("input", {})) & set(arms.get("deepsim", {})))
+        if not draws:
+            continue
+        st = rx.pooled_mcnemar({d: arms["input"][d] for d in draws}, {d: arms["deepsim"][d] for d in draws})
+        sr = lambda a: 100 * float(np.mean([a[d].mean() for d in draws]))  # noqa: E731
+        out.append({"noise_scale": scale, "moves": moves, "sims_per_sample": sims, "draws": draws,
+                    "SR_input_start_pct": sr(arms["input"]), "SR_deepsim_start_pct": sr(arms["deepsim"]), **st})
+    return out
 
 
 def _cpu_s() -> float:
@@ -367,6 +402,10 @@ def main(argv: list[str] | None = None) -> None:
                          "a budget of 0 is DeepSim alone")
     ap.add_argument("--from-runs", default=None, metavar="FILE",
                     help="an earlier refine_budget_runs.json whose runs count as done (seeds an empty --out)")
+    ap.add_argument("--add-flags", action="store_true",
+                    help="for the runs of these settings kept without per-sample flags (before they were kept): "
+                         "run them again (the label cache answers their simulations) and add the flags alone, "
+                         "their figures kept, for the paired comparisons")
     ap.add_argument("--quick", action="store_true", help="a tiny run (the test suite's)")
     args = ap.parse_args(argv)
     if args.quick:
@@ -412,10 +451,19 @@ def main(argv: list[str] | None = None) -> None:
                         elif sur is None and start == "deepsim":
                             continue  # DeepSim first needs the surrogate
                         key = (args.noise_scale, seed, moves, sur is not None, start, 0.0 if budget == 0 else float(budget))
-                        if key + ((rounds,) if args.rounds else ()) in done:
-                            continue
                         opts = SearchOptions(budget=budget, moves=moves, seed=seed, rounds=rounds,
                                              start=None if budget == 0 else start)
+                        if args.add_flags and not args.rounds:
+                            old = [r for r in runs if run_key(r) == key and "stable_after_flags" not in r]
+                            if old:
+                                again = run_one(pred, labels, table, opts, sur)
+                                old[0].update({k: again[k] for k in ("stable_before_flags", "stable_after_flags")})
+                                runs_path.write_text("".join(json.dumps(r, default=float) + "\n" for r in runs))
+                                say(f"  flags of draw {seed} {moves} start {start} {budget} sims: SR after "
+                                    f"{again['SR_after_pct']:.1f}% again (kept: {old[0]['SR_after_pct']:.1f}%)")
+                            continue
+                        if key + ((rounds,) if args.rounds else ()) in done:
+                            continue
                         r = run_one(pred, labels, table, opts, sur)
                         r.update(noise_scale=args.noise_scale, noise_draw=seed, rounds=opts.n_rounds)
                         runs.append(r)
