@@ -228,3 +228,35 @@ def test_mano_predictions_with_mano_dir_get_mano_s_rest_pose_and_the_default_sur
                         "--budget", "0", "--surrogate", "default", "--quiet")
     assert code == 0, err
     assert _summary(out)["rest_pose"] == REST_FROM_FIRST_ROW
+
+
+def test_shards_merged_are_the_one_client_s_result(required, tmp_path, capsys):
+    """Three clients on rows I, I+3, ... of one file, then ``trainer merge``: the same refined arrays and
+    report as one client's run of the whole file; a shard missing is one line and exit 2."""
+    _, path = required
+    common = ["--procedural-objects", "--budget", "8", "--surrogate", "default", "--moves", "object+root",
+              "--local-workers", "2", "--label-cache", str(tmp_path / "labels.sqlite"), "--quiet"]
+    code, _, err = _run(capsys, "refine", str(path), "--out", str(tmp_path / "whole.npz"), *common)
+    assert code == 0, err
+    shards = [tmp_path / f"shard{i}.npz" for i in range(3)]
+    for i, out in enumerate(shards):
+        code, _, err = _run(capsys, "refine", str(path), "--out", str(out), "--shard", f"{i}/3", *common)
+        assert code == 0, err
+        assert len(np.load(out)["obj_name"]) == len(range(i, N, 3))
+    code, _, err = _run(capsys, "merge", str(tmp_path / "merged.npz"), *map(str, shards[::-1]))
+    assert code == 0, err
+    whole, merged = np.load(tmp_path / "whole.npz"), np.load(tmp_path / "merged.npz")
+    assert set(whole.files) == set(merged.files)
+    for k in whole.files:
+        if whole[k].dtype.kind in "fc":
+            np.testing.assert_allclose(merged[k], whole[k], rtol=0, atol=1e-9, err_msg=k)
+        else:
+            assert np.array_equal(merged[k], whole[k]), k
+    s, m = _summary(tmp_path / "whole.npz"), _summary(tmp_path / "merged.npz")
+    assert (m["n"], m["gained"], m["lost"]) == (s["n"], s["gained"], s["lost"])
+    assert m["SR_after_pct"] == pytest.approx(s["SR_after_pct"])
+    assert (tmp_path / "merged.csv").read_text() == (tmp_path / "whole.csv").read_text()
+    code, _, err = _run(capsys, "merge", str(tmp_path / "bad.npz"), *map(str, shards[:2]))
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "missing" in err, err
+    code, _, err = _run(capsys, "refine", str(path), "--out", str(tmp_path / "x.npz"), "--shard", "3/3", *common)
+    assert code == 2 and "0 <= I < N" in err

@@ -30,6 +30,7 @@ PER_ROW = {"hand_verts": ("V", 3), "obj_rot": (3, 3), "obj_trans": (3,), "joints
            "gt_joints3d": (21, 3), "gt_obj_rot": (3, 3), "gt_obj_trans": (3,), "hand_pose": (16, 3),
            "hand_betas": ("S",), "hand_trans": (3,)}
 ARTICULATION = ("hand_model", "hand_pose", "hand_betas", "hand_trans")  # all four or none
+SHARED = ("hand_faces", "hand_parts", "hand_rest_verts", "hand_model", "data_kind")  # one for all the rows
 ROTATION_TOL = 1e-3  # |R^T R - I| and |det R - 1|: float32 round trips stay far below, a wrong layout far above
 
 

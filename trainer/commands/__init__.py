@@ -7,6 +7,7 @@ from . import (
     evaluate,
     fit_surrogate,
     label,
+    merge,
     quarantine,
     refine,
     render,
@@ -17,4 +18,4 @@ from . import (
     train,
 )
 
-COMMANDS = (synth, train, evaluate, refine, bank, fit_surrogate, demo, label, status, quarantine, render, show, show_data)
+COMMANDS = (synth, train, evaluate, refine, merge, bank, fit_surrogate, demo, label, status, quarantine, render, show, show_data)

@@ -7,6 +7,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from protocol import profile_names
 
 from .common import (
@@ -80,6 +82,10 @@ def register(sub) -> None:
     p.add_argument("--score-profile", default=d.score_profile, choices=profile_names(),
                    help="the profile that scores the input and the answer")
     p.add_argument("--seed", type=int, default=d.seed, help="the candidates' seed (each row draws its own)")
+    p.add_argument("--shard", metavar="I/N", default=None, type=_shard,
+                   help="refine only rows I, I+N, I+2N, ... (0 <= I < N) of PREDICTIONS: N clients, on one machine or "
+                        "several, share a set and its workers; each row's answer is the one it gets in the whole set, "
+                        "and `trainer merge REFINED.npz SHARD...` puts the N outputs together")
     p.add_argument("--label-cache", metavar="FILE", default=None,
                    help="answer repeated simulations from this SQLite label cache (and add to it)")
     objects = p.add_mutually_exclusive_group()
@@ -156,6 +162,31 @@ def _hand_and_screen(args, pred, opts, surrogate):
     return hand
 
 
+def _shard(text: str) -> tuple[int, int]:
+    """``I/N`` -> (I, N), 0 <= I < N; argparse turns the ValueError into one line and exit 2."""
+    import argparse
+
+    try:
+        i, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not I/N (two integers, such as 0/4)") from None
+    if n < 1 or not 0 <= i < n:
+        raise argparse.ArgumentTypeError(f"{text!r}: needs 0 <= I < N")
+    return i, n
+
+
+def shard_rows(pred: dict, shard: tuple[int, int]) -> tuple[dict, np.ndarray, list[str]]:
+    """(the shard's rows of ``pred``, their indices in it, the per-row keys): every array with a row per
+    prediction is cut, the shared ones (the hand's faces, parts, rest pose, names of one value) kept."""
+    from ..predictions import SHARED
+
+    i, n_shards = shard
+    n = len(pred["obj_name"])
+    ids = np.arange(i, n, n_shards)
+    per_row = [k for k, v in pred.items() if k not in SHARED and np.ndim(v) > 0 and len(v) == n]
+    return {k: (v[ids] if k in per_row else v) for k, v in pred.items()}, ids, per_row
+
+
 def _outputs(args) -> tuple[Path, Path, Path]:
     out = Path(args.out)
     if out.suffix != ".npz":
@@ -201,6 +232,12 @@ def run(args) -> int:
         full, _ = with_rest_pose(pred, args.mano_dir)  # the checks below see the rest pose the run derives
     except (FileNotFoundError, ValueError) as exc:
         raise CliError(str(exc).splitlines()[0]) from None
+    row_ids, per_row, n_all = None, None, len(pred["obj_name"])
+    if args.shard is not None:
+        pred, row_ids, per_row = shard_rows(pred, args.shard)
+        full, _, _ = shard_rows(full, args.shard)
+        if not len(row_ids):
+            raise CliError(f"--shard {args.shard[0]}/{args.shard[1]}: {args.predictions} has no row in that shard")
     surrogate = _surrogate(args)
     opts = _options(args, _driving_profile(args, surrogate))
     hand = _hand_and_screen(args, full, opts, surrogate)
@@ -212,7 +249,7 @@ def run(args) -> int:
                   disable=args.quiet or not sims or None) as bar:
             try:
                 return refine_predictions(pred, labels, table, opts, progress=bar.update, surrogate=surrogate,
-                                          hand=hand, mano_dir=args.mano_dir)
+                                          hand=hand, mano_dir=args.mano_dir, row_ids=row_ids)
             except PoolError as exc:
                 raise CliError(str(exc)) from None
 
@@ -236,6 +273,10 @@ def run(args) -> int:
             if result.summary.get("unrepaired"):
                 code = EXIT_UNREPAIRED
     summary["wall_s"] = time.perf_counter() - t0
+    if row_ids is not None:  # what trainer merge needs to put the shards back in order
+        summary["shard"] = f"{args.shard[0]}/{args.shard[1]}"
+        result.predictions.update(refine_row=row_ids, refine_rows_total=np.int64(n_all),
+                                  refine_row_keys=np.array(per_row))
     save_refined(result, out, report_csv, report_json)
     print(format_summary(summary))
     say(f"wrote {out}, {report_csv} and {report_json}")

@@ -22,14 +22,17 @@ from .search import Rows, Screen, _rotvec, needs_rest_pose, search
 # ------------------------------------------------------------------------------------------ PREDICTIONS in and out
 
 
-def rows_of(pred: dict, table, articulation=None, pivot: np.ndarray | None = None) -> Rows:
+def rows_of(pred: dict, table, articulation=None, pivot: np.ndarray | None = None, ids: np.ndarray | None = None) -> Rows:
     """The rows of a checked PREDICTIONS dict (trainer/predictions.py), ``table`` its ObjectTable;
-    ``pivot`` (N, 3) the hand's root where the file has no joints (default: the vertices' mean)."""
+    ``pivot`` (N, 3) the hand's root where the file has no joints (default: the vertices' mean); ``ids``
+    (N,) the rows' ids in the whole set where these are a shard of it (their generators' seeds)."""
     rows = Rows.of(pred["hand_verts"], pred.get("joints3d"), pred["obj_rot"], pred["obj_trans"],
                    [table.model_of(n) for n in pred["obj_name"]], np.array([table.index[str(n)] for n in pred["obj_name"]]),
                    articulation)
     if pivot is not None:
         rows.pivot = np.asarray(pivot, np.float64)
+    if ids is not None:
+        rows.ids = np.asarray(ids, np.int64)
     return rows
 
 
@@ -262,7 +265,7 @@ def _surrogate_summary(screen: Screen, s: dict | None, n: int, opts: SearchOptio
 
 
 def refine_predictions(pred: dict, labels, table, opts: SearchOptions | None = None, progress=None, *,
-                       surrogate=None, hand=None, mano_dir=None) -> RefineResult:
+                       surrogate=None, hand=None, mano_dir=None, row_ids: np.ndarray | None = None) -> RefineResult:
     """The refined predictions, per-sample report and summary of a checked PREDICTIONS dict, searched
     through ``labels``: a :class:`~trainer.labels.service.LabelService`, a SimPool or a CachedLabeller around
     one; None at a budget of 0 (DeepSim's descent alone, nothing simulated). ``table``: the predictions'
@@ -272,7 +275,9 @@ def refine_predictions(pred: dict, labels, table, opts: SearchOptions | None = N
     :func:`hand_for_fingers`). A file without ``hand_rest_verts`` gets one
     (:func:`trainer.predictions.with_rest_pose`). The refined dict is the input's with ``hand_verts``,
     ``joints3d``, ``obj_rot``, ``obj_trans`` (and, where the file has them, ``hand_pose`` and ``hand_trans``)
-    replaced: a PREDICTIONS file of its own."""
+    replaced: a PREDICTIONS file of its own. ``row_ids``: where ``pred`` is a shard of a larger set, each row's
+    index in that set; a row's answer is then the one it gets in the whole set (its candidates come from
+    its own generator)."""
     from ..predictions import known_hand, topology as predictions_topology, with_rest_pose
 
     opts = opts or SearchOptions()
@@ -290,7 +295,7 @@ def refine_predictions(pred: dict, labels, table, opts: SearchOptions | None = N
     if "joints3d" not in pred:
         model = hand if hand is not None else (art.hand if art is not None else known_hand(pred, mano_dir))
         pivot = wrist_of(pred["hand_verts"], topology, model, None if screen is None else screen.surrogate)
-    rows = rows_of(pred, table, art, pivot)
+    rows = rows_of(pred, table, art, pivot, row_ids)
     r = refine_rows(rows, topology, table, opts, labels, screen=screen, progress=progress)
     out = dict(pred)
     m = r.moved
@@ -444,8 +449,9 @@ def save_refined(result: RefineResult, out, report_csv=None, report_json=None) -
     with open(report_csv, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["row", "obj_name", *REPORT_KEYS])
+        ids = result.predictions.get("refine_row", np.arange(len(names)))  # a shard's rows: their ids in the set
         for i in range(len(names)):
-            w.writerow([i, names[i], *(_cell(rep[k][i]) for k in REPORT_KEYS)])
+            w.writerow([int(ids[i]), names[i], *(_cell(rep[k][i]) for k in REPORT_KEYS)])
     report_json.write_text(json.dumps(result.summary, indent=2, default=float) + "\n")
 
 

@@ -87,6 +87,7 @@ class Rows:
     obj_hash: list[str]
     obj_index: np.ndarray | None = None  # (N,) into the object table (what a surrogate reads)
     articulation: object | None = None  # fingers.Articulation: what finger moves go through
+    ids: np.ndarray | None = None  # (N,) each row's id in the whole set (its generator's seed; default: its index)
 
     @classmethod
     def of(cls, verts: np.ndarray, joints: np.ndarray | None, obj_rot: np.ndarray, obj_trans: np.ndarray,
@@ -232,7 +233,8 @@ def cem(sim: Simulator, rows_idx: np.ndarray, opts: SearchOptions, screen: Scree
     drive, lay = get_profile(opts.profile), opts.layout
     sizes = sizes or opts.round_sizes
     n, dims = len(rows_idx), opts.dims
-    gens = [np.random.default_rng([opts.seed, int(r), 1]) for r in rows_idx]
+    ids = sim.rows.ids if sim.rows.ids is not None else np.arange(len(sim.rows.verts))
+    gens = [np.random.default_rng([opts.seed, int(ids[r]), 1]) for r in rows_idx]  # a row's own, wherever it runs
     mu, sigma = (np.zeros((n, dims)) if start is None else np.array(start, np.float64)), np.tile(opts.sigma0(), (n, 1))
     first = include_input or start is not None  # the first candidate of the first round is given, not drawn
     floor = 0.02 * opts.sigma0()  # the spread never collapses below 2% of the first round's
