@@ -5,7 +5,7 @@ Fields (all numbers; times in seconds): ``worker_id``, ``host``, ``pid``, ``simu
 (count per status), ``bad_messages`` (requests answered with an error reply), ``labels_per_s``
 (over the last ``window_s``), ``latency_p50_s``/``latency_p95_s`` (per job, arrival of its batch to
 its result, over the last 1000 jobs), ``sim_p50_s`` (simulation time per job), ``busy_fraction``
-(time simulating over uptime), ``asset_hits``/``asset_misses`` (asset lookups), ``asset_fetches``
+(time simulating over uptime), ``busy_s`` (seconds simulating since start), ``asset_hits``/``asset_misses`` (asset lookups), ``asset_fetches``
 (assets fetched over Zenoh), ``decompositions`` (count per source: convex, cache, coacd),
 ``queue_depth`` (requests waiting), ``cpu_model`` (the CPU's name from ``/proc/cpuinfo``: the pool's
 audit keeps it beside the worker's disagreements, since labels differ in the last bits between CPU
@@ -107,6 +107,7 @@ class WorkerStats:
                 "latency_p95_s": _num(np.percentile(lat, 95)),
                 "sim_p50_s": _num(np.percentile(sim, 50)),
                 "busy_fraction": round(self.busy_s / uptime, 4) if uptime > 0 else 0.0,
+                "busy_s": round(self.busy_s, 4),
                 "asset_hits": self.asset_hits,
                 "asset_misses": self.asset_misses,
                 "asset_fetches": self.asset_fetches,

@@ -108,6 +108,7 @@ def test_deepsim_alone_needs_no_simulator_and_says_sr_was_not_simulated(required
     assert "SR not simulated" in stdout
     s = _summary(out)
     assert s["simulated"] is False and s["SR_after_pct"] is None and s["simulations_per_sample"] == 0
+    assert "workers_busy_s_per_sample" not in s and s["client_cpu_s_per_sample"] > 0
     assert s["predicted_SD_after_cm"] < s["predicted_SD_before_cm"]
     assert s["rest_pose"] == "the procedural hand's rest pose"
     r = np.load(out)
@@ -128,6 +129,9 @@ def test_deepsim_alone_with_workers_scores_its_output_and_evaluate_agrees(requir
     assert code == 0, err
     s = _summary(out)
     assert s["simulated"] and s["simulations_per_sample"] == 2 and s["lost"] == 0
+    # how busy each side was: the workers simulated 2 configurations a sample, the client descended
+    assert s["workers_busy_s_per_sample"] > 0 and 0 < s["workers_busy_pct"] <= 100
+    assert s["client_cpu_s_per_sample"] > 0 and "busy per sample" in stdout
     r = np.load(out)
     assert (r["refine_cost_after_cm"] <= r["refine_cost_before_cm"] + 1e-9).all()
     metrics = tmp_path / "m.json"

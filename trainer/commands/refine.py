@@ -242,7 +242,7 @@ def run(args) -> int:
     opts = _options(args, _driving_profile(args, surrogate))
     hand = _hand_and_screen(args, full, opts, surrogate)
     n = len(pred["obj_name"])
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
 
     def refined(labels, sims: int):
         with tqdm(total=n * sims, unit="sim", desc="refine", file=sys.stderr,
@@ -266,13 +266,23 @@ def run(args) -> int:
                 labels = CachedLabeller(pool, LabelCache(args.label_cache))
             if args.local_workers:  # spread the work over all of them, not over the first one up
                 pool.wait_for_workers(args.local_workers, 60)
+            busy0 = {w["worker_id"]: w.get("busy_s", 0.0) for w in pool.worker_stats()}
+            t_run = time.perf_counter()
             result = refined(labels, opts.budget or 2)
             summary = result.summary
             summary["workers"] = pool.stats()["workers"]
+            # the workers' seconds simulating for this run (their own stats; a worker new since counts whole)
+            busy = sum(w.get("busy_s", 0.0) - busy0.get(w["worker_id"], 0.0) for w in pool.worker_stats())
+            summary["workers_busy_s_per_sample"] = busy / n
+            wall = time.perf_counter() - t_run
+            summary["workers_busy_pct"] = 100 * busy / (wall * summary["workers"]) if summary["workers"] else None
             code = audit_verdict(pool, args.quiet)
             if result.summary.get("unrepaired"):
                 code = EXIT_UNREPAIRED
     summary["wall_s"] = time.perf_counter() - t0
+    summary["wall_s_per_sample"] = summary["wall_s"] / n
+    # this process's CPU seconds: DeepSim's descent and screening, the search's bookkeeping, packing
+    summary["client_cpu_s_per_sample"] = (time.process_time() - cpu0) / n
     if row_ids is not None:  # what trainer merge needs to put the shards back in order
         summary["shard"] = f"{args.shard[0]}/{args.shard[1]}"
         result.predictions.update(refine_row=row_ids, refine_rows_total=np.int64(n_all),

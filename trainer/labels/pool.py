@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import collections
 import itertools
+import json
 import logging
 import os
 import secrets
@@ -296,6 +297,21 @@ class SimPool:
             if self.desk.work:
                 log.warning("%s: the audit's work could not finish: %s", why, self.desk.describe_work())
             return not self.desk.work
+
+    def worker_stats(self, timeout_s: float = 2.0) -> list[dict]:
+        """Every reachable worker's own stats (simworker/stats.py: jobs, ``busy_s``, queue depth, ...), asked
+        now over the mesh; workers that do not answer within ``timeout_s`` are left out."""
+        out = []
+        try:
+            for reply in self.session.get(self.keys.all_workers_stats, timeout=timeout_s):
+                if reply.ok is not None:
+                    try:
+                        out.append(json.loads(reply.ok.payload.to_bytes()))
+                    except ValueError:
+                        pass
+        except Exception:  # noqa: BLE001 - the session may be closing: nothing to say
+            return out
+        return out
 
     def quarantined(self) -> set[str]:
         """The ids of the workers quarantined now."""

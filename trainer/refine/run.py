@@ -430,6 +430,10 @@ def format_summary(s: dict) -> str:
                if "fingers" in moves else "")
             + f"; {s['kept_input']} inputs kept as they were\n" + descent + sims + screened
             + f"; {s['wall_s']:.1f} s in all, {s['s_per_sample']:.3f} s per sample"
+            + (f"\nbusy per sample: this client {s['client_cpu_s_per_sample']:.3f} CPU-s, the workers "
+               f"{s['workers_busy_s_per_sample']:.3f} s simulating ({s['workers']} workers, "
+               f"{s['workers_busy_pct']:.0f}% busy)" if s.get("workers_busy_s_per_sample") is not None
+               and s.get("workers_busy_pct") is not None and "client_cpu_s_per_sample" in s else "")
             + (f"\n{s['unrepaired']} rows' labels came from a quarantined worker and could not be simulated again: "
                "marked error (refine_audit_unrepaired)" if s.get("unrepaired") else ""))
 
