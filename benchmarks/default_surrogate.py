@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import sys
 import time
 from pathlib import Path
@@ -52,6 +53,24 @@ def features_of(path: Path, rows, hand, near) -> torch.Tensor:
     torch.save(f, path)
     say(f"  features {path.name}: {tuple(f.shape)} in {time.perf_counter() - t0:.0f} s")
     return f
+
+
+def other_hands_markdown(path: Path = Path(__file__).resolve().parents[1] / "docs" / "surrogate_topology.json") -> str:
+    """The card's rows for other hands, from benchmarks/surrogate_topology.py's results where they exist (they
+    are measured with the shipped surrogate: remade, it needs that benchmark run again)."""
+    if not path.is_file():
+        return ""
+    rows = json.loads(path.read_text())
+    lines = ["", "## On other hands", "",
+             "Read through this hand's points found on another mesh with MANO's 16 parts",
+             "(`benchmarks/surrogate_topology.py`, `docs/surrogate_topology.json`; 3 x 348 held-out inputs,",
+             "`deepsimho-v1-fast` labels):", "",
+             "| hand | vertices | AE (mm) | one constant (mm) | ROC AUC | the search's gain at 16 simulations |",
+             "|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['hand']} | {r['n_verts']} | {r['AE_mm']:.2f} | {r['constant_AE_mm']:.2f} | {r['AUC']:.3f} | "
+                     f"{r['SR_gain_16']:+.1f} points |")
+    return "\n".join(lines) + "\n"
 
 
 def card_markdown(card: dict) -> str:
@@ -91,7 +110,7 @@ n = {h['n']}, {h['stable_pct']:.1f}% stable; `{card['profile']}` labels, SD clam
 Against `deepsimho-v1`'s labels of the first draw (n = {e['n']}): AE {e['AE_mm']:.2f} mm, balanced accuracy
 {e['balanced_acc_pct']:.1f}%, AUC {e['auc']:.3f} (`{card['profile']}`'s own SD predicts them with AE
 {card['fast_vs_exact']['AE_mm']:.2f} mm and AUC {card['fast_vs_exact']['auc']:.3f}).
-
+{other_hands_markdown()}
 ## Make it again
 
 ```
