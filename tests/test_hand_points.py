@@ -151,3 +151,23 @@ def test_mano_s_code_path_on_the_fixture(tmp_path):
         out = mano(torch.zeros(2, 48))
     value = loss(out.verts, torch.eye(3).repeat(2, 1, 1), out.verts.mean(1))
     assert torch.isfinite(value) and value.item() >= 0
+
+
+def test_the_topology_benchmark_runs_end_to_end_quickly(tmp_path, capsys):
+    """benchmarks/surrogate_topology.py --quick: one entry per hand with the named keys, and a second run
+    redoes nothing (the kept runs are the same)."""
+    import json
+
+    from helpers import run_benchmark
+
+    args = ["--quick", "--out", tmp_path, "--budget-out", tmp_path, "--bank", tmp_path, "--seeds", "0"]
+    p = run_benchmark(capsys, "surrogate_topology", *args)
+    assert p.returncode == 0, p.stderr[-2000:]
+    entries = json.loads((tmp_path / "surrogate_topology.json").read_text())
+    assert [e["hand"] for e in entries] == ["procedural", "procedural, remeshed"]
+    assert [e["n_verts"] for e in entries] == [1102, 4402]
+    for e in entries:
+        assert {"hand", "n_verts", "AE_mm", "AUC", "SR_gain_16"} <= set(e) and e["AE_mm"] > 0 and e["lost"] == 0
+    kept = (tmp_path / "runs.jsonl").read_text()
+    p = run_benchmark(capsys, "surrogate_topology", *args)
+    assert p.returncode == 0 and (tmp_path / "runs.jsonl").read_text() == kept
