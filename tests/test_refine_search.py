@@ -278,3 +278,19 @@ def test_the_budget_benchmark_runs_end_to_end_quickly(tmp_path, capsys):
     assert (tmp_path / "runs.jsonl").read_text() == kept and len(kept.splitlines()) == len(entries)
     assert json.loads((tmp_path / "refine_budget.json").read_text()) == entries
     assert (tmp_path / "refine_budget_table.md").read_text().startswith("| noise |")
+
+
+def test_enough_chunks_are_in_flight_for_every_worker():
+    """Two chunks at least (one screened while another is simulated); as many as fill every worker's job
+    slots twice over with one round each, up to the cap and the number of chunks; a given number stands."""
+    from trainer.refine.options import MAX_CHUNKS_IN_FLIGHT
+
+    o = SearchOptions(budget=16)
+    per_chunk = o.chunk * min(o.round_sizes)
+    assert o.chunks_in_flight(job_slots=2 * 16 * 2, n_chunks=100) == 2  # two local workers
+    assert o.chunks_in_flight(job_slots=64 * 16 * 2, n_chunks=100) == -(-2 * 64 * 16 * 2 // per_chunk)  # 64 workers
+    assert o.chunks_in_flight(job_slots=10 ** 6, n_chunks=100) == MAX_CHUNKS_IN_FLIGHT
+    assert o.chunks_in_flight(job_slots=10 ** 6, n_chunks=3) == 3
+    assert SearchOptions(budget=16, parallel_chunks=5).chunks_in_flight(0, 100) == 5
+    with pytest.raises(ValueError, match="parallel_chunks"):
+        SearchOptions(parallel_chunks=0)

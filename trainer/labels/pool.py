@@ -298,6 +298,13 @@ class SimPool:
                 log.warning("%s: the audit's work could not finish: %s", why, self.desk.describe_work())
             return not self.desk.work
 
+    def job_slots(self) -> int:
+        """Jobs the live workers take at once: each one's batch size times its batches in flight (a GPU
+        worker's own, a CPU worker's the pool's)."""
+        with self._cond:
+            return sum((w.max_batch or self.options.batch_size) * (w.max_in_flight or self.options.max_in_flight_per_worker)
+                       for w in self._workers.values() if not w.quarantined)
+
     def worker_stats(self, timeout_s: float = 2.0) -> list[dict]:
         """Every reachable worker's own stats (simworker/stats.py: jobs, ``busy_s``, queue depth, ...), asked
         now over the mesh; workers that do not answer within ``timeout_s`` are left out."""

@@ -16,6 +16,8 @@ N_FINGER_DIMS = 5  # one curl per finger (trainer/refine/fingers.py)
 SMALL_BUDGET = 16  # below it, 2 finalists instead of 4
 SCREEN_BY = ("sd", "stable")
 UNSTABLE_COST_CM = 2.0  # screen_by="stable": what a candidate predicted unstable is expected to cost (the noisy inputs' median SD)
+MIN_CHUNKS_IN_FLIGHT = 2  # one screened while another is simulated
+MAX_CHUNKS_IN_FLIGHT = 16  # threads of the client: beyond it the screening itself is the limit
 ONE_ROUND_BELOW = 128  # object moves: driving simulations under which the search is one round (docs/refine.md)
 HAND_ROUNDS_FROM = 48  # moves of the hand: rounds from this many driving simulations (lost at 27, won at 59)
 HAND_ROUND_SIMS = 30  # moves of the hand: about this many driving simulations a round, 2 to 4 rounds
@@ -71,7 +73,7 @@ class SearchOptions:
     descent_steps: int = 40  # DeepSim's descent (start="deepsim"): Adam steps per sample
     descent_lr: float = 0.15  # its step, in units of the first round's spread
     chunk: int = 32  # rows searched together: each round's candidates of a chunk go out in one submission
-    parallel_chunks: int = 2  # chunks in flight, so that the workers do not wait at the end of a round
+    parallel_chunks: int | None = None  # chunks in flight (None: chunks_in_flight, enough for every worker's slots)
 
     def __post_init__(self):
         Layout.of(self.moves)
@@ -83,10 +85,10 @@ class SearchOptions:
             raise ValueError(f"search: budget must be at least 0 (0: DeepSim alone), got {self.budget}")
         if self.budget == 0 and self.start == "input":
             raise ValueError("search: a budget of 0 simulations is DeepSim's descent alone: it starts from DeepSim")
-        for name in ("chunk", "parallel_chunks", "screen", "descent_steps"):
+        for name in ("chunk", "screen", "descent_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"search: {name} must be at least 1, got {getattr(self, name)}")
-        for name in ("rounds", "finalists", "elite"):
+        for name in ("rounds", "finalists", "elite", "parallel_chunks"):
             if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise ValueError(f"search: {name} must be at least 1, got {getattr(self, name)}")
         if not (np.isfinite(self.descent_lr) and self.descent_lr > 0):
@@ -126,6 +128,17 @@ class SearchOptions:
     def drive(self) -> int:
         """Simulations per sample under the driving profile."""
         return max(0, self.budget - 1 - self.n_finalists)
+
+    def chunks_in_flight(self, job_slots: int, n_chunks: int) -> int:
+        """Chunks searched at once (``parallel_chunks``, else by the workers' job slots): at least two, so that
+        one chunk is screened while another's candidates are simulated, and as many as it takes for one round
+        of each to fill ``job_slots`` (every worker's batch size times its batches in flight) twice over,
+        so that no worker waits at the end of a round; at most MAX_CHUNKS_IN_FLIGHT and ``n_chunks``."""
+        if self.parallel_chunks is not None:
+            return self.parallel_chunks
+        per_chunk = self.chunk * max(1, min(self.round_sizes or [1]))  # the jobs of one round of one chunk
+        want = max(MIN_CHUNKS_IN_FLIGHT, -(-2 * job_slots // per_chunk))
+        return max(1, min(want, MAX_CHUNKS_IN_FLIGHT, n_chunks))
 
     @property
     def n_rounds(self) -> int:

@@ -290,6 +290,12 @@ def cem(sim: Simulator, rows_idx: np.ndarray, opts: SearchOptions, screen: Scree
     return out
 
 
+def job_slots(labels) -> int:
+    """Jobs the workers behind ``labels`` (a pool, or a label cache around one) take at once; 0 if unknown."""
+    pool = getattr(labels, "pool", labels)
+    return int(pool.job_slots()) if hasattr(pool, "job_slots") else 0
+
+
 def search(labels, rows: Rows, topology: HandTopology, opts: SearchOptions, progress=None,
            screen: Screen | None = None, start: np.ndarray | None = None) -> dict:
     """The search of every row (see the module docstring): per-row arrays of the answer's move ``d``
@@ -298,7 +304,7 @@ def search(labels, rows: Rows, topology: HandTopology, opts: SearchOptions, prog
     n, lay = len(rows.verts), opts.layout
     sim = Simulator(labels, rows, topology, progress)
     chunks = [np.arange(a, min(a + opts.chunk, n)) for a in range(0, n, opts.chunk)]
-    with ThreadPoolExecutor(opts.parallel_chunks) as ex:
+    with ThreadPoolExecutor(opts.chunks_in_flight(job_slots(labels), len(chunks))) as ex:
         parts = list(ex.map(lambda c: cem(sim, c, opts, screen, start=None if start is None else start[c]), chunks))
     cat = lambda k: np.concatenate([p[k] for p in parts])  # noqa: E731
     top_d, top_stable = cat("top_d"), cat("top_stable")
