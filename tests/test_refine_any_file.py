@@ -235,8 +235,8 @@ def test_mano_predictions_with_mano_dir_get_mano_s_rest_pose_and_the_default_sur
 
 
 def test_shards_merged_are_the_one_client_s_result(required, tmp_path, capsys):
-    """Three clients on rows I, I+3, ... of one file, then ``trainer merge``: the same refined arrays and
-    report as one client's run of the whole file; a shard missing is one line and exit 2."""
+    """Three clients on rows I, I+3, ... of one file, then ``trainer merge``: bit for bit the refined arrays
+    and report of one client's run of the whole file; a shard missing is one line and exit 2."""
     _, path = required
     common = ["--procedural-objects", "--budget", "8", "--surrogate", "default", "--moves", "object+root",
               "--local-workers", "2", "--label-cache", str(tmp_path / "labels.sqlite"), "--quiet"]
@@ -251,11 +251,8 @@ def test_shards_merged_are_the_one_client_s_result(required, tmp_path, capsys):
     assert code == 0, err
     whole, merged = np.load(tmp_path / "whole.npz"), np.load(tmp_path / "merged.npz")
     assert set(whole.files) == set(merged.files)
-    for k in whole.files:
-        if whole[k].dtype.kind in "fc":
-            np.testing.assert_allclose(merged[k], whole[k], rtol=0, atol=1e-9, err_msg=k)
-        else:
-            assert np.array_equal(merged[k], whole[k]), k
+    for k in whole.files:  # bit-identical: every row's candidates and answers are its own
+        assert merged[k].dtype == whole[k].dtype and np.array_equal(merged[k], whole[k], equal_nan=whole[k].dtype.kind == "f"), k
     s, m = _summary(tmp_path / "whole.npz"), _summary(tmp_path / "merged.npz")
     assert (m["n"], m["gained"], m["lost"]) == (s["n"], s["gained"], s["lost"])
     assert m["SR_after_pct"] == pytest.approx(s["SR_after_pct"])
