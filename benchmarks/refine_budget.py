@@ -157,10 +157,11 @@ def write_rounds(runs: list[dict], dirs: list[Path]) -> None:
     head = ("| noise | draw | moves | surrogate | sims/sample | rounds | n | SR before | SR after | gain (pts) | "
             "gained / lost | p | MJE (cm) | SMCE (cm) | kept input | s/sample |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
-    order = lambda r: (r["noise_scale"], r["noise_draw"], MOVE_ORDER.index(r["moves"]), r["surrogate"],  # noqa: E731
-                       r["sims_per_sample"], r["rounds"])
+    order = lambda r: (r["noise_scale"], -hand_scale_of(r), r["noise_draw"], MOVE_ORDER.index(r["moves"]),  # noqa: E731
+                       r["surrogate"], r["sims_per_sample"], r["rounds"])
     for r in sorted(runs, key=order):
-        lines.append(f"| x{r['noise_scale']:g} | {r['noise_draw']} | {r['moves']} | {'yes' if r['surrogate'] else 'no'} | "
+        hs = hand_scale_of(r)
+        lines.append(f"| x{r['noise_scale']:g}{'' if hs == r['noise_scale'] else f' (hand x{hs:g})'} | {r['noise_draw']} | {r['moves']} | {'yes' if r['surrogate'] else 'no'} | "
                      f"{r['sims_per_sample']:.0f} | {r['rounds']} | {r['n']} | {r['SR_before_pct']:.1f} | "
                      f"{r['SR_after_pct']:.1f} | {r['SR_after_pct'] - r['SR_before_pct']:+.1f} | {r['gained']} / {r['lost']} | "
                      f"{r['p_value']:.2g} | {r['MJE_before_cm']:.3f} -> {r['MJE_after_cm']:.3f} | {r['SMCE_before_cm']:.3f} -> "
@@ -181,11 +182,11 @@ def rounds_rule_check(runs: list[dict]) -> list[dict]:
     whose pick was not measured says so. The check the issue asks of every default the search picks by budget."""
     groups: dict[tuple, dict[int, float]] = {}
     for r in runs:
-        key = (r["noise_scale"], r["noise_draw"], r["moves"], r["surrogate"], round(r["sims_per_sample"]))
+        key = (r["noise_scale"], hand_scale_of(r), r["noise_draw"], r["moves"], r["surrogate"], round(r["sims_per_sample"]))
         groups.setdefault(key, {})[r["rounds"]] = r["SR_after_pct"]
     out = []
-    for (scale, draw, moves, sur, budget), by in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1],
-                                                                                      MOVE_ORDER.index(kv[0][2]), kv[0][3], kv[0][4])):
+    for (scale, hand_scale, draw, moves, sur, budget), by in sorted(
+            groups.items(), key=lambda kv: (kv[0][0], -kv[0][1], kv[0][2], MOVE_ORDER.index(kv[0][3]), kv[0][4], kv[0][5])):
         if len(by) < 2:
             continue
         rule = SearchOptions(budget=budget, moves=moves).n_rounds
@@ -194,10 +195,11 @@ def rounds_rule_check(runs: list[dict]) -> list[dict]:
         where = "; ".join(f"{k} round(s) {v:.1f}%" for k, v in sorted(by.items()))
         verdict = ("not measured" if rule not in by else "ok: the best measured" if ok
                    else f"WORSE by {by[best] - by[rule]:.1f} points than {best} round(s)")
-        out.append({"noise_scale": scale, "noise_draw": draw, "moves": moves, "surrogate": sur, "budget": budget,
+        out.append({"noise_scale": scale, "hand_noise_scale": hand_scale, "noise_draw": draw, "moves": moves,
+                    "surrogate": sur, "budget": budget,
                     "rule_rounds": rule, "SR_by_rounds": {str(k): v for k, v in sorted(by.items())},
                     "best_rounds": best, "ok": bool(ok),
-                    "line": f"- x{scale:g} draw {draw}, {moves}, {'with' if sur else 'without'} the surrogate, {budget} "
+                    "line": f"- x{scale:g}{'' if hand_scale == scale else f' (the hand x{hand_scale:g})'} draw {draw}, {moves}, {'with' if sur else 'without'} the surrogate, {budget} "
                             f"simulations: the rule picks {rule} round(s): {verdict} ({where})"})
     return out
 
@@ -240,7 +242,13 @@ def predictions(hand, table, test, noise: Noise, seed: int) -> dict:
 
 
 def run_key(r: dict) -> tuple:
-    return (r["noise_scale"], r["noise_draw"], r["moves"], r["surrogate"], start_of(r), r["sims_per_sample"])
+    return (r["noise_scale"], r["noise_draw"], r["moves"], r["surrogate"], start_of(r), r["sims_per_sample"],
+            hand_scale_of(r))
+
+
+def hand_scale_of(r: dict) -> float:
+    """The scale of the hand's articulation noise of a run (the noise scale, unless the rounds study set it)."""
+    return r.get("hand_noise_scale", r["noise_scale"])
 
 
 def run_one(pred: dict, labels, table, opts: SearchOptions, surrogate) -> dict:
@@ -391,6 +399,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--arms", choices=("both", "with", "without"), default="both",
                     help="the search with the surrogate, without it, or both (the costly budgets one arm at a time)")
     ap.add_argument("--noise-scale", type=float, default=1.0)
+    ap.add_argument("--hand-noise-scale", type=float, default=None,
+                    help="with --rounds: the hand articulation's noise scale apart (0: the object's pose and the "
+                         "hand's root noisy, the fingers exact); default: --noise-scale")
     ap.add_argument("--local-workers", type=int, default=2)
     ap.add_argument("--design", type=int, default=0, metavar="N",
                     help="instead of the curve: the allocation study on the first N inputs of the first draw")
@@ -431,7 +442,10 @@ def main(argv: list[str] | None = None) -> None:
         pool.wait_for_workers(args.local_workers, 60)
         labels = CachedLabeller(pool, LabelCache(out / "labels.sqlite"))
         hand, table, test, noise = held_out(out, Path(args.bank), labels, args.quick)
-        noise = noise.scaled(args.noise_scale, args.noise_scale)
+        hand_scale = args.noise_scale if args.hand_noise_scale is None else args.hand_noise_scale
+        if hand_scale != args.noise_scale and not args.rounds:
+            raise SystemExit("--hand-noise-scale is for the rounds study (--rounds): the curve's files are by noise scale")
+        noise = noise.scaled(hand_scale, args.noise_scale)
         say(f"{len(test)} held-out ground-truth-stable grasps; noise x{args.noise_scale:g}: {json.dumps(noise.to_dict())}")
         if args.design:
             design_study(out, predictions(hand, table, test, noise, args.seeds[0]), labels, table, surrogate,
@@ -450,7 +464,8 @@ def main(argv: list[str] | None = None) -> None:
                             start = "deepsim"
                         elif sur is None and start == "deepsim":
                             continue  # DeepSim first needs the surrogate
-                        key = (args.noise_scale, seed, moves, sur is not None, start, 0.0 if budget == 0 else float(budget))
+                        key = (args.noise_scale, seed, moves, sur is not None, start, 0.0 if budget == 0 else float(budget),
+                               hand_scale)
                         opts = SearchOptions(budget=budget, moves=moves, seed=seed, rounds=rounds,
                                              start=None if budget == 0 else start)
                         if args.add_flags and not args.rounds:
@@ -466,6 +481,8 @@ def main(argv: list[str] | None = None) -> None:
                             continue
                         r = run_one(pred, labels, table, opts, sur)
                         r.update(noise_scale=args.noise_scale, noise_draw=seed, rounds=opts.n_rounds)
+                        if hand_scale != args.noise_scale:
+                            r["hand_noise_scale"] = hand_scale
                         runs.append(r)
                         with open(runs_path, "a") as f:
                             f.write(json.dumps(r, default=float) + "\n")
