@@ -185,8 +185,12 @@ def test_a_wrong_worker_is_quarantined_and_the_cache_ends_with_the_honest_labels
 
     jobs2, got2 = submit(labels, second, "b")  # after the quarantine: only honest labels
     assert all(same_label(g, h) for g, h in zip(got2, honest_results(second)))
-    pool.close()  # closing waits for the repairs still to run (no drain_audit needed)
-    assert pool.desk.work == 0
+    assert pool.wait_repairs(120, "the test")  # the repairs ran (whether close waits for them: a test of its own)
+    pool.close()
+    # every relabel queued was answered (a relabel lost would leave relabelled below relabel_sims, and the
+    # cache with the liar's labels below)
+    audit = pool.stats()["audit"]
+    assert audit["relabel_sims"] > 0 and audit["relabelled"] == audit["relabel_sims"]
 
     # The cache holds exactly the labels of an all-honest run: the quarantined worker's were replaced.
     cached = cache.get_many(jobs1 + jobs2)
