@@ -235,29 +235,36 @@ def test_mano_predictions_with_mano_dir_get_mano_s_rest_pose_and_the_default_sur
 
 
 def test_shards_merged_are_the_one_client_s_result(required, tmp_path, capsys):
-    """Three clients on rows I, I+3, ... of one file, then ``trainer merge``: bit for bit the refined arrays
-    and report of one client's run of the whole file; a shard missing is one line and exit 2."""
-    _, path = required
-    common = ["--procedural-objects", "--budget", "8", "--surrogate", "default", "--moves", "object+root",
+    """Two clients on the blocks of 128 rows of one 260-row file (blocks 0 and 2, block 1), DeepSim first and
+    then the screened search, then ``trainer merge``: bit for bit the refined arrays and report of one
+    client's run of the whole file; a shard missing is one line and exit 2."""
+    pred, _ = required
+    reps = 26  # 260 rows: the ten noisy grasps, each copy's object moved by its own few tenths of a millimetre
+    big = {k: (np.concatenate([v] * reps) if k in ("hand_verts", "obj_name", "obj_rot", "obj_trans") else v)
+           for k, v in pred.items()}
+    big["obj_trans"] = big["obj_trans"] + np.random.default_rng(0).normal(0, 3e-4, big["obj_trans"].shape)
+    path = tmp_path / "big.npz"
+    np.savez(path, **big)
+    common = ["--procedural-objects", "--budget", "4", "--surrogate", "default", "--moves", "object+root",
               "--local-workers", "2", "--label-cache", str(tmp_path / "labels.sqlite"), "--quiet"]
     code, _, err = _run(capsys, "refine", str(path), "--out", str(tmp_path / "whole.npz"), *common)
     assert code == 0, err
-    shards = [tmp_path / f"shard{i}.npz" for i in range(3)]
+    shards = [tmp_path / f"shard{i}.npz" for i in range(2)]
     for i, out in enumerate(shards):
-        code, _, err = _run(capsys, "refine", str(path), "--out", str(out), "--shard", f"{i}/3", *common)
+        code, _, err = _run(capsys, "refine", str(path), "--out", str(out), "--shard", f"{i}/2", *common)
         assert code == 0, err
-        assert len(np.load(out)["obj_name"]) == len(range(i, N, 3))
+    assert [len(np.load(p)["obj_name"]) for p in shards] == [128 + 4, 128]
     code, _, err = _run(capsys, "merge", str(tmp_path / "merged.npz"), *map(str, shards[::-1]))
     assert code == 0, err
     whole, merged = np.load(tmp_path / "whole.npz"), np.load(tmp_path / "merged.npz")
     assert set(whole.files) == set(merged.files)
-    for k in whole.files:  # bit-identical: every row's candidates and answers are its own
+    for k in whole.files:  # bit-identical: every batch of a shard is the whole run's
         assert merged[k].dtype == whole[k].dtype and np.array_equal(merged[k], whole[k], equal_nan=whole[k].dtype.kind == "f"), k
     s, m = _summary(tmp_path / "whole.npz"), _summary(tmp_path / "merged.npz")
-    assert (m["n"], m["gained"], m["lost"]) == (s["n"], s["gained"], s["lost"])
+    assert s["start"] == "deepsim" and (m["n"], m["gained"], m["lost"]) == (s["n"], s["gained"], s["lost"])
     assert m["SR_after_pct"] == pytest.approx(s["SR_after_pct"])
     assert (tmp_path / "merged.csv").read_text() == (tmp_path / "whole.csv").read_text()
-    code, _, err = _run(capsys, "merge", str(tmp_path / "bad.npz"), *map(str, shards[:2]))
+    code, _, err = _run(capsys, "merge", str(tmp_path / "bad.npz"), str(shards[0]))
     assert code == 2 and len(err.strip().splitlines()) == 1 and "missing" in err, err
-    code, _, err = _run(capsys, "refine", str(path), "--out", str(tmp_path / "x.npz"), "--shard", "3/3", *common)
+    code, _, err = _run(capsys, "refine", str(path), "--out", str(tmp_path / "x.npz"), "--shard", "2/2", *common)
     assert code == 2 and "0 <= I < N" in err

@@ -151,7 +151,8 @@ def test_the_default_surrogate_screens_and_never_makes_an_output_worse(predictio
     table = object_table(pred, None)
     sur = load_surrogate("default")
     with LabelService(local_workers=2, label_cache=tmp_path / "labels.sqlite") as service:  # the Python API's way in
-        res = refine_predictions(pred, service, table, SearchOptions(budget=16, screen=64), surrogate=sur)
+        res = refine_predictions(pred, service, table, SearchOptions(budget=16, screen=64, start="input"),
+                                 surrogate=sur)  # the screen alone (with a surrogate the default starts from DeepSim)
     rep, s = res.report, res.summary
     assert (rep["cost_after_cm"] <= rep["cost_before_cm"] + 1e-9).all() and s["lost"] == 0
     assert (rep["simulations"] == 16).all()  # screening costs no simulation

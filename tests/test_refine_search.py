@@ -294,3 +294,9 @@ def test_enough_chunks_are_in_flight_for_every_worker():
     assert SearchOptions(budget=16, parallel_chunks=5).chunks_in_flight(0, 100) == 5
     with pytest.raises(ValueError, match="parallel_chunks"):
         SearchOptions(parallel_chunks=0)
+
+
+def test_with_a_surrogate_the_search_starts_from_deepsim_unless_told():
+    assert SearchOptions(budget=16).with_surrogate().starts_from == "deepsim"
+    assert SearchOptions(budget=16, start="input").with_surrogate().starts_from == "input"
+    assert SearchOptions(budget=16).starts_from == "input" and SearchOptions(budget=0).starts_from == "deepsim"

@@ -46,7 +46,7 @@ def register(sub) -> None:
                         "answer are scored)")
     p.add_argument("--start", choices=STARTS, default=None,
                    help="where the search starts: the input, or DeepSim's answer (its descent first; with --surrogate) "
-                        "(default: deepsim at --budget 0, else input)")
+                        "(default: deepsim with --surrogate or at --budget 0, else input)")
     p.add_argument("--descent-steps", type=int, default=d.descent_steps, metavar="K",
                    help="DeepSim's descent: gradient steps per sample")
     p.add_argument("--moves", choices=MOVES, default=None,
@@ -83,9 +83,10 @@ def register(sub) -> None:
                    help="the profile that scores the input and the answer")
     p.add_argument("--seed", type=int, default=d.seed, help="the candidates' seed (each row draws its own)")
     p.add_argument("--shard", metavar="I/N", default=None, type=_shard,
-                   help="refine only rows I, I+N, I+2N, ... (0 <= I < N) of PREDICTIONS: N clients, on one machine or "
-                        "several, share a set and its workers; each row's answer is the one it gets in the whole set, "
-                        "and `trainer merge REFINED.npz SHARD...` puts the N outputs together")
+                   help="refine only shard I of N (0 <= I < N): blocks of 128 rows, block b in shard b mod N. N "
+                        "clients, on one machine or several, share a set and its workers; each row's answer is bit for "
+                        "bit the one it gets in the whole set, and `trainer merge REFINED.npz SHARD...` puts the N "
+                        "outputs together")
     p.add_argument("--label-cache", metavar="FILE", default=None,
                    help="answer repeated simulations from this SQLite label cache (and add to it)")
     objects = p.add_mutually_exclusive_group()
@@ -180,9 +181,12 @@ def shard_rows(pred: dict, shard: tuple[int, int]) -> tuple[dict, np.ndarray, li
     prediction is cut, the shared ones (the hand's faces, parts, rest pose, names of one value) kept."""
     from ..predictions import SHARED
 
+    from ..refine.options import ROW_BLOCK
+
     i, n_shards = shard
     n = len(pred["obj_name"])
-    ids = np.arange(i, n, n_shards)
+    # whole blocks of ROW_BLOCK rows, block b to shard b mod N: every batch of the run is the whole run's
+    ids = np.arange(n)[(np.arange(n) // ROW_BLOCK) % n_shards == i]
     per_row = [k for k, v in pred.items() if k not in SHARED and np.ndim(v) > 0 and len(v) == n]
     return {k: (v[ids] if k in per_row else v) for k, v in pred.items()}, ids, per_row
 

@@ -23,9 +23,9 @@ import numpy as np
 import torch
 
 from ..hand.lbs import axis_angle_to_matrix
-from .options import CM, SearchOptions
+from .options import CM, ROW_BLOCK, SearchOptions
 
-DESCENT_CHUNK = 128  # samples descended together
+DESCENT_CHUNK = ROW_BLOCK  # samples descended together
 
 
 def move_torch(rows, i: np.ndarray, d: torch.Tensor, opts: SearchOptions):

@@ -164,7 +164,17 @@ def _kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
 def fit_articulation(hand, verts: np.ndarray, steps: int = 200, lr: float = 0.03) -> Articulation:
     """The hand model's parameters that best reproduce ``verts`` (N, V, 3), camera frame: the global
     rotation started from the palm's best rigid fit to the rest pose, then pose, shape and translation by
-    Adam on the mean squared vertex distance (the project's own IK, by optimisation)."""
+    Adam on the mean squared vertex distance (the project's own IK, by optimisation), in blocks of
+    ROW_BLOCK rows (a row's fit depends on its block alone: a shard of whole blocks fits as the whole set)."""
+    from .options import ROW_BLOCK
+
+    verts = np.asarray(verts, np.float64)
+    parts = [_fit_block(hand, verts[lo:lo + ROW_BLOCK], steps, lr) for lo in range(0, len(verts), ROW_BLOCK)]
+    cat = lambda k: np.concatenate([getattr(p, k) for p in parts])  # noqa: E731
+    return Articulation(hand, cat("pose"), cat("betas"), cat("trans"), cat("fit_error_mm"))
+
+
+def _fit_block(hand, verts: np.ndarray, steps: int, lr: float) -> Articulation:
     from scipy.spatial.transform import Rotation
 
     verts = np.asarray(verts, np.float64)

@@ -4,6 +4,8 @@ layout of a move's vector (:class:`Layout`). The objective and the search are de
 
 from __future__ import annotations
 
+import dataclasses
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,12 +18,17 @@ N_FINGER_DIMS = 5  # one curl per finger (trainer/refine/fingers.py)
 SMALL_BUDGET = 16  # below it, 2 finalists instead of 4
 SCREEN_BY = ("sd", "stable")
 UNSTABLE_COST_CM = 2.0  # screen_by="stable": what a candidate predicted unstable is expected to cost (the noisy inputs' median SD)
+ROW_BLOCK = 128  # rows are batched in blocks of this many (DeepSim's descent, the articulation's fit; the
+# search's chunks divide it): a shard of whole blocks (trainer refine --shard) gets the bits of the whole run
 MIN_CHUNKS_IN_FLIGHT = 2  # one screened while another is simulated
 MAX_CHUNKS_IN_FLIGHT = 16  # threads of the client: beyond it the screening itself is the limit
 ONE_ROUND_BELOW = 128  # object moves: driving simulations under which the search is one round (docs/refine.md)
 HAND_ROUNDS_FROM = 48  # moves of the hand: rounds from this many driving simulations (lost at 27, won at 59)
 HAND_ROUND_SIMS = 30  # moves of the hand: about this many driving simulations a round, 2 to 4 rounds
 STARTS = ("input", "deepsim")  # where the search starts: the input, or DeepSim's answer (trainer/refine/descent.py)
+# with a surrogate and no start given, the search starts from DeepSim's answer: better at every budget and
+# move set measured, 8 to 128 simulations (docs/refine.md, "DeepSim alone, and DeepSim first")
+START_WITH_SURROGATE = "deepsim"
 
 
 @dataclass(frozen=True)
@@ -69,7 +76,7 @@ class SearchOptions:
     profile: str = "deepsimho-v1-fast"  # drives the search
     score_profile: str = "deepsimho-v1"  # scores the input and the answer
     seed: int = 0
-    start: str | None = None  # one of STARTS; None: "deepsim" at a budget of 0, else "input"
+    start: str | None = None  # one of STARTS; None: "deepsim" at a budget of 0 or with a surrogate, else "input"
     descent_steps: int = 40  # DeepSim's descent (start="deepsim"): Adam steps per sample
     descent_lr: float = 0.15  # its step, in units of the first round's spread
     chunk: int = 32  # rows searched together: each round's candidates of a chunk go out in one submission
@@ -115,8 +122,14 @@ class SearchOptions:
 
     @property
     def starts_from(self) -> str:
-        """Where the search starts (``start`` resolved): DeepSim's answer at a budget of 0, else the input."""
+        """Where the search starts (``start`` resolved without knowing of a surrogate): DeepSim's answer at a
+        budget of 0, else the input. :meth:`with_surrogate` resolves it for a screened search."""
         return self.start or ("deepsim" if self.budget == 0 else "input")
+
+    def with_surrogate(self) -> "SearchOptions":
+        """These options for a search with a surrogate: no start given, it starts from DeepSim's answer
+        (START_WITH_SURROGATE)."""
+        return self if self.start is not None else dataclasses.replace(self, start=START_WITH_SURROGATE)
 
     @property
     def n_finalists(self) -> int:

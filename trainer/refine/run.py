@@ -138,6 +138,8 @@ def refine_rows(rows: Rows, topology: HandTopology, table, opts: SearchOptions, 
     scored (the input and the answer, two simulations a sample, the input kept where the answer scores
     worse) when ``labels`` is given, else reported as predicted only."""
     t0 = time.perf_counter()
+    if screen is not None:  # with a surrogate, the search starts from DeepSim's answer unless told otherwise
+        opts = opts.with_surrogate()
     for name in (opts.profile, opts.score_profile):
         if labels is not None and needs_rest_pose(name) and topology.rest_verts is None:
             raise ValueError(f"profile {name} moves the hand's parts rigidly from its rest pose: the predictions need "
