@@ -60,22 +60,24 @@ def merge_summaries(summaries: list[dict]) -> dict:
     """Counts summed, every other number weighted by the shard's rows; the options and the rest of the
     first shard's (the shards ran with the same options)."""
     n = [s["n"] for s in summaries]
-    out = dict(summaries[0])
-    for k, v in summaries[0].items():
-        if k in SUMMED:
-            out[k] = None if v is None else sum(s[k] for s in summaries)
-        elif isinstance(v, (int, float)) and not isinstance(v, bool):
-            vals = [s.get(k) for s in summaries]
-            out[k] = None if any(x is None for x in vals) else float(np.average(vals, weights=n))
+    out = _merged(summaries, n, SUMMED)
     out.pop("shard", None)
     out["shards"] = len(summaries)
     if all(isinstance(s.get("surrogate"), dict) for s in summaries):
-        sur = dict(summaries[0]["surrogate"])
-        for k, v in sur.items():
-            if isinstance(v, (int, float)) and not isinstance(v, bool):
-                vals = [s["surrogate"].get(k) for s in summaries]
-                sur[k] = None if any(x is None for x in vals) else float(np.average(vals, weights=n))
-        out["surrogate"] = sur
+        out["surrogate"] = _merged([s["surrogate"] for s in summaries], n, ())
+    return out
+
+
+def _merged(dicts: list[dict], n: list[int], summed) -> dict:
+    """The first dict with its keys in ``summed`` summed over ``dicts`` and every other number weighted by
+    ``n`` (None where any shard has None); the rest as the first has it."""
+    out = dict(dicts[0])
+    for k, v in dicts[0].items():
+        if k in summed:
+            out[k] = None if v is None else sum(d[k] for d in dicts)
+        elif isinstance(v, (int, float)) and not isinstance(v, bool):
+            vals = [d.get(k) for d in dicts]
+            out[k] = None if any(x is None for x in vals) else float(np.average(vals, weights=n))
     return out
 
 

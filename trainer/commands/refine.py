@@ -233,13 +233,13 @@ def run(args) -> int:
     except PredictionsError as exc:
         raise CliError(str(exc)) from None
     try:
-        full, _ = with_rest_pose(pred, args.mano_dir)  # the checks below see the rest pose the run derives
+        # the whole file's rest pose, derived once: the checks below see it, and the run (a shard's too) uses it
+        full, rest_from = with_rest_pose(pred, args.mano_dir)
     except (FileNotFoundError, ValueError) as exc:
         raise CliError(str(exc).splitlines()[0]) from None
     row_ids, per_row, n_all = None, None, len(pred["obj_name"])
     if args.shard is not None:
         pred, row_ids, per_row = shard_rows(pred, args.shard)
-        full, _, _ = shard_rows(full, args.shard)
         if not len(row_ids):
             raise CliError(f"--shard {args.shard[0]}/{args.shard[1]}: {args.predictions} has no row in that shard")
     surrogate = _surrogate(args)
@@ -253,7 +253,8 @@ def run(args) -> int:
                   disable=args.quiet or not sims or None) as bar:
             try:
                 return refine_predictions(pred, labels, table, opts, progress=bar.update, surrogate=surrogate,
-                                          hand=hand, mano_dir=args.mano_dir, row_ids=row_ids)
+                                          hand=hand, mano_dir=args.mano_dir, row_ids=row_ids,
+                                          rest=(full["hand_rest_verts"], rest_from))
             except PoolError as exc:
                 raise CliError(str(exc)) from None
 

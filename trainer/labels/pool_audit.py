@@ -21,6 +21,15 @@ from .repairs import Settled, settle
 log = logging.getLogger("trainer.labels.pool")
 
 
+def _tell(listeners: list, record: dict) -> None:
+    """Give a quarantine record to every listener (outside the pool's lock)."""
+    for fn in listeners:
+        try:
+            fn(record)
+        except Exception:  # noqa: BLE001 - a listener's bug must not stop the pool
+            log.exception("quarantine listener %r failed", fn)
+
+
 class PoolAudit:
     """Quarantine records and repairs of a SimPool (see the module docstring)."""
 
@@ -71,11 +80,7 @@ class PoolAudit:
             self._cond.notify_all()
         if publish:
             self._board.publish(record)
-        for fn in listeners:
-            try:
-                fn(record)
-            except Exception:  # noqa: BLE001 - a listener's bug must not stop the pool
-                log.exception("quarantine listener %r failed", fn)
+        _tell(listeners, record)
         return True
 
     def lift(self, worker_id: str, by: str = "") -> dict:
@@ -100,11 +105,7 @@ class PoolAudit:
             listeners = list(self._quarantine_listeners)
         for r in records:
             self._board.publish(r)
-            for fn in listeners:
-                try:
-                    fn(r)
-                except Exception:  # noqa: BLE001 - a listener's bug must not stop the pool
-                    log.exception("quarantine listener %r failed", fn)
+            _tell(listeners, r)
 
     def drain_audit(self, timeout_s: float = 60.0) -> bool:
         """Wait until no audit, referee or relabel job is queued or in flight; whether that happened."""

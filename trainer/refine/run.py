@@ -267,7 +267,8 @@ def _surrogate_summary(screen: Screen, s: dict | None, n: int, opts: SearchOptio
 
 
 def refine_predictions(pred: dict, labels, table, opts: SearchOptions | None = None, progress=None, *,
-                       surrogate=None, hand=None, mano_dir=None, row_ids: np.ndarray | None = None) -> RefineResult:
+                       surrogate=None, hand=None, mano_dir=None, row_ids: np.ndarray | None = None,
+                       rest: tuple[np.ndarray, str] | None = None) -> RefineResult:
     """The refined predictions, per-sample report and summary of a checked PREDICTIONS dict, searched
     through ``labels``: a :class:`~trainer.labels.service.LabelService`, a SimPool or a CachedLabeller around
     one; None at a budget of 0 (DeepSim's descent alone, nothing simulated). ``table``: the predictions'
@@ -279,12 +280,17 @@ def refine_predictions(pred: dict, labels, table, opts: SearchOptions | None = N
     ``joints3d``, ``obj_rot``, ``obj_trans`` (and, where the file has them, ``hand_pose`` and ``hand_trans``)
     replaced: a PREDICTIONS file of its own. ``row_ids``: where ``pred`` is a shard of a larger set, each row's
     index in that set; a row's answer is then the one it gets in the whole set (its candidates come from
-    its own generator)."""
+    its own generator). ``rest``: (the rest pose, where it came from) when the caller derived it
+    (:func:`trainer.predictions.with_rest_pose`), as ``trainer refine`` does for the whole file before it
+    cuts a shard, so that a shard's rest pose is the whole file's."""
     from ..predictions import known_hand, topology as predictions_topology, with_rest_pose
 
     opts = opts or SearchOptions()
     labels = getattr(labels, "labeller", labels)  # a LabelService: its pool behind its label cache
-    full, rest_from = with_rest_pose(pred, mano_dir)
+    if rest is None:
+        full, rest_from = with_rest_pose(pred, mano_dir)
+    else:
+        full, rest_from = {**pred, "hand_rest_verts": rest[0]}, rest[1]
     topology = predictions_topology(full)
     art = None
     if opts.layout.fingers:
