@@ -74,6 +74,13 @@ class SDFGrid:
     def to(self, device) -> "SDFGrid":
         return SDFGrid(self.values.to(device), self.lo.to(device), self.hi.to(device))
 
+    def boundary_min_m(self) -> float:
+        """The least distance on the grid box's boundary (its faces' nodes: trilinear interpolation on a
+        face stays above them): any point outside the box is at least this plus its distance to the box."""
+        v = self.values
+        faces = [v[0], v[-1], v[:, 0], v[:, -1], v[:, :, 0], v[:, :, -1]]
+        return float(min(f.min() for f in faces))
+
     @property
     def spacing_m(self) -> float:
         return float(((self.hi - self.lo) / (torch.tensor(self.values.shape[::-1]) - 1)).max())
@@ -115,6 +122,23 @@ def vertex_faces(faces: torch.Tensor, n_verts: int) -> torch.Tensor:
     for v, x in enumerate(lists):
         out[v, : len(x)] = x
     return torch.as_tensor(out, device=faces.device)
+
+
+def vertex_fans(faces: torch.Tensor, n_verts: int) -> torch.Tensor:
+    """(V, max_degree, 2) the fan of each vertex v: for every face (v, p, q) around it (corners turned so
+    that v comes first, winding kept), the pair (p, q), padded with (v, v). The vertex's area-weighted
+    normal is then the sum of cross(p - v, q - v) over its fan, the padding adding zeros."""
+    f = faces.cpu().numpy()
+    fans = [[] for _ in range(n_verts)]
+    for a, b, c in f:
+        fans[a].append((b, c))
+        fans[b].append((c, a))
+        fans[c].append((a, b))
+    out = np.repeat(np.arange(n_verts)[:, None, None], max(len(x) for x in fans), 1).repeat(2, 2)
+    for v, x in enumerate(fans):
+        if x:  # a vertex of no face keeps its padding: a zero normal
+            out[v, : len(x)] = x
+    return torch.as_tensor(out, dtype=torch.long, device=faces.device)
 
 
 def closest_point_on_triangles(p: torch.Tensor, a: torch.Tensor, b: torch.Tensor, c: torch.Tensor):

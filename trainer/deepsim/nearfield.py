@@ -35,14 +35,15 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from protocol import DEEPSIMHO_V1
 
-from ..geometry import vertex_faces
-from .models import SD_CLAMP_M, SD_SOFTPLUS_BETA, DeepSimBase, ObjectGeometry, SimTargets, object_sdf_at
+from ..geometry import vertex_fans
+from .models import SD_CLAMP_M, SD_SOFTPLUS_BETA, DeepSimBase, ObjectGeometry, SimTargets
 
 POSITION_SCALE = 10.0  # metres -> decimetres: a hand spans about +-1
 DISTANCE_CLIP_M = 0.05
@@ -56,6 +57,8 @@ NEAR_CANDIDATES = 64  # hand vertices nearest the object that the object side me
 N_GLOBAL = 10  # per-sample values after the points (NearFieldFeatures)
 K_HAND = 48  # near-field hand vertices a surrogate reads
 K_OBJ = 48  # near-field object points
+KERNEL_CONSTANTS = {"position_scale": POSITION_SCALE, "clip_m": DISTANCE_CLIP_M, "distance_scale": DISTANCE_SCALE,
+                    "fine_m": FINE_DISTANCE_M, "band_m": CONTACT_BAND_M}
 
 
 def object_descriptor(geometry: ObjectGeometry) -> torch.Tensor:
@@ -106,7 +109,10 @@ class NearFieldFeatures:
         same = len({len(g.points) for g in objects}) == 1
         self._points = torch.stack([g.points for g in objects]) if same else None
         self._normals = torch.stack(self.normals) if same else None
-        self.vert_faces = vertex_faces(hand_faces, n_hand_verts)  # (V, degree), -1 padded
+        self.fans = vertex_fans(hand_faces, n_hand_verts)  # (V, degree, 2), (v, v) padded
+        self._floors: dict[int, float] = {}  # per object, the least distance on its grid's boundary
+        self._kernel_tables: dict | None = None
+        self.use_kernel = True  # the compiled pass where it applies (without gradient, on the CPU)
 
     @property
     def n_points(self) -> int:
@@ -125,7 +131,7 @@ class NearFieldFeatures:
         self.normals = [n.to(device) for n in self.normals]
         self.descriptors = self.descriptors.to(device)
         self.hand_faces = self.hand_faces.to(device)
-        self.vert_faces = self.vert_faces.to(device)
+        self.fans = self.fans.to(device)
         if self._points is not None:
             self._points, self._normals = self._points.to(device), self._normals.to(device)
         return self
@@ -138,43 +144,144 @@ class NearFieldFeatures:
         return (torch.stack([self.objects[int(i)].points.to(like) for i in obj_index]),
                 torch.stack([self.normals[int(i)].to(like) for i in obj_index]))
 
+    @property
+    def n_object_points(self) -> int:
+        """The fewest surface points of any object (all of them, for the tables of one size)."""
+        return min(len(g.points) for g in self.objects)
+
+    def _object_samples_at(self, obj_index, idx: torch.Tensor, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, k, 3) the surface points ``idx`` (B, k) of each row's object and their normals, own frame."""
+        if self._points is not None:
+            i = obj_index.to(self._points.device).long()[:, None]
+            return self._points[i, idx].to(like), self._normals[i, idx].to(like)
+        p, n = self._object_samples(obj_index, like)
+        return _take(p, idx), _take(n, idx)
+
     def _hand_normals(self, hand_verts: torch.Tensor, ih: torch.Tensor) -> torch.Tensor:
-        """(B, k, 3) area-weighted vertex normals of the hand vertices ``ih`` (B, k) alone: the faces
-        around each, as geometry.vertex_normals sums them over the whole mesh."""
-        vf = self.vert_faces.to(ih.device)[ih]  # (B, k, degree)
-        tri = self.hand_faces.to(ih.device)[vf.clamp(min=0)]  # (B, k, degree, 3) vertex indices
-        b = hand_verts.shape[0]
-        corners = hand_verts.gather(1, tri.reshape(b, -1, 1).expand(-1, -1, 3)).reshape(*tri.shape, 3)
-        fn = torch.cross(corners[..., 1, :] - corners[..., 0, :], corners[..., 2, :] - corners[..., 0, :], dim=-1)
-        return F.normalize((fn * (vf >= 0)[..., None]).sum(2), dim=-1)
+        """(B, k, 3) area-weighted vertex normals of the hand vertices ``ih`` (B, k) alone: the sum over each
+        one's fan (geometry.vertex_fans), as geometry.vertex_normals sums the faces over the whole mesh."""
+        b, n, k = hand_verts.shape[0], hand_verts.shape[1], ih.shape[1]
+        fans = self.fans.to(ih.device)
+        x = hand_verts.reshape(-1, 3)
+        off = (torch.arange(b, device=ih.device) * n)[:, None]
+        at = lambda i: x.index_select(0, i.reshape(-1))  # noqa: E731 - rows of the flattened batch
+        v = at(ih + off).reshape(b, k, 1, 3)
+        fan = fans[ih] + off[..., None, None]  # (B, k, degree, 2)
+        u, w = (at(fan[..., j]).reshape(b, k, -1, 3) - v for j in (0, 1))
+        u0, u1, u2 = u.unbind(-1)
+        w0, w1, w2 = w.unbind(-1)
+        nrm = torch.stack([(u1 * w2 - u2 * w1).sum(-1), (u2 * w0 - u0 * w2).sum(-1), (u0 * w1 - u1 * w0).sum(-1)], -1)
+        return F.normalize(nrm, dim=-1)
+
+    def _sdf_local(self, local: torch.Tensor, obj_index: torch.Tensor, n_exact: int) -> torch.Tensor:
+        """(B, V) each row's object's signed distance at points (B, V, 3) in that object's own frame, the
+        grid looked up inside its box only. Outside, the distance is at least the least value on the box's
+        boundary (``floor``) plus the distance to the box: such a vertex adds below 1e-10 to the soft
+        counts, and ranks after every vertex nearer than ``floor``. Where a row has ``n_exact`` vertices
+        nearer than that (the nearest ones the features take), it gets that bound; the other rows are looked
+        up everywhere."""
+        sd = torch.empty(local.shape[:2], dtype=local.dtype, device=local.device)
+        for k in torch.unique(obj_index).tolist():
+            m = obj_index == k
+            grid, p = self.objects[k].sdf, local[m]
+            if torch.is_grad_enabled() and p.requires_grad:  # the masks' bookkeeping costs more than it saves here
+                sd[m] = grid.query(p).to(local.dtype)
+                continue
+            lo, hi = grid.lo.to(p), grid.hi.to(p)
+            outside = torch.linalg.norm(p - torch.max(torch.min(p, hi), lo), dim=-1)
+            inb = outside == 0
+            floor = self._floors.setdefault(k, grid.boundary_min_m())
+            v = outside + floor
+            v[inb] = grid.query(p[inb]).to(v.dtype)
+            short = (v < floor).sum(1) < n_exact  # rows whose nearest vertices the bound does not settle
+            if short.any():
+                v[short] = grid.query(p[short]).to(v.dtype)
+            sd[m] = v
+        return sd
+
+    def kernel_tables(self) -> dict | None:
+        """The objects and the hand's fans as the compiled pass reads them (trainer/deepsim/nearfield_kernel.py),
+        or None where it cannot (objects of different sample counts or grid sizes)."""
+        if self._kernel_tables is None:
+            shapes = {tuple(g.sdf.values.shape) for g in self.objects}
+            if self._points is None or len(shapes) != 1:
+                self._kernel_tables = {}
+            else:
+                f32 = lambda x: np.ascontiguousarray(x.detach().cpu().numpy(), dtype=np.float32)  # noqa: E731
+                self._kernel_tables = {
+                    "values": f32(torch.stack([g.sdf.values for g in self.objects])),
+                    "lo": f32(torch.stack([g.sdf.lo for g in self.objects])),
+                    "hi": f32(torch.stack([g.sdf.hi for g in self.objects])),
+                    "floors": np.array([g.sdf.boundary_min_m() for g in self.objects], np.float32),
+                    "points": f32(self._points), "points_t": f32(self._points.transpose(1, 2)), "normals": f32(self._normals), "descriptors": f32(self.descriptors),
+                    "fans": np.ascontiguousarray(self.fans.cpu().numpy(), dtype=np.int64)}
+        return self._kernel_tables or None
+
+    def _kernel_applies(self, *tensors) -> bool:
+        from . import nearfield_kernel
+
+        return (self.use_kernel and nearfield_kernel.available() and self.n_object_points >= self.k_obj
+                and tensors[0].shape[1] >= max(self.k_hand, NEAR_CANDIDATES)
+                and all(t.device.type == "cpu" and not (torch.is_grad_enabled() and t.requires_grad) for t in tensors)
+                and self.kernel_tables() is not None)
+
+    def rigid(self, base_verts, base_index, hand_rot, hand_off, root, obj_rot, obj_trans, obj_index) -> torch.Tensor:
+        """The features of configurations whose hands are rigid moves of a few rows' hands: configuration b's
+        hand is ``base_verts[base_index[b]]`` (R, V, 3) turned by ``hand_rot[b]`` (3, 3) and shifted by
+        ``hand_off[b]`` (3,), camera frame. The same values as calling with the moved vertices, without
+        ever holding them (the compiled pass moves each as it reads it)."""
+        if self.hand_points is not None:  # barycentric, so it commutes with the rigid move
+            base_verts = self.hand_points(base_verts)
+        if self._kernel_applies(base_verts, hand_rot, hand_off, root, obj_rot, obj_trans):
+            return self._kernel(base_verts, base_index, hand_rot, hand_off, root, obj_rot, obj_trans, obj_index)
+        verts = base_verts[base_index.long()] @ hand_rot.transpose(1, 2) + hand_off[:, None]
+        return self._torch(verts, root, obj_rot, obj_trans, obj_index)
+
+    def _kernel(self, base_verts, base_index, hand_rot, hand_off, root, obj_rot, obj_trans, obj_index) -> torch.Tensor:
+        from . import nearfield_kernel
+
+        a = lambda x: np.ascontiguousarray(x.detach().cpu().numpy(), dtype=np.float32)  # noqa: E731
+        i64 = lambda x: np.ascontiguousarray(np.asarray(x.cpu() if torch.is_tensor(x) else x), dtype=np.int64)  # noqa: E731
+        x = nearfield_kernel.features(self.kernel_tables(), a(base_verts), i64(base_index), a(hand_rot), a(hand_off),
+                                      a(root), a(obj_rot), a(obj_trans), i64(obj_index), self.k_hand, self.k_obj,
+                                      NEAR_CANDIDATES, KERNEL_CONSTANTS)
+        return torch.from_numpy(x).to(base_verts.dtype)
 
     def __call__(self, hand_verts, root, obj_rot, obj_trans, obj_index) -> torch.Tensor:
         if self.hand_points is not None:
             hand_verts = self.hand_points(hand_verts)
+        if self._kernel_applies(hand_verts, root, obj_rot, obj_trans):
+            b = hand_verts.shape[0]
+            eye = torch.eye(3, dtype=hand_verts.dtype).expand(b, 3, 3)
+            return self._kernel(hand_verts, torch.arange(b), eye, torch.zeros(b, 3), root, obj_rot, obj_trans,
+                                obj_index)
+        return self._torch(hand_verts, root, obj_rot, obj_trans, obj_index)
+
+    def _torch(self, hand_verts, root, obj_rot, obj_trans, obj_index) -> torch.Tensor:
+        """The batched torch implementation (gradients, other devices, mixed object tables), on the
+        template's points already."""
         b = hand_verts.shape[0]
         dev = hand_verts.device
-        points, normals = self._object_samples(obj_index, hand_verts)  # (B, P, 3) each
-        obj_posed = points @ obj_rot.transpose(1, 2) + obj_trans[:, None]
-        obj_n = normals @ obj_rot.transpose(1, 2)
-        # hand side: the object's signed distance at every vertex, the k nearest kept
-        sd_h = object_sdf_at(hand_verts, obj_rot, obj_trans, obj_index, self.objects)  # (B, V)
+        obj_index = obj_index.to(dev).long()
+        # everything about distances is measured in the object's own frame, where its samples sit still:
+        # the hand's vertices are the only thing moved per configuration
+        local = (hand_verts - obj_trans[:, None]) @ obj_rot  # (B, V, 3)
         # the hand vertices nearest the object, nearest first: the first k_hand are the hand's points, the
         # first NEAR_CANDIDATES what the object side measures against (an object point near the hand is
         # near one of those)
-        order = sd_h.detach().topk(min(max(self.k_hand, NEAR_CANDIDATES), hand_verts.shape[1]), dim=1,
-                                   largest=False).indices
+        n_order = min(max(self.k_hand, NEAR_CANDIDATES), hand_verts.shape[1])
+        sd_h = self._sdf_local(local, obj_index, n_order)  # (B, V) the object's signed distance at every vertex
+        order = sd_h.detach().topk(n_order, dim=1, largest=False).indices
         ih = order[:, :self.k_hand]
-        take = lambda x, i: x.gather(1, i[..., None].expand(-1, -1, x.shape[-1]))  # noqa: E731
-        h_pos, h_d, h_n = take(hand_verts, ih), sd_h.gather(1, ih), self._hand_normals(hand_verts, ih)
+        h_pos, h_d, h_n = _take(hand_verts, ih), sd_h.gather(1, ih), self._hand_normals(hand_verts, ih)
         # object side: each surface point's distance to the nearest candidate, the k_obj nearest kept
-        cand = take(hand_verts, order[:, :NEAR_CANDIDATES])
-        with torch.no_grad():  # which candidate is nearest: |q|^2 - 2 q.c + |c|^2 by one batched product
-            d2 = (cand ** 2).sum(-1)[:, None] - 2 * obj_posed @ cand.transpose(1, 2)
-            nearest = d2.argmin(-1)  # (B, P)
-        d_o = torch.linalg.norm(obj_posed - take(cand, nearest), dim=-1)  # (B, P), differentiable
-        ko = min(self.k_obj, points.shape[1])
-        io = d_o.detach().topk(ko, dim=1, largest=False).indices
-        o_pos, o_d, o_n = take(obj_posed, io), d_o.gather(1, io), take(obj_n, io)
+        cand = _take(local, order[:, :NEAR_CANDIDATES])  # (B, C, 3) object frame
+        ko = min(self.k_obj, self.n_object_points)
+        io = _nearest_object_points(lambda s: self._object_samples(obj_index[s], local)[0], obj_index, cand, ko)
+        o_local, o_n = self._object_samples_at(obj_index, io, local)  # (B, k_obj, 3) each
+        o_d = _distance_to_nearest(o_local, cand)  # (B, k_obj), differentiable
+        o_pos = o_local @ obj_rot.transpose(1, 2) + obj_trans[:, None]
+        o_n = o_n @ obj_rot.transpose(1, 2)
 
         def block(pos, d, n, flag):
             rel = (pos - obj_trans[:, None]) * POSITION_SCALE
@@ -187,8 +294,46 @@ class NearFieldFeatures:
         inside = torch.sigmoid(-sd_h / 0.0005).sum(1) / 100.0  # soft count inside
         depth = F.relu(-sd_h).sum(1) * 10.0  # metres of penetration summed, scaled
         glob = torch.cat([(root - obj_trans) * POSITION_SCALE, near[:, None], inside[:, None], depth[:, None],
-                          self.descriptors.to(hand_verts)[obj_index.to(dev).long()]], 1)
+                          self.descriptors.to(hand_verts)[obj_index]], 1)
         return torch.cat([pts.reshape(b, -1), glob], 1)
+
+
+def _take(x: torch.Tensor, i: torch.Tensor) -> torch.Tensor:
+    """x (B, N, C) at indices i (B, k): (B, k, C)."""
+    return x.gather(1, i[..., None].expand(-1, -1, x.shape[-1]))
+
+
+NEAREST_CHUNK = 16  # configurations per distance matrix: (16, C, P) floats stay in cache
+
+
+def _nearest_candidate(q: torch.Tensor, cand: torch.Tensor) -> torch.Tensor:
+    """(B, Q) the index of each point q (B, Q, 3)'s nearest candidate (B, C, 3)."""
+    with torch.no_grad():
+        return torch.cdist(q, cand).argmin(-1)
+
+
+def _distance_to_nearest(q: torch.Tensor, cand: torch.Tensor) -> torch.Tensor:
+    """(B, Q) each point's distance to its nearest candidate, differentiable in both."""
+    return torch.linalg.norm(q - _take(cand, _nearest_candidate(q, cand)), dim=-1)
+
+
+def _nearest_object_points(samples, obj_index: torch.Tensor, cand: torch.Tensor, k: int) -> torch.Tensor:
+    """(B, k) the indices of each configuration's object points (``samples(rows)``: (b, P, 3), object frame)
+    nearest its candidates (B, C, 3), every point measured: the squared distance to the nearest candidate
+    as |q|^2 + min_c (|c|^2 - 2 q.c), by a batched product laid out (C, P) so that the minimum runs across
+    rows, in chunks of configurations. Only which points: their distances are measured again, exactly and
+    differentiably, once chosen. In the object's frame the coordinates are a few centimetres, so the
+    squared form loses nothing that matters to the choice."""
+    out = []
+    with torch.no_grad():
+        for lo in range(0, cand.shape[0], NEAREST_CHUNK):
+            c, q = cand[lo:lo + NEAREST_CHUNK], samples(slice(lo, lo + NEAREST_CHUNK))
+            # [-2c, |c|^2, 1] . [q, 1, |q|^2] = |q - c|^2: one product, no pass over the (C, P) matrix
+            a = torch.cat([-2.0 * c, (c * c).sum(-1, keepdim=True), torch.ones_like(c[..., :1])], -1)
+            bq = torch.cat([q, torch.ones_like(q[..., :1]), (q * q).sum(-1, keepdim=True)], -1)
+            d2 = torch.bmm(a, bq.transpose(1, 2)).amin(1)  # (b, P)
+            out.append(d2.topk(k, dim=1, largest=False).indices)
+    return torch.cat(out) if out else torch.zeros((0, k), dtype=torch.long, device=cand.device)
 
 
 def split_features(x: torch.Tensor, n_points: int) -> tuple[torch.Tensor, torch.Tensor]:

@@ -257,6 +257,7 @@ def _report(rows: Rows, opts: SearchOptions, s: dict | None, d: np.ndarray, desc
 
 def _surrogate_summary(screen: Screen, s: dict | None, n: int, opts: SearchOptions) -> dict:
     out = {"name": screen.surrogate.name, "screened_per_sample": screen.scored / n, "s_per_sample": screen.seconds / n,
+           "screen_s_per_sample": screen.screen_seconds / n,
            "simulated": 0, "AE_mm": None, "simulated_stable_pct": None, "predicted_stable_pct": None}
     if s is not None and "screen_sd_cm" in s:
         p, q = np.minimum(s["screen_sd_cm"], 20.0), np.minimum(s["sim_sd_cm"], 20.0)  # cm, clamped as DeepSim's AE
@@ -431,7 +432,7 @@ def format_summary(s: dict) -> str:
     screened = ""
     if sur and sur.get("AE_mm") is not None:
         screened = (f"; surrogate {sur['name']} screened {sur['screened_per_sample']:.0f} candidates per sample "
-                    f"({sur['s_per_sample']:.3f} s), AE {sur['AE_mm']:.1f} mm on those simulated")
+                    f"({sur.get('screen_s_per_sample', sur['s_per_sample']):.3f} s), AE {sur['AE_mm']:.1f} mm on those simulated")
     return (head + f"; object moved {s['obj_moved_mm']:.1f} mm and turned {s['obj_turned_deg']:.1f} deg on average"
             + (f", hand {s['hand_moved_mm']:.1f} mm and {s['hand_turned_deg']:.1f} deg" if "root" in moves else "")
             + (f", fingers curled {s['fingers_curl_deg']:.1f} deg (joints moved {s['joints_moved_mm']:.1f} mm)"

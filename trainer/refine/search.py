@@ -38,6 +38,7 @@ from __future__ import annotations
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -49,6 +50,8 @@ from protocol.profile import HAND_GEOMETRY_RIGID
 from ..labels.jobs import capped_sd_m, jobs_of, stable_flags
 from ..labels.repairs import settle_rows
 from .options import CM, UNSTABLE_COST_CM, Layout, SearchOptions
+
+SCREEN_CHUNK = 2048  # candidates moved and scored at once (the surrogate's forward batch)
 
 # ------------------------------------------------------------------------------------------ moves
 
@@ -101,31 +104,48 @@ class Rows:
                    np.stack([m.surface_points.mean(0) for m in models]), [m.hash for m in models],
                    None if obj_index is None else np.asarray(obj_index), articulation)
 
+    def object_pose(self, i: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(rotation, translation) of rows ``i``'s objects turned by ``d[:, 3:6]`` about their centres and
+        shifted by ``d[:, :3]``."""
+        rot, trans, c = self.obj_rot[i], self.obj_trans[i], self.obj_centre[i]
+        centre = (rot @ c[..., None])[..., 0] + trans
+        new_rot = _rotvec(d[:, 3:6]) @ rot
+        return new_rot, centre + d[:, :3] - (new_rot @ c[..., None])[..., 0]
+
+    def hand_turn(self, i: np.ndarray, d: np.ndarray, layout: Layout) -> tuple[np.ndarray, np.ndarray]:
+        """(R, shift) of the hand's rigid move about its root: a vertex x goes to R (x - p) + shift (the
+        identity without root moves)."""
+        p = self.pivot[i]
+        if not layout.root:
+            return np.tile(np.eye(3), (len(i), 1, 1)), p
+        return _rotvec(d[:, 9:12]), p + d[:, 6:9]
+
+    def is_rigid(self, d: np.ndarray, layout: Layout) -> bool:
+        """Whether moves ``d`` leave the fingers as they are (the hand moves rigidly, if at all)."""
+        curl = layout.curl(d)
+        return curl is None or not np.any(curl)
+
     def move(self, i: np.ndarray, d: np.ndarray, layout: Layout) -> Moved:
         """Rows ``i`` moved by ``d`` (K, layout.dims): the fingers curled through the hand model first, then
         the hand turned and shifted rigidly about its root, and the object about its centre."""
-        rot, trans, c = self.obj_rot[i], self.obj_trans[i], self.obj_centre[i]
-        turn = _rotvec(d[:, 3:6])
-        centre = np.einsum("kij,kj->ki", rot, c) + trans
-        new_rot = turn @ rot
-        new_trans = centre + d[:, :3] - np.einsum("kij,kj->ki", new_rot, c)
+        new_rot, new_trans = self.object_pose(i, d)
         verts, joints, root = self.verts[i], None if self.joints is None else self.joints[i], self.pivot[i]
         fingers_sq = np.zeros(len(i))
-        curl = layout.curl(d)
-        if curl is not None and np.any(curl):
+        if not self.is_rigid(d, layout):
             if self.articulation is None:
                 raise ValueError("finger moves need the hand's articulation (fingers.articulation_of)")
-            dv, dj = self.articulation.displacement(i, curl)
+            dv, dj = self.articulation.displacement(i, layout.curl(d))
             verts = verts + dv
             if joints is not None:
                 joints = joints + dj
             fingers_sq = (dj ** 2).sum(-1).mean(-1) / CM ** 2
         if layout.root:
-            h_turn, p = _rotvec(d[:, 9:12]), self.pivot[i][:, None]
-            shift = p + d[:, None, 6:9]
-            verts = np.einsum("kij,kvj->kvi", h_turn, verts - p) + shift
+            h_turn, shift = self.hand_turn(i, d, layout)
+            p, shift = self.pivot[i][:, None], shift[:, None]
+            h_turn_t = h_turn.transpose(0, 2, 1)  # row vectors: x @ R^T is R x
+            verts = (verts - p) @ h_turn_t + shift
             if joints is not None:
-                joints = np.einsum("kij,kvj->kvi", h_turn, joints - p) + shift
+                joints = (joints - p) @ h_turn_t + shift
             root = shift[:, 0]
         return Moved(verts, joints, root, new_rot, new_trans, fingers_sq)
 
@@ -198,23 +218,70 @@ class Screen:
     obj_index: np.ndarray  # (N,) the rows' objects in the features' table
     cap_cm: float
     scored: int = 0
-    seconds: float = 0.0
+    seconds: float = 0.0  # the surrogate's, DeepSim's descent included
+    screen_seconds: float = 0.0  # wall seconds with a screen running (chunks screened at once count once)
     _lock: object = field(default_factory=threading.Lock)
+    _active: int = 0
+    _since: float = 0.0
 
     def count(self, scored: int, seconds: float) -> None:
         with self._lock:
             self.scored += scored
             self.seconds += seconds
 
+    @contextmanager
+    def screening(self, scored: int):
+        """Time one screen of ``scored`` candidates; screens of several chunks at once count once."""
+        t0 = time.perf_counter()
+        with self._lock:
+            if self._active == 0:
+                self._since = t0
+            self._active += 1
+        try:
+            yield
+        finally:
+            t1 = time.perf_counter()
+            with self._lock:
+                self._active -= 1
+                self.scored += scored
+                self.seconds += t1 - t0
+                if self._active == 0:
+                    self.screen_seconds += t1 - self._since
+
+    def score_moves(self, rows: "Rows", i: np.ndarray, d: np.ndarray, layout: Layout,
+                    by: str = "sd") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`score` of rows ``i`` moved by ``d``, moved and scored SCREEN_CHUNK candidates at a time (the
+        moved hands of a whole round are never held at once), and the fingers' squared move (cm^2)."""
+        if not rows.is_rigid(d, layout):
+            parts = []
+            with self.screening(0):  # the moves count as screening too; score() counts the candidates
+                for lo in range(0, len(i), SCREEN_CHUNK):
+                    s = slice(lo, lo + SCREEN_CHUNK)
+                    mv = rows.move(i[s], d[s], layout)
+                    parts.append((*self.score(i[s], mv, by), mv.fingers_sq_cm2))
+            return tuple(np.concatenate(x) for x in zip(*parts))
+        # rigid moves: the rows' hands as they are, and each candidate's turn and shift (no moved hands made)
+        with self.screening(len(i)):
+            obj_rot, obj_trans = rows.object_pose(i, d)
+            h_rot, shift = rows.hand_turn(i, d, layout)
+            off = shift - (h_rot @ rows.pivot[i][..., None])[..., 0]  # R (x - p) + shift = R x + off
+            u, base_index = np.unique(i, return_inverse=True)
+            sd, logit = self.surrogate.predict_rigid(self.features, rows.verts[u], base_index, h_rot, off, shift,
+                                                     obj_rot, obj_trans, self.obj_index[i])
+        sd = np.minimum(sd / CM, self.cap_cm)
+        return sd, self._guess(sd, logit, by), np.zeros(len(i))
+
+    def _guess(self, sd: np.ndarray, logit: np.ndarray, by: str) -> np.ndarray:
+        return UNSTABLE_COST_CM / (1.0 + np.exp(np.clip(logit, -50, 50))) if by == "stable" else sd
+
     def score(self, i: np.ndarray, m: Moved, by: str = "sd") -> tuple[np.ndarray, np.ndarray]:
         """(the SD head's prediction, the guess the candidates are ranked by), cm, of each moved row: the
         guess is the SD head's, or with ``by="stable"`` UNSTABLE_COST_CM times the class head's probability
         of "unstable"."""
-        t0 = time.perf_counter()
-        sd, logit = self.surrogate.predict(self.features, m.verts, m.root, m.obj_rot, m.obj_trans, self.obj_index[i])
-        self.count(len(i), time.perf_counter() - t0)
+        with self.screening(len(i)):
+            sd, logit = self.surrogate.predict(self.features, m.verts, m.root, m.obj_rot, m.obj_trans, self.obj_index[i])
         sd = np.minimum(sd / CM, self.cap_cm)
-        return sd, (UNSTABLE_COST_CM / (1.0 + np.exp(np.clip(logit, -50, 50))) if by == "stable" else sd)
+        return sd, self._guess(sd, logit, by)
 
 
 def cem(sim: Simulator, rows_idx: np.ndarray, opts: SearchOptions, screen: Screen | None = None,
@@ -248,17 +315,18 @@ def cem(sim: Simulator, rows_idx: np.ndarray, opts: SearchOptions, screen: Scree
             cand[:, 0] = 0.0 if include_input else mu  # the input itself, or the start
         if screen is not None:
             flat = np.repeat(rows_idx, m)
-            mv = sim.rows.move(flat, cand.reshape(n * m, dims), lay)
-            guess_sd, guess = (x.reshape(n, m) for x in screen.score(flat, mv, opts.screen_by))
-            guess = guess + proximity_cm(cand.reshape(n * m, dims), opts, mv.fingers_sq_cm2).reshape(n, m)
+            guess_sd, guess, fingers_sq = screen.score_moves(sim.rows, flat, cand.reshape(n * m, dims), lay,
+                                                             opts.screen_by)
+            guess_sd, guess = guess_sd.reshape(n, m), guess.reshape(n, m)
+            guess = guess + proximity_cm(cand.reshape(n * m, dims), opts, fingers_sq).reshape(n, m)
             if rnd == 0 and first:
                 guess[:, 0] = -np.inf  # the input (or the start) is always simulated
             pick = np.argsort(guess, 1, kind="stable")[:, :k]
             cand = np.take_along_axis(cand, pick[..., None], 1)
             predicted.append(np.take_along_axis(guess_sd, pick, 1).reshape(-1))
-            mv = mv.take((np.arange(n)[:, None] * m + pick).reshape(-1))  # the picked rows, already moved
-        else:
-            mv = sim.rows.move(np.repeat(rows_idx, k), cand.reshape(n * k, dims), lay)
+        # the candidates to simulate, moved (the screen's were moved chunk by chunk and let go: moving the
+        # picked again gives the same arrays)
+        mv = sim.rows.move(np.repeat(rows_idx, k), cand.reshape(n * k, dims), lay)
         flat = np.repeat(rows_idx, k)
         res = sim.run_moved(flat, mv, drive, f"cem{opts.seed}-{rnd}")
         sdc = sd_cm(res, drive)

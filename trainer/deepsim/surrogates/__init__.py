@@ -201,6 +201,24 @@ class Surrogate:
                 logit.append(y[:, 1])
         return torch.cat(sd).double().numpy(), torch.cat(logit).double().numpy()
 
+    def predict_rigid(self, features, base_verts: np.ndarray, base_index: np.ndarray, hand_rot: np.ndarray,
+                       hand_off: np.ndarray, root: np.ndarray, obj_rot: np.ndarray, obj_trans: np.ndarray,
+                       obj_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`Surrogate.predict` of configurations whose hands are rigid moves of a few hands: configuration
+        k's hand is ``hand_rot[k] @ base_verts[base_index[k]] + hand_off[k]`` (NearFieldFeatures.rigid)."""
+        sd, logit = [], []
+        f32 = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
+        base = f32(base_verts)
+        with torch.no_grad():
+            for lo in range(0, len(base_index), BATCH):
+                s = slice(lo, lo + BATCH)
+                x = features.rigid(base, torch.as_tensor(np.asarray(base_index[s])), f32(hand_rot[s]), f32(hand_off[s]),
+                                   f32(root[s]), f32(obj_rot[s]), f32(obj_trans[s]), torch.as_tensor(obj_index[s]).long())
+                y = self.model.outputs(x)
+                sd.append(self.model._sd(y[:, 0]))
+                logit.append(y[:, 1])
+        return torch.cat(sd).double().numpy(), torch.cat(logit).double().numpy()
+
 
 def load_surrogate(name_or_path: str | Path) -> Surrogate:
     """A surrogate by name (``default``) or checkpoint file; SurrogateError names what is wrong."""
