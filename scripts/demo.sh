@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
-# The main job on the embedded default, from a fresh machine: set up .venv, generate a small synthetic
-# data set (procedural hand, YCB-like objects) labelled by 2 local MuJoCo workers, train the base
-# network and DeepSim with Algorithm 1, evaluate, and print the paper's table. Leaves the JSON table and
-# pictures in out/demo. About 17 minutes on 2 cores from scratch; DEEPSIMHO_DEMO_SCALE=0.2 for a quick look.
+# What the project does, from a fresh machine: set up .venv, simulate 200 synthetic grasps with 2 local
+# MuJoCo workers, make predictions of the stable ones at the paper's error level, refine them with
+# trainer refine and the default DeepSim surrogate, and print the paper's table before and after; the
+# files and a sheet of pictures go to out/demo. About 3 minutes on 2 cores after the install.
+# The whole training pipeline (synthetic images, training with DeepSim, evaluation): scripts/demo.sh --train
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh trainer

@@ -230,13 +230,14 @@ def localise(cmd: list[str], mapping: dict[str, str]) -> list[str]:
     return out
 
 
-def run_services(svc: dict, endpoint: str, mapping: dict[str, str], tmp_path: Path, refine: bool = True):
-    """``refine``: the demo's step 5 too (the secure run skips it: its labels would all come from the
-    plain run's label cache in the shared volume, so it would check nothing of the secure transport)."""
+def run_services(svc: dict, endpoint: str, mapping: dict[str, str], tmp_path: Path):
+    """The trainer service's demo (trainer demo: grasps simulated, predictions of them refined) through the
+    worker service; the secure variant has a label cache of its own, so its labels come through the TLS
+    workers."""
     # The decomposition cache is the test session's (the compose volume shared by worker and trainer):
     # CoACD runs once per object in the session, not once per test.
-    base_env = dict(os.environ, DEEPSIMHO_DEMO_SCALE="0.02", DEEPSIMHO_LOG_LEVEL="WARNING",
-                    **({} if refine else {"DEEPSIMHO_DEMO_REFINE_BUDGET": "0"}))
+    base_env = dict(os.environ, DEEPSIMHO_DEMO_GRASPS="12", DEEPSIMHO_DEMO_REFINE_BUDGET="4",
+                    DEEPSIMHO_LOG_LEVEL="WARNING")
 
     def env_of(name):  # the service's environment (its user and password file), made local
         return {**base_env, **{k: localise([str(v)], mapping)[0] for k, v in svc[name].get("environment", {}).items()}}
@@ -256,13 +257,11 @@ def run_services(svc: dict, endpoint: str, mapping: dict[str, str], tmp_path: Pa
         assert demo.returncode == 0, demo.stderr[-3000:]
         assert "SR (%)" in demo.stdout
         out = Path(mapping["/checkpoints"]) / "demo"
-        assert (out / "metrics.json").is_file() and list(out.glob("*.png"))
-        if refine:  # the test predictions refined, and what the full benchmarks found
-            assert "simulations per sample" in demo.stdout and "surrogate default screened" in demo.stdout
-            assert "On the full benchmarks" in demo.stdout
-            assert (out / "refined.json").is_file() and (out / "refined.npz").is_file()
-        else:
-            assert "[4/5]" in demo.stderr and "[5/5]" not in demo.stderr
+        assert (out / "metrics.json").is_file() and (out / "predictions.npz").is_file()
+        # the predictions refined, the table before and after, and what the full benchmark found
+        assert "simulations per sample" in demo.stdout and "surrogate default screened" in demo.stdout
+        assert "the full benchmark" in demo.stderr and "[4/4]" in demo.stderr
+        assert (out / "refined.json").is_file() and (out / "refined.npz").is_file()
     finally:
         worker.terminate()
         assert worker.wait(60) == 0
@@ -271,8 +270,8 @@ def run_services(svc: dict, endpoint: str, mapping: dict[str, str], tmp_path: Pa
 @pytest.fixture(scope="module")
 def volumes(tmp_path_factory):
     """The compose project's named volumes. Both variants of one project share them, as `docker compose
-    up` does: the secure run finds the data set and the finished training of the plain run (the demo
-    resumes both) and, with its own label cache, evaluates through the TLS workers."""
+    up` does: the secure run finds the plain run's files (the demo writes them again) and, with its own
+    label cache, simulates through the TLS workers."""
     root = tmp_path_factory.mktemp("compose-volumes")
     return {"/data": str(root / "data"), "/checkpoints": str(root / "checkpoints")}
 
@@ -306,6 +305,6 @@ def test_secure_services_run_as_local_processes(tmp_path, volumes):
     try:
         mapping = {"tls/router:7447": ep, "/etc/zenoh/client-tls.json5": str(client), **volumes,
                    "/labels": str(tmp_path / "labels"), "/run/secrets/": f"{secrets}/"}
-        run_services(svc, ep, mapping, tmp_path, refine=False)
+        run_services(svc, ep, mapping, tmp_path)
     finally:
         router.close()

@@ -269,3 +269,38 @@ def test_shards_merged_are_the_one_client_s_result(required, tmp_path, capsys):
     assert code == 2 and len(err.strip().splitlines()) == 1 and "missing" in err, err
     code, _, err = _run(capsys, "refine", str(path), "--out", str(tmp_path / "x.npz"), "--shard", "2/2", *common)
     assert code == 2 and "0 <= I < N" in err
+
+def test_the_sheet_shows_the_largest_gains_one_kept_and_one_still_unstable():
+    from trainer.refine.pictures import chosen_samples
+
+    report = {"stable_before": np.array([0, 0, 0, 1, 0, 0], bool), "stable_after": np.array([1, 1, 0, 1, 1, 0], bool),
+              "sd_before_m": np.array([0.05, 0.09, 0.04, 0.002, 0.03, 0.2]),
+              "sd_after_m": np.array([0.004, 0.003, 0.05, 0.002, 0.001, 0.12]),
+              "kept_input": np.array([0, 0, 0, 1, 0, 0], bool)}
+    # gains by their drop in SD (8.7, 4.6, 2.9 cm), then the kept input, then the worst still unstable
+    assert chosen_samples(report, n_gains=3) == [(1, "gained"), (0, "gained"), (4, "gained"), (3, "kept as it was"),
+                                                 (5, "still unstable")]
+    assert chosen_samples(report, n_gains=1)[:2] == [(1, "gained"), (3, "kept as it was")]
+
+
+def test_refine_pictures_draws_the_chosen_samples_before_and_after(required, tmp_path, capsys):
+    from PIL import Image
+
+    from trainer.refine.pictures import TILE_PX, chosen_samples
+
+    _, path = required
+    out = tmp_path / "r.npz"
+    code, _, err = _run(capsys, "refine", str(path), "--out", str(out), "--procedural-objects", "--local-workers", "2",
+                        "--surrogate", "default", "--budget", "4", "--pictures", str(tmp_path / "pics"), "--quiet")
+    assert code == 0, err
+    with np.load(out) as d:
+        report = {k: d[f"refine_{k}"] for k in ("stable_before", "stable_after", "sd_before_m", "sd_after_m",
+                                               "kept_input")}
+    rows = chosen_samples(report)
+    sheet = tmp_path / "pics" / "refinement.png"
+    assert rows and sheet.is_file() and f"wrote {sheet}" in err
+    img = np.asarray(Image.open(sheet).convert("L"), np.float64)
+    assert img.shape == (len(rows) * (TILE_PX + 22), 2 * TILE_PX)
+    tiles = [img[k * (TILE_PX + 22) + 22:(k + 1) * (TILE_PX + 22), c * TILE_PX:(c + 1) * TILE_PX]
+             for k in range(len(rows)) for c in (0, 1)]
+    assert all((t < 200).mean() > 0.02 for t in tiles)  # every tile shows a hand and an object, not the background

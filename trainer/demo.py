@@ -1,4 +1,11 @@
-"""``trainer demo``: the main job on the embedded default, end to end, with one simulation pool.
+"""``trainer demo``: what the project does, on the embedded default, with one simulation pool.
+
+:func:`run_refine_demo` (``trainer demo``, ``scripts/demo.sh``; about 3 minutes on 2 cores): synthetic grasps
+stable in simulation, predictions of them at the paper's error level (the ground truth with noise
+calibrated to the paper's DexYCB base network, standing in for an estimator's output), refined by ``trainer
+refine`` with the default DeepSim surrogate; the paper's table before and after, and a sheet of pictures.
+
+:func:`run_demo` (``trainer demo --train``) is the whole training pipeline:
 
 1. generate the synthetic data set (procedural hand, procedural YCB-like objects), labelled by the pool
 2. train the base network, warm DeepSim up, refine both with Algorithm 1
@@ -22,6 +29,78 @@ from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
+
+
+DEMO_GRASPS = 200  # synthetic grasps simulated; about 3 in 5 are stable, and those are the ground truth
+DEMO_SEED = 7000  # the demo's grasps: none of the benchmarks' (their seeds are 0 and 1000)
+DEMO_NOISE_SEED = 2000
+
+
+def run_refine_demo(out: Path, pool, grasps: int = DEMO_GRASPS, budget: int = 16, seed: int = 0, log=print,
+                    label_cache: str | None = None) -> dict:
+    """The refinement demo (the module docstring): writes ``out``/predictions.npz, refined.npz (and its
+    .csv and .json), metrics.json (the paper's table before and after) and refinement.png."""
+    import torch
+
+    from protocol import DEFAULT_PROFILE_NAME, get_profile
+    from simworker.results import write_npz_atomic
+
+    from .data.synth import DEFAULT_OBJECTS
+    from .deepsim.noise import PAPER_LEVEL
+    from .evaluate import accuracy_metrics, evaluate_predictions, format_table, write_json
+    from .hand import load_hand
+    from .labels.cache import CachedLabeller, LabelCache
+    from .labels.configs import Config, make_grasps
+    from .predictions import object_table, predictions_of_configs
+    from .refine.options import SearchOptions
+    from .refine.pictures import refinement_sheet
+    from .refine.run import format_summary, refine_predictions, save_refined
+
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    since = lambda: f"{time.perf_counter() - t0:.0f} s"  # noqa: E731
+    hand, profile = load_hand("procedural"), get_profile(DEFAULT_PROFILE_NAME)
+    labels = CachedLabeller(pool, LabelCache(label_cache or out / "labels.sqlite"))
+    log(f"[1/4] {grasps} synthetic grasps (the procedural hand, {len(DEFAULT_OBJECTS)} YCB-like objects), simulated "
+        f"with {profile.name}")
+    g = make_grasps(grasps, DEMO_SEED + seed, DEFAULT_OBJECTS, hand, labels, profile)
+    gt_set = g.subset(np.flatnonzero(g.gt_stable))
+    log(f"      {len(gt_set)} of {grasps} hold the object: they are the ground truth ({since()})")
+    gt = Config.of_grasps(gt_set, hand)
+    noisy = PAPER_LEVEL.apply(gt, torch.Generator().manual_seed(DEMO_NOISE_SEED + seed))
+    pred = predictions_of_configs(hand, gt_set.names, noisy, gt, articulation=True)
+    pred["data_kind"] = np.array("synthetic")
+    table = object_table(pred, None)
+    acc = accuracy_metrics(pred, table)
+    write_npz_atomic(out / "predictions.npz", pred)
+    log(f"[2/4] predictions of them: the ground truth with noise calibrated to the paper's DexYCB base network "
+        f"(MJE {acc['MJE_cm']:.2f} cm, SMCE {acc['SMCE_cm']:.2f} cm here; the paper's 1.12 and 1.70), standing in for "
+        f"an estimator's output: {out / 'predictions.npz'}")
+    log(f"[3/4] trainer refine: DeepSim's gradient first, then {budget} simulations per sample screened by the "
+        f"default surrogate")
+    opts = SearchOptions(budget=budget, moves=DEMO_MOVES)
+    result = refine_predictions(pred, labels, table, opts, surrogate="default")
+    save_refined(result, out / "refined.npz")
+    print(format_summary(result.summary))
+    log(f"      the same from the command line: trainer refine {out / 'predictions.npz'} --out {out / 'refined.npz'} "
+        f"--surrogate default --moves {DEMO_MOVES} --budget {budget} --local-workers 2 --pictures {out} ({since()})")
+    log("[4/4] the paper's table before and after, simulated again")
+    rows = {"predictions": evaluate_predictions(pred, labels), "refined": evaluate_predictions(result.predictions, labels)}
+    write_json(out / "metrics.json", rows)
+    print(format_table(rows))
+    sheet = refinement_sheet(pred, result.predictions, result.report, table, out / "refinement.png", opts.score_profile)
+    s = result.summary
+    log(f"SR {s['SR_before_pct']:.1f}% -> {s['SR_after_pct']:.1f}% on these {s['n']} predictions ({s['gained']} made "
+        f"stable, {s['lost']} made unstable); pictures: {sheet}")
+    log(BENCHMARK_LINE)
+    log(f"the whole training pipeline (synthetic images, a network trained with DeepSim by Algorithm 1, "
+        f"evaluation): trainer demo --train, about 15 minutes on 2 cores ({since()} so far)")
+    summary = {"seconds": round(time.perf_counter() - t0, 1), "grasps": grasps, "ground_truth": len(gt_set),
+               "metrics": rows, "pictures": str(sheet) if sheet else None,
+               "refine": {k: s[k] for k in ("n", "SR_before_pct", "SR_after_pct", "gained", "lost",
+                                            "simulations_per_sample", "s_per_sample")}}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+    return summary
 
 
 def run_demo(out: Path, data: Path, pool, num: int = 240, image_size: int = 96, scale: float = 1.0,
@@ -91,14 +170,17 @@ DEMO_MOVES = "object+root"  # the best setting of the budget curve at 16 simulat
 BENCHMARK_VERDICT = (
     "On the full benchmarks (held-out noisy grasps at the paper's error level, MJE 1.12 cm, SMCE 1.70 cm): "
     "trainer refine --surrogate default --moves object+root --budget 16 raises SR by {gain16}, and with "
-    "--moves object+root+fingers --budget 64 by {gain64} (docs/refine.md); training DeepSim into a refiner's "
+    "--moves object+root+fingers by {gain64} (docs/refine.md); training DeepSim into a refiner's "
     "weights (Algorithm 1, MLP+S, 3 x 348 inputs) lost 3.07 points against the same refiner without it "
     "(p = 0.033, docs/refine_gain.md), and a refiner distilled from 3,000 searched grasps did not beat it either "
     "(-5.27 points, p = 1.4e-4; -2.30 with a squared distillation term), nor did Algorithm 1 run for 4,000 "
     "steps with the bank-trained DeepSim (+0.10 points frozen, +2.01 fine-tuned, p = 0.25; MJE 15-16% worse; "
     "docs/refine_scale.md).")
-BENCHMARK_GAIN_16 = "+34.3 points on 3 x 348 inputs, none lost"  # docs/refine_budget.json: object+root, surrogate, 16
-BENCHMARK_GAIN_64 = "+47.7 points (to 73.6% SR), none lost"  # the same: object+root+fingers, surrogate, 64
+BENCHMARK_GAIN_16 = "+45.9 points (25.9% to 71.7%) on 3 x 348 inputs, none lost"  # docs/refine.md, DeepSim first
+BENCHMARK_GAIN_64 = "+47.1 points (to 73.0%, at 16), none lost"  # the same table: object+root+fingers, DeepSim first
+BENCHMARK_LINE = ("the full benchmark (3 noise draws x 348 held-out grasps at the paper's error level, docs/refine.md): "
+                  "trainer refine --surrogate default --moves object+root --budget 16 takes SR from 25.9% to 71.7%, "
+                  "none made worse")
 
 
 def refine_demo(out: Path, pool, budget: int, log=print) -> dict:

@@ -223,3 +223,30 @@ def is_real_data(kind: str | None, obj_names) -> bool:
     except (KeyError, TypeError):
         return False  # not a catalog object: ObjectTable names it
     return True
+
+
+def predictions_of_configs(hand, names: list[str], noisy, gt=None, articulation: bool = False) -> dict:
+    """A PREDICTIONS dict of configurations (trainer.labels.configs.Config) of ``hand``, objects by index into
+    ``names``; with ``gt`` (Config of the same rows) the ground truth's joints and object pose too; with
+    ``articulation`` the hand's (``hand_model``, ``hand_pose``, ``hand_betas``, ``hand_trans``: what the
+    search needs to move the fingers)."""
+    import torch
+    from scipy.spatial.transform import Rotation
+
+    with torch.no_grad():
+        out = hand(noisy.rot, noisy.betas, noisy.trans)
+        g = None if gt is None else hand(gt.rot, gt.betas, gt.trans)
+    topo = hand.topology()
+    pred = dict(hand_verts=out.verts.double().numpy(), joints3d=out.joints.double().numpy(), hand_faces=topo.faces,
+                hand_parts=topo.parts, hand_rest_verts=topo.rest_verts,
+                obj_name=np.array(names)[noisy.obj_index.numpy()], obj_rot=noisy.obj_rot.double().numpy(),
+                obj_trans=noisy.obj_trans.double().numpy())
+    if g is not None:
+        pred.update(gt_joints3d=g.joints.double().numpy(), gt_obj_rot=gt.obj_rot.double().numpy(),
+                    gt_obj_trans=gt.obj_trans.double().numpy())
+    if articulation:
+        n = len(noisy)
+        pred["hand_model"] = np.array(hand.name)
+        pred["hand_pose"] = Rotation.from_matrix(noisy.rot.double().numpy().reshape(-1, 3, 3)).as_rotvec().reshape(n, 16, 3)
+        pred["hand_betas"], pred["hand_trans"] = noisy.betas.double().numpy(), noisy.trans.double().numpy()
+    return pred

@@ -100,25 +100,10 @@ def pooled_mcnemar(base: dict, other: dict) -> dict:
 
 def predictions_of(setup, noisy, gt, articulation: bool = False) -> dict:
     """A PREDICTIONS dict of configurations (trainer/predictions.py), with the ground truth; with
-    ``articulation``, the hand's too (``hand_model``, ``hand_pose``, ``hand_betas``, ``hand_trans``: what the
-    search needs to move the fingers)."""
-    hand = setup.hand
-    with torch.no_grad():
-        out, g = hand(noisy.rot, noisy.betas, noisy.trans), hand(gt.rot, gt.betas, gt.trans)
-    topo = hand.topology()
-    pred = dict(hand_verts=out.verts.double().numpy(), joints3d=out.joints.double().numpy(), hand_faces=topo.faces,
-                hand_parts=topo.parts, hand_rest_verts=topo.rest_verts,
-                obj_name=np.array(setup.table.names)[noisy.obj_index.numpy()], obj_rot=noisy.obj_rot.double().numpy(),
-                obj_trans=noisy.obj_trans.double().numpy(), gt_joints3d=g.joints.double().numpy(),
-                gt_obj_rot=gt.obj_rot.double().numpy(), gt_obj_trans=gt.obj_trans.double().numpy())
-    if articulation:
-        from scipy.spatial.transform import Rotation
+    ``articulation``, the hand's too (trainer.predictions.predictions_of_configs)."""
+    from trainer.predictions import predictions_of_configs
 
-        n = len(noisy)
-        pred["hand_model"] = np.array(hand.name)
-        pred["hand_pose"] = Rotation.from_matrix(noisy.rot.double().numpy().reshape(-1, 3, 3)).as_rotvec().reshape(n, 16, 3)
-        pred["hand_betas"], pred["hand_trans"] = noisy.betas.double().numpy(), noisy.trans.double().numpy()
-    return pred
+    return predictions_of_configs(setup.hand, setup.table.names, noisy, gt, articulation)
 
 
 def timed(fn, *args, **kw):

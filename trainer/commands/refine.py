@@ -94,6 +94,9 @@ def register(sub) -> None:
     objects.add_argument("--procedural-objects", action="store_true",
                          help="search real-data predictions against the procedural look-alike objects")
     p.add_argument("--cache-dir", type=Path, default=None, help="decomposition cache for local workers")
+    p.add_argument("--pictures", metavar="DIR", default=None,
+                   help="write DIR/refinement.png: before/after renders of the largest gains, one input kept and one "
+                        "still unstable, each with its SD before and after and how far it moved")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -295,4 +298,12 @@ def run(args) -> int:
     save_refined(result, out, report_csv, report_json)
     print(format_summary(summary))
     say(f"wrote {out}, {report_csv} and {report_json}")
+    if args.pictures and pooled:
+        from ..refine.pictures import refinement_sheet
+
+        sheet = refinement_sheet(pred, result.predictions, result.report, table, Path(args.pictures) / "refinement.png",
+                                 opts.score_profile)
+        say(f"wrote {sheet}" if sheet else "no pictures: no sample to show")
+    elif args.pictures:
+        say("no pictures: nothing was simulated (--budget 0 without workers); SD before and after are unknown")
     return code

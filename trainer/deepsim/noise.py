@@ -46,6 +46,13 @@ class Noise:
     def to_dict(self) -> dict:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
+
+# The refinement benchmarks' noise, as :func:`calibrate` found it on their 348 held-out ground-truth-stable
+# grasps (benchmarks/refine_budget.py, out/refine_budget/noise.json): the errors of the paper's DexYCB base
+# network, MJE 1.12 cm and SMCE 1.70 cm. What the demo perturbs the ground truth with, standing in for an
+# estimator at the paper's error level.
+PAPER_LEVEL = Noise(hand_rot_rad=0.06402, finger_rad=0.12803, root_m=0.008520, obj_rot_rad=0.09940, obj_trans_m=0.008520)
+
 def errors_cm(hand, table: ObjectTable, pred: Config, gt: Config) -> tuple[float, float]:
     """(MJE, SMCE) in cm of ``pred`` against ``gt`` (MJE: joints after aligning the roots; SMCE: the
     bounding-box corners minimised over the object's symmetries)."""

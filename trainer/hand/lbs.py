@@ -70,6 +70,9 @@ def lbs(
         feat = (rot[:, 1:] - eye).reshape(rot.shape[0], -1)
         v_posed = v_shaped + torch.einsum("vcp,bp->bvc", posedirs, feat)
     posed_joints, skin = forward_kinematics(rot, joints, parents)
-    t = torch.einsum("vj,bjik->bvik", weights, skin)
-    verts = torch.einsum("bvik,bvk->bvi", t[..., :3, :3], v_posed) + t[..., :3, 3]
+    # the blended transforms' top three rows, (B, V, 3, 4), by one batched product (the (B, V, 4, 4) of an
+    # einsum over the whole transforms was most of a forward's time at thousands of poses)
+    b, n_j = skin.shape[:2]
+    t = torch.matmul(weights.to(skin.dtype), skin[..., :3, :].reshape(b, n_j, 12)).reshape(b, -1, 3, 4)
+    verts = (t[..., :3] * v_posed[:, :, None, :]).sum(-1) + t[..., 3]
     return verts, posed_joints
