@@ -36,7 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import trainer  # noqa: E402,F401  (sets MUJOCO_GL before MuJoCo loads)
 from protocol import get_profile  # noqa: E402
 from trainer.deepsim import bank as bk
-from trainer.labels.configs import grasp_arrays  # noqa: E402
+from trainer.data.grasp_sets import grasp_arrays  # noqa: E402
 from benchmarks import refinement as rf  # noqa: E402
 from trainer.batches import ObjectTable  # noqa: E402
 from trainer.data.synth import DEFAULT_OBJECTS  # noqa: E402

@@ -44,6 +44,7 @@ from trainer.evaluate import accuracy_metrics, simulate  # noqa: E402
 from trainer.hand import load_hand  # noqa: E402
 from trainer.labels.cache import CachedLabeller, LabelCache  # noqa: E402
 from trainer.labels.pool import PoolOptions, SimPool  # noqa: E402
+from trainer.data import grasp_sets as gsets  # noqa: E402
 from trainer.labels import configs as rc  # noqa: E402
 from benchmarks.refinement import experiment as rx  # noqa: E402
 from trainer.deepsim.noise import Noise, calibrate  # noqa: E402
@@ -216,8 +217,8 @@ def held_out(out: Path, bank: Path, labels, quick: bool):
     name = f"grasps-test-{num}-seed{rx.HELDOUT_SEED_OFFSET}.npz"
     path = bank / name if (bank / name).is_file() else out / name
     if not path.is_file():
-        rc.make_grasps(num, rx.HELDOUT_SEED_OFFSET, objects, hand, labels, get_profile("deepsimho-v1")).save(path)
-    test = rc.GraspSet.load(path)
+        gsets.make_grasps(num, rx.HELDOUT_SEED_OFFSET, objects, hand, labels, get_profile("deepsimho-v1")).save(path)
+    test = gsets.GraspSet.load(path)
     table = ObjectTable(objects, None, 24 if quick else 48)
     test.obj_index = np.array([table.names.index(test.names[i]) for i in test.obj_index])
     test.names = table.names

@@ -70,6 +70,7 @@ from trainer.batches import ObjectTable  # noqa: E402
 from trainer.data.synth import DEFAULT_OBJECTS  # noqa: E402
 from trainer.hand import load_hand  # noqa: E402
 from trainer.hand.lbs import axis_angle_to_matrix  # noqa: E402
+from trainer.data import grasp_sets as gsets  # noqa: E402
 from trainer.labels import configs as rc  # noqa: E402
 from trainer.labels.cache import CachedLabeller, LabelCache  # noqa: E402
 from trainer.labels.pool import PoolOptions, SimPool  # noqa: E402
@@ -106,9 +107,9 @@ def setup_of(out: Path, labels, train_num: int, quick: bool) -> rx.Setup:
         path = out / f"grasps-{name}-{n}-seed{seed}.npz"
         if not path.is_file():
             t0 = time.perf_counter()
-            rc.make_grasps(n, seed, objects, hand, labels, get_profile("deepsimho-v1")).save(path)
+            gsets.make_grasps(n, seed, objects, hand, labels, get_profile("deepsimho-v1")).save(path)
             say(f"{name} grasps: {n} in {time.perf_counter() - t0:.0f} s")
-        sets[name] = rc.GraspSet.load(path)
+        sets[name] = gsets.GraspSet.load(path)
     names = sorted(set(sets["train"].names) | set(sets["test"].names))
     for g in sets.values():
         g.obj_index = np.array([names.index(g.names[i]) for i in g.obj_index])

@@ -198,7 +198,7 @@ def _predictions(tmp_path, n=12):
     from trainer.deepsim import bank as bk
     from trainer.deepsim.noise import Noise
     from trainer.hand import load_hand
-    from trainer.labels.configs import grasp_arrays
+    from trainer.data.grasp_sets import grasp_arrays
 
     objects = ["061_foam_brick", "005_tomato_soup_can"]
     hand = load_hand("procedural")

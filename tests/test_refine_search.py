@@ -15,7 +15,7 @@ from helpers import run_benchmark, run_trainer
 from scipy.spatial.transform import Rotation
 
 from trainer.deepsim import bank as bk
-from trainer.labels.configs import grasp_arrays
+from trainer.data.grasp_sets import grasp_arrays
 from trainer.cli import main as trainer_main
 from trainer.hand import load_hand
 from trainer.predictions import PredictionsError, check_predictions, load_predictions

@@ -119,6 +119,21 @@ def test_the_parts_keep_their_boundaries():
         assert not names & {"torch", "torchvision", "trainer"}, path
 
 
+def test_the_label_client_reaches_no_data_set_training_or_pictures():
+    """trainer.labels sits under everything that uses labels: it reaches the hand and object models only."""
+    graph = import_graph()
+    above = ("trainer.data", "trainer.training", "trainer.evaluation", "trainer.pictures", "trainer.models",
+             "trainer.refine", "trainer.deepsim", "trainer.commands", "trainer.demo", "trainer.cli")
+    for mod in (m for m in graph if m.startswith("trainer.labels")):
+        seen, todo = set(), [mod]
+        while todo:
+            for n in graph[todo.pop()]:
+                if n not in seen:
+                    seen.add(n)
+                    todo.append(n)
+        assert not {m for m in seen if m.startswith(above)}, (mod, sorted(m for m in seen if m.startswith(above)))
+
+
 def test_importing_simworker_leaves_the_importers_threads_alone_and_its_processes_use_one():
     env = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
                                                              "MKL_NUM_THREADS")}

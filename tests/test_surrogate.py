@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from trainer.deepsim import bank as bk
-from trainer.labels.configs import grasp_arrays
+from trainer.data.grasp_sets import grasp_arrays
 from benchmarks import refinement as rf
 from trainer.batches import ObjectTable
 from trainer.hand import load_hand

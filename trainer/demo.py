@@ -50,7 +50,8 @@ def run_refine_demo(out: Path, pool, grasps: int = DEMO_GRASPS, budget: int = 16
     from .evaluate import accuracy_metrics, evaluate_predictions, format_table, write_json
     from .hand import load_hand
     from .labels.cache import CachedLabeller, LabelCache
-    from .labels.configs import Config, make_grasps
+    from .data.grasp_sets import make_grasps
+    from .labels.configs import Config
     from .predictions import object_table, predictions_of_configs
     from .refine.options import SearchOptions
     from .refine.pictures import refinement_sheet

@@ -10,7 +10,8 @@ The names the benchmark scripts use are exported here, with the product's that t
 """
 
 from trainer.deepsim.noise import Noise, calibrate, errors_cm
-from trainer.labels.configs import Config, GraspSet, make_grasps, simulate_configs, submit_configs
+from trainer.data.grasp_sets import GraspSet, make_grasps
+from trainer.labels.configs import Config, simulate_configs, submit_configs
 
 from .experiment import (
     HELDOUT_SEED_OFFSET, NOISE_SEED, PAPER_MJE_CM, PAPER_SMCE_CM, VARIANT_NAMES, Setup, bootstrap_sr_diff, evaluate_arm,

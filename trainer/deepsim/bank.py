@@ -254,7 +254,7 @@ def _grasps_job(hand_args: tuple, names: list[str], seed: int, indices) -> dict[
     the numpy views the caller holds (its topology's arrays)."""
     from ..data.synth import SynthGenerator
     from ..hand import load_hand
-    from ..labels.configs import grasp_arrays
+    from ..data.grasp_sets import grasp_arrays
 
     torch.set_num_threads(1)
     key = (hand_args, tuple(names), seed)
