@@ -24,9 +24,9 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import trainer  # noqa: E402,F401  (sets MUJOCO_GL before MuJoCo loads)
-from trainer.batches import make_batch  # noqa: E402
-from trainer.factory import load_samples, load_trained, object_table  # noqa: E402
-from trainer.losses import symmetric_rotation_error  # noqa: E402
+from trainer.training.batches import make_batch  # noqa: E402
+from trainer.training.factory import load_samples, load_trained, object_table  # noqa: E402
+from trainer.training.losses import symmetric_rotation_error  # noqa: E402
 from trainer.models.base import N_HAND  # noqa: E402
 
 

@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import trainer  # noqa: E402,F401  (sets MUJOCO_GL before MuJoCo loads)
 from protocol import STATUS_OK, get_profile  # noqa: E402
 from benchmarks import refinement as rf  # noqa: E402
-from trainer.algorithm import perturb, step_generator  # noqa: E402
+from trainer.training.algorithm import perturb, step_generator  # noqa: E402
 from trainer.data.synth import DEFAULT_OBJECTS  # noqa: E402
 from trainer.labels.cache import CachedLabeller, LabelCache  # noqa: E402
 from trainer.deepsim.models import SD_CLAMP_M, SimTargets, feature_dim, make_deepsim  # noqa: E402

@@ -23,8 +23,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import trainer  # noqa: E402,F401  (sets MUJOCO_GL before MuJoCo loads)
 from protocol import get_profile  # noqa: E402
-from trainer import evaluate as ev  # noqa: E402
-from trainer.factory import load_samples, load_trained, object_table  # noqa: E402
+from trainer.evaluation import evaluate as ev  # noqa: E402
+from trainer.training.factory import load_samples, load_trained, object_table  # noqa: E402
 from trainer.labels.pool import PoolOptions, SimPool  # noqa: E402
 from trainer.deepsim.fit import gradient_moves  # noqa: E402
 

@@ -38,7 +38,7 @@ from protocol import get_profile  # noqa: E402
 from trainer.deepsim import bank as bk
 from trainer.data.grasp_sets import grasp_arrays  # noqa: E402
 from benchmarks import refinement as rf  # noqa: E402
-from trainer.batches import ObjectTable  # noqa: E402
+from trainer.training.batches import ObjectTable  # noqa: E402
 from trainer.data.synth import DEFAULT_OBJECTS  # noqa: E402
 from trainer.hand import load_hand  # noqa: E402
 from trainer.labels.cache import CachedLabeller, LabelCache  # noqa: E402

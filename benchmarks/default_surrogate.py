@@ -32,7 +32,7 @@ import trainer  # noqa: E402,F401  (sets MUJOCO_GL before MuJoCo loads)
 from protocol import get_profile  # noqa: E402
 from trainer.deepsim import bank as bk  # noqa: E402
 from trainer.deepsim import fit as sf  # noqa: E402
-from trainer.batches import ObjectTable  # noqa: E402
+from trainer.training.batches import ObjectTable  # noqa: E402
 from trainer.data.synth import DEFAULT_OBJECTS  # noqa: E402
 from trainer.hand import load_hand  # noqa: E402
 from trainer.deepsim.nearfield import K_HAND, K_OBJ, NearFieldFeatures, make_surrogate  # noqa: E402

@@ -38,9 +38,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import trainer  # noqa: E402,F401  (sets MUJOCO_GL before MuJoCo loads)
 from protocol import get_profile  # noqa: E402
-from trainer.batches import ObjectTable  # noqa: E402
+from trainer.training.batches import ObjectTable  # noqa: E402
 from trainer.data.synth import DEFAULT_OBJECTS  # noqa: E402
-from trainer.evaluate import accuracy_metrics, simulate  # noqa: E402
+from trainer.evaluation.evaluate import accuracy_metrics, simulate  # noqa: E402
 from trainer.hand import load_hand  # noqa: E402
 from trainer.labels.cache import CachedLabeller, LabelCache  # noqa: E402
 from trainer.labels.pool import PoolOptions, SimPool  # noqa: E402
@@ -48,7 +48,7 @@ from trainer.data import grasp_sets as gsets  # noqa: E402
 from trainer.labels import configs as rc  # noqa: E402
 from benchmarks.refinement import experiment as rx  # noqa: E402
 from trainer.deepsim.noise import Noise, calibrate  # noqa: E402
-from trainer.predictions import topology, with_rest_pose  # noqa: E402
+from trainer.evaluation.predictions import topology, with_rest_pose  # noqa: E402
 from trainer.refine import SearchOptions, refine_predictions  # noqa: E402
 from trainer.labels.jobs import stable_flags  # noqa: E402
 

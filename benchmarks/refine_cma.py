@@ -30,7 +30,7 @@ from protocol import get_profile  # noqa: E402
 from refine_budget import held_out, predictions, say  # noqa: E402
 from trainer.labels.cache import CachedLabeller, LabelCache  # noqa: E402
 from trainer.labels.pool import PoolOptions, SimPool  # noqa: E402
-from trainer.predictions import topology  # noqa: E402
+from trainer.evaluation.predictions import topology  # noqa: E402
 from trainer.labels.jobs import stable_flags  # noqa: E402
 from trainer.refine import SearchOptions, refine_predictions  # noqa: E402
 from trainer.refine import search as rs  # noqa: E402

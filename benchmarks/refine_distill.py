@@ -38,7 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import trainer  # noqa: E402,F401  (sets MUJOCO_GL before MuJoCo loads)
 from protocol import get_profile  # noqa: E402
 from trainer.data.synth import DEFAULT_OBJECTS  # noqa: E402
-from trainer.evaluate import accuracy_metrics, evaluate_predictions  # noqa: E402
+from trainer.evaluation.evaluate import accuracy_metrics, evaluate_predictions  # noqa: E402
 from trainer.labels.cache import CachedLabeller, LabelCache  # noqa: E402
 from trainer.labels.pool import PoolOptions, SimPool  # noqa: E402
 from benchmarks.refinement import experiment as rx  # noqa: E402

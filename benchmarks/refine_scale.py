@@ -66,7 +66,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import trainer  # noqa: E402,F401  (sets MUJOCO_GL before MuJoCo loads)
 from protocol import STATUS_OK, get_profile  # noqa: E402
-from trainer.batches import ObjectTable  # noqa: E402
+from trainer.training.batches import ObjectTable  # noqa: E402
 from trainer.data.synth import DEFAULT_OBJECTS  # noqa: E402
 from trainer.hand import load_hand  # noqa: E402
 from trainer.hand.lbs import axis_angle_to_matrix  # noqa: E402
@@ -245,7 +245,7 @@ def accuracy_to(r, pred: rc.Config, joints, verts, pj, pv, ref: rc.Config, squar
     """The refinement benchmark's accuracy losses (benchmarks/refinement/refiner.py ``accuracy``) of a
     prediction (posed: ``pj``, ``pv``) against a reference whose keypoints and mesh are known; ``squared``:
     each distance squared and divided by 1 cm (smooth where the prediction is the reference)."""
-    from trainer.losses import mean_distance, symmetric_corner_error
+    from trainer.training.losses import mean_distance, symmetric_corner_error
 
     o2 = symmetric_corner_error(r.table.corners[ref.obj_index], pred.obj_rot, pred.obj_trans, ref.obj_rot,
                                 ref.obj_trans, r.table.symmetries[ref.obj_index])
@@ -392,7 +392,7 @@ def alg1_segment(setup: rx.Setup, pool: InputPool, r, arm: str, start: int, end:
     resumed run see the same batches. ``tuned``'s labels are in flight one step ahead (the benchmark's
     lookahead) and all are used before the segment ends."""
     from benchmarks.refinement.refiner import RefinerBatch, posed, refiner_update, request
-    from trainer.algorithm import TrainState, deepsim_update
+    from trainer.training.algorithm import TrainState, deepsim_update
     from trainer.deepsim.stability import predicted_sd
 
     cfg, state, pipeline = r.rc, TrainState(), collections.deque()

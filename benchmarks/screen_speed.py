@@ -25,7 +25,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from protocol import HandTopology  # noqa: E402
-from trainer.batches import ObjectTable  # noqa: E402
+from trainer.training.batches import ObjectTable  # noqa: E402
 from trainer.data.synth import SynthGenerator  # noqa: E402
 from trainer.deepsim.nearfield_reference import ReferenceNearFieldFeatures  # noqa: E402
 from trainer.deepsim.surrogates import load_surrogate  # noqa: E402

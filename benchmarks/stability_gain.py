@@ -47,13 +47,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import trainer  # noqa: E402,F401  (sets MUJOCO_GL before MuJoCo loads)
 from protocol import get_profile  # noqa: E402
-from trainer.config import load_config  # noqa: E402
+from trainer.training.config import load_config  # noqa: E402
 from trainer.data.synth import generate  # noqa: E402
-from trainer.evaluate import evaluate_checkpoint, format_table, write_json  # noqa: E402
+from trainer.evaluation.evaluate import evaluate_checkpoint, format_table, write_json  # noqa: E402
 from trainer.hand import load_hand  # noqa: E402
-from trainer.plots import plot_sd_histograms  # noqa: E402
+from trainer.pictures.plots import plot_sd_histograms  # noqa: E402
 from trainer.labels.pool import PoolOptions, SimPool  # noqa: E402
-from trainer.train import train  # noqa: E402
+from trainer.training.train import train  # noqa: E402
 from benchmarks.refinement import VARIANT_NAMES  # noqa: E402
 from benchmarks.refinement.experiment import pooled_mcnemar  # noqa: E402
 
@@ -231,8 +231,8 @@ def base_steps_done(path: Path, cfg) -> int:
     """Steps of the base network checkpointed at ``path`` (0 if none). Exits if a setting the base stage
     depends on (BASE_STAGE_KEYS) differs from ``cfg``'s: continuing it would not give the base network
     asked for. Settings of the later stages may differ (the refinements are what the runs compare)."""
-    from trainer.checkpoint_io import load_checkpoint_file
-    from trainer.config import checkpoint_config
+    from trainer.training.checkpoint_io import load_checkpoint_file
+    from trainer.training.config import checkpoint_config
 
     if not path.is_file():
         return 0
@@ -247,8 +247,8 @@ def base_steps_done(path: Path, cfg) -> int:
 
 def finished_run(path: Path, cfg) -> dict | None:
     """The checkpoint's contents if it finished training with exactly ``cfg``, else None."""
-    from trainer.checkpoint_io import load_checkpoint_file
-    from trainer.config import checkpoint_config
+    from trainer.training.checkpoint_io import load_checkpoint_file
+    from trainer.training.config import checkpoint_config
 
     if not path.is_file():
         return None

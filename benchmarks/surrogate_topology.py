@@ -40,7 +40,7 @@ from trainer.hand.remesh import remeshed_hand  # noqa: E402
 from trainer.labels.cache import CachedLabeller, LabelCache  # noqa: E402
 from trainer.labels.jobs import capped_sd_m, jobs_of  # noqa: E402
 from trainer.labels.pool import PoolOptions, SimPool  # noqa: E402
-from trainer.predictions import topology  # noqa: E402
+from trainer.evaluation.predictions import topology  # noqa: E402
 from trainer.refine import SearchOptions, refine_predictions  # noqa: E402
 from trainer.refine.run import wrist_of  # noqa: E402
 

@@ -25,11 +25,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import trainer  # noqa: E402,F401  (sets MUJOCO_GL before MuJoCo loads)
 from protocol import get_profile  # noqa: E402
-from trainer.algorithm import BASE, TrainState, algorithm_1, base_update  # noqa: E402
-from trainer.config import load_config  # noqa: E402
+from trainer.training.algorithm import BASE, TrainState, algorithm_1, base_update  # noqa: E402
+from trainer.training.config import load_config  # noqa: E402
 from trainer.data.synth import generate  # noqa: E402
-from trainer.device import device_name  # noqa: E402
-from trainer.factory import attach_labels, build_run  # noqa: E402
+from trainer.training.device import device_name  # noqa: E402
+from trainer.training.factory import attach_labels, build_run  # noqa: E402
 from trainer.hand import load_hand  # noqa: E402
 from trainer.labels.pool import PoolOptions, SimPool  # noqa: E402
 

@@ -84,7 +84,7 @@ def test_an_audit_case_pairs_are_counted():
 def test_the_audit_is_shown_in_status_and_in_the_metrics_rows():
     from types import SimpleNamespace
 
-    from trainer.algorithm import pool_audit
+    from trainer.training.algorithm import pool_audit
     from trainer.commands.status import format_audit
 
     book = AuditBook(0.01, sd_tolerance_m=0.005, sd_rel_tolerance=0.1)

@@ -222,7 +222,7 @@ def _offline(pred_path, profile_name: str, keys=("hand_verts", "obj_rot", "obj_t
     """The offline stable flags and SDs of a PREDICTIONS file's rows under ``profile_name``."""
     from protocol import get_profile
     from simworker.configs import ConfigBatch
-    from trainer.predictions import load_predictions, object_table, topology
+    from trainer.evaluation.predictions import load_predictions, object_table, topology
 
     pred = load_predictions(pred_path)
     table, topo, prof = object_table(pred, None), topology(pred), get_profile(profile_name)
@@ -300,8 +300,8 @@ def test_with_proven_logins_a_quarantine_holds_for_the_login_and_its_restarts():
 
 
 def test_the_training_loop_uses_settled_labels():
-    """Algorithm 1's batch (trainer/algorithm.py Pending) takes its labels through the labeller's settle."""
-    from trainer.algorithm import Pending
+    """Algorithm 1's batch (trainer/training/algorithm.py Pending) takes its labels through the labeller's settle."""
+    from trainer.training.algorithm import Pending
 
     jobs = ["j0", "j1"]
     told = []

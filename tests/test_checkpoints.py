@@ -9,8 +9,8 @@ from types import SimpleNamespace
 import pytest
 import torch
 
-from trainer.checkpoint_io import UNSAFE_ENV, UnsafeCheckpointError, load_checkpoint_file
-from trainer.factory import read_checkpoint
+from trainer.training.checkpoint_io import UNSAFE_ENV, UnsafeCheckpointError, load_checkpoint_file
+from trainer.training.factory import read_checkpoint
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -81,8 +81,8 @@ def test_a_real_checkpoint_loads_with_weights_only_and_train_refuses_an_unsafe_o
     everything. The same checkpoint with an object in it: `trainer train` (resuming) exits 2."""
     from test_train import tiny_overrides
     from trainer.cli import main
-    from trainer.config import load_config
-    from trainer.train import train
+    from trainer.training.config import load_config
+    from trainer.training.train import train
 
     monkeypatch.delenv(UNSAFE_ENV, raising=False)
     root, _ = tiny_synth

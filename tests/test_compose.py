@@ -195,7 +195,7 @@ def test_the_gpu_profile_adds_a_trainer_on_the_gpu_and_nothing_else(files):
     # The command: a synthetic data set through the workers, then training with train.device=cuda; both
     # parse, and the overrides are configuration keys with valid values.
     from trainer.cli import build_parser
-    from trainer.config import load_config
+    from trainer.training.config import load_config
 
     sh, flag, script = gpu["command"]
     assert (sh, flag) == ("sh", "-c")

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from trainer.config import ConfigError, TrainConfig, apply_overrides, config_diff, load_config
+from trainer.training.config import ConfigError, TrainConfig, apply_overrides, config_diff, load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 

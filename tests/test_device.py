@@ -10,12 +10,12 @@ import torch
 from helpers import run_trainer
 from test_train import tiny_config
 
-from trainer.batches import Batcher
-from trainer.config import ConfigError, load_config
-from trainer.device import resolve_device
-from trainer.factory import build_run, load_trained
-from trainer.loader import BatchStream
-from trainer.train import train
+from trainer.training.batches import Batcher
+from trainer.training.config import ConfigError, load_config
+from trainer.training.device import resolve_device
+from trainer.training.factory import build_run, load_trained
+from trainer.training.loader import BatchStream
+from trainer.training.train import train
 
 pytestmark = pytest.mark.timeout(600)
 ROOT = Path(__file__).resolve().parents[1]
@@ -162,9 +162,9 @@ def test_a_bank_surrogate_survives_resuming_a_base_stage_checkpoint(tiny_synth, 
     """stability_gain.py --deepsim-init: the with-DeepSim arm resumes the base stage's checkpoint, which holds
     an untrained MLP+S; the run keeps its bank-trained PointNet (this crashed with a state_dict error before),
     whereas a checkpoint whose DeepSim trained is not resumed as another variant."""
-    from trainer.algorithm import TrainState
+    from trainer.training.algorithm import TrainState
     from trainer.deepsim.surrogates import DEFAULT_NAME, surrogate_path
-    from trainer.train import load_checkpoint, save_checkpoint
+    from trainer.training.train import load_checkpoint, save_checkpoint
 
     root, _ = tiny_synth
     path = surrogate_path(DEFAULT_NAME)

@@ -101,8 +101,8 @@ def dexycb_checkpoint(tmp_path_factory):
     """A checkpoint of a DexYCB configuration (untrained weights; its data set is not there)."""
     import torch
 
-    from trainer.config import load_config
-    from trainer.factory import build_base_net
+    from trainer.training.config import load_config
+    from trainer.training.factory import build_base_net
 
     tmp = tmp_path_factory.mktemp("eval_ckpt")
     cfg = load_config("dexycb", ["model.hand=procedural", "model.backbone=resnet18", "model.image_size=64",

@@ -8,7 +8,7 @@ import torch
 from test_mano import write_fixture
 
 from protocol import HandTopology
-from trainer.batches import ObjectTable
+from trainer.training.batches import ObjectTable
 from trainer.deepsim import StabilityLoss, object_from_mesh
 from trainer.deepsim.hand_points import HandPointsError, check_parts, fit_hand_points
 from trainer.deepsim.surrogates import SurrogateError, load_surrogate

@@ -11,7 +11,7 @@ import yaml
 from simworker.cli import build_parser as simworker_parser
 from simworker.cpus import cgroup_cpu_limit
 from trainer.cli import build_parser as trainer_parser
-from trainer.config import load_config
+from trainer.training.config import load_config
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
 K8S_VERSION = "1.35.0"

@@ -3,7 +3,7 @@
 import numpy as np
 import torch
 
-from trainer.losses import symmetric_rotation_error
+from trainer.training.losses import symmetric_rotation_error
 
 
 def rotation_z(deg: float) -> torch.Tensor:

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from protocol import HandTopology
-from trainer.batches import ObjectTable
+from trainer.training.batches import ObjectTable
 from trainer.data.synth import SynthGenerator
 from trainer.deepsim import nearfield_kernel
 from trainer.deepsim.nearfield import N_GLOBAL, split_features

@@ -10,7 +10,7 @@ import torch
 from helpers import run_benchmark
 
 from benchmarks import refinement as rf
-from trainer.batches import ObjectTable
+from trainer.training.batches import ObjectTable
 from trainer.hand import load_hand
 
 ROOT = Path(__file__).resolve().parents[1]

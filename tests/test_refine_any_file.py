@@ -20,7 +20,7 @@ from trainer.deepsim.noise import Noise
 from trainer.hand import load_hand
 from trainer.hand.remesh import remeshed_hand
 from trainer.data.grasp_sets import grasp_arrays
-from trainer.predictions import REQUIRED, REST_FROM_FIRST_ROW, check_predictions, object_table, with_rest_pose
+from trainer.evaluation.predictions import REQUIRED, REST_FROM_FIRST_ROW, check_predictions, object_table, with_rest_pose
 from trainer.refine import SearchOptions, refine, refine_predictions
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 from trainer.deepsim import bank as bk
 from trainer.data.grasp_sets import grasp_arrays
 from trainer.hand import load_hand
-from trainer.predictions import PredictionsError, check_predictions, object_table
+from trainer.evaluation.predictions import PredictionsError, check_predictions, object_table
 from trainer.refine.fingers import FINGER_JOINTS, FINGERS, Articulation, fit_articulation, flexion_axes, palm_frame
 from trainer.deepsim.noise import Noise
 from trainer.refine.options import Layout, SearchOptions

@@ -18,7 +18,7 @@ from trainer.deepsim import bank as bk
 from trainer.data.grasp_sets import grasp_arrays
 from trainer.cli import main as trainer_main
 from trainer.hand import load_hand
-from trainer.predictions import PredictionsError, check_predictions, load_predictions
+from trainer.evaluation.predictions import PredictionsError, check_predictions, load_predictions
 from trainer.deepsim.noise import Noise
 from trainer.refine.search import Rows, proximity_cm
 from trainer.refine.options import SearchOptions
@@ -92,9 +92,9 @@ def test_moves_turn_the_object_about_its_centre_and_the_hand_rigidly_about_its_r
 
 def test_the_search_never_returns_worse_gains_stability_and_is_independent_of_chunking(predictions, pool, tmp_path):
     from protocol import get_profile
-    from trainer.evaluate import evaluate_predictions
+    from trainer.evaluation.evaluate import evaluate_predictions
     from trainer.labels.cache import CachedLabeller, LabelCache
-    from trainer.predictions import object_table
+    from trainer.evaluation.predictions import object_table
 
     pred, _ = predictions
     table = object_table(pred, None)
@@ -127,7 +127,7 @@ def test_the_search_never_returns_worse_gains_stability_and_is_independent_of_ch
 
 
 def test_the_hand_search_moves_the_hand_rigidly_and_keeps_the_guarantee(predictions, pool):
-    from trainer.predictions import object_table
+    from trainer.evaluation.predictions import object_table
 
     pred, _ = predictions
     sub = {k: (v[:6] if k in ("hand_verts", "joints3d", "obj_name", "obj_rot", "obj_trans", "gt_joints3d",
@@ -249,10 +249,10 @@ def test_the_search_benchmark_runs_end_to_end_quickly(tmp_path, capsys):
 
 def test_trainer_refine_loads_the_search_and_nothing_of_the_benchmark():
     # what the command imports when it runs
-    code = ("import sys, trainer.cli, trainer.commands.refine, trainer.refine.search, trainer.labels.pool, trainer.predictions, "
-            "trainer.evaluate, trainer.labels.cache; "
+    code = ("import sys, trainer.cli, trainer.commands.refine, trainer.refine.search, trainer.labels.pool, trainer.evaluation.predictions, "
+            "trainer.evaluation.evaluate, trainer.labels.cache; "
             "bad = [m for m in ('benchmarks.refinement.experiment', 'benchmarks.refinement.refiner', 'trainer.deepsim.noise', "
-            "'trainer.algorithm') if m in sys.modules]; assert not bad, bad")
+            "'trainer.training.algorithm') if m in sys.modules]; assert not bad, bad")
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert p.returncode == 0, p.stderr
 

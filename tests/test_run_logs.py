@@ -53,8 +53,8 @@ def test_metrics_jsonl_grows_during_a_run_survives_a_kill_and_resumes_without_du
     assert all(isinstance(r["loss"], float) for r in rows)
     assert yaml.safe_load((out / "config.yaml").read_text())["train"]["base_steps"] == 400
 
-    from trainer.config import load_config
-    from trainer.train import train
+    from trainer.training.config import load_config
+    from trainer.training.train import train
 
     import torch
 
@@ -76,8 +76,8 @@ def test_tensorboard_scalars_are_written(tiny_synth, tmp_path):
     pytest.importorskip("tensorboard")
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    from trainer.config import load_config
-    from trainer.train import train
+    from trainer.training.config import load_config
+    from trainer.training.train import train
 
     root, _ = tiny_synth
     out = tmp_path / "tb"

@@ -85,7 +85,7 @@ def test_the_import_graph_has_no_circle():
     assert len(graph) > 80 and "trainer.commands.train" in graph
     assert graph["trainer.cli"] >= {"trainer.commands"}  # the parser reaches the commands ...
     assert not any(m.startswith("trainer.commands") or m == "trainer.cli"
-                   for dep in ("trainer.demo", "trainer.evaluate", "trainer.train", "trainer.algorithm")
+                   for dep in ("trainer.demo", "trainer.evaluation.evaluate", "trainer.training.train", "trainer.training.algorithm")
                    for m in graph[dep])  # ... and the domain modules never reach back
     assert cycles(graph) == []
 
@@ -175,7 +175,7 @@ def test_every_option_of_both_command_lines_has_help():
 
 
 def test_the_config_literals_are_the_registries():
-    from trainer.config import DataConfig, DeepSimConfig
+    from trainer.training.config import DataConfig, DeepSimConfig
     from trainer.data import DATASETS
     from trainer.deepsim.models import VARIANTS
     from trainer.deepsim.nearfield import NEAR_FIELD_VARIANTS
@@ -187,7 +187,7 @@ def test_the_config_literals_are_the_registries():
 def test_the_training_docs_name_every_configuration_key():
     import dataclasses
 
-    from trainer.config import SECTIONS, TrainConfig
+    from trainer.training.config import SECTIONS, TrainConfig
 
     text = (ROOT / "docs" / "training.md").read_text()
     keys = [f.name for f in dataclasses.fields(TrainConfig) if f.name not in SECTIONS]

@@ -11,7 +11,7 @@ import torch
 from trainer.deepsim import bank as bk
 from trainer.data.grasp_sets import grasp_arrays
 from benchmarks import refinement as rf
-from trainer.batches import ObjectTable
+from trainer.training.batches import ObjectTable
 from trainer.hand import load_hand
 from trainer.hand.lbs import axis_angle_to_matrix
 from trainer.deepsim.models import SimTargets
@@ -146,8 +146,8 @@ def test_forward_and_gradient_are_finite_on_extreme_inputs(world, variant, heads
 
 
 def test_a_bank_trained_surrogate_starts_the_refinement_and_the_image_trainer(world, tmp_path, tiny_synth):
-    from trainer.config import ConfigError, load_config
-    from trainer.factory import build_run
+    from trainer.training.config import ConfigError, load_config
+    from trainer.training.factory import build_run
     from trainer.deepsim.fit import fit, save_surrogate
 
     hand, table, noisy = world

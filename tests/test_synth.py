@@ -25,7 +25,7 @@ from trainer.data.synth import (
     upright_rotation,
 )
 from trainer.hand import load_hand
-from trainer.render import MeshRenderer
+from trainer.pictures.render import MeshRenderer
 
 
 def test_manifest_counts_split_and_labels(tiny_synth):
@@ -111,7 +111,7 @@ import mujoco, simworker
 from mujoco.rendering.classic import gl_context
 assert not gl_context._MUJOCO_GL
 import trimesh
-from trainer.render import MeshRenderer, MeshSpec, intrinsics
+from trainer.pictures.render import MeshRenderer, MeshSpec, intrinsics
 box = trimesh.creation.box((0.1, 0.1, 0.1))
 with MeshRenderer(32, 32) as r:
     rgb, seg = r.render([MeshSpec(box.vertices + [0, 0, 0.5], box.faces)], intrinsics(32, 32), segmentation=True)
@@ -218,12 +218,12 @@ def test_show_data_draws_a_contact_sheet(tiny_synth, tmp_path, capsys):
 
 def test_a_process_that_rendered_can_still_import_torchvision():
     """Mesa's llvmpipe and Triton both carry LLVM: importing Triton (torchvision does) after llvmpipe drew
-    a frame crashed the process, until the renderer imported Triton first (trainer.render)."""
+    a frame crashed the process, until the renderer imported Triton first (trainer.pictures.render)."""
     import subprocess
     import sys
 
     code = ("import trainer\n"
-            "from trainer.render import MeshRenderer, MeshSpec, intrinsics\n"
+            "from trainer.pictures.render import MeshRenderer, MeshSpec, intrinsics\n"
             "from trainer.objects import load_object\n"
             "o = load_object('061_foam_brick')\n"
             "with MeshRenderer(32, 32) as r:\n"

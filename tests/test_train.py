@@ -8,12 +8,12 @@ import pytest
 import torch
 
 from protocol import SimResult
-from trainer import algorithm
-from trainer.algorithm import group_labels
+from trainer.training import algorithm
+from trainer.training.algorithm import group_labels
 from trainer.deepsim.stability import stability_mask
-from trainer.config import ConfigError, apply_overrides, load_config
-from trainer.factory import build_run
-from trainer.train import train
+from trainer.training.config import ConfigError, apply_overrides, load_config
+from trainer.training.factory import build_run
+from trainer.training.train import train
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -188,13 +188,13 @@ def test_the_baseline_has_no_deepsim_and_the_ablation_logs_gradient_norms(tiny_s
 
 
 def test_evaluate_prints_the_papers_table(tiny_synth, tmp_path, pool):
-    from trainer.evaluate import evaluate_checkpoint, evaluate_predictions, format_table
+    from trainer.evaluation.evaluate import evaluate_checkpoint, evaluate_predictions, format_table
 
     root, _ = tiny_synth
     tr = train(tiny_config(root, tmp_path / "run", "train.joint_steps=1"), resume=False, pool=pool)
     m, pred = evaluate_checkpoint(tr.checkpoint, pool, save_predictions=str(tmp_path / "pred.npz"))
     again = evaluate_predictions(str(tmp_path / "pred.npz"), pool)
-    from trainer.predictions import load_predictions
+    from trainer.evaluation.predictions import load_predictions
 
     saved = load_predictions(tmp_path / "pred.npz")  # the shared check accepts what the trainer writes
     assert np.array_equal(saved["hand_rest_verts"], tr.run.hand.topology().rest_verts)  # the fast profile can drive
@@ -218,7 +218,7 @@ def test_configs_and_overrides():
 
 
 def test_the_lateral_connections_carry_the_stride_4_stage_to_the_heatmaps():
-    from trainer.config import checkpoint_config
+    from trainer.training.config import checkpoint_config
     from trainer.hand import load_hand
     from trainer.models.base import BaseNet
 

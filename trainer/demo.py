@@ -47,12 +47,12 @@ def run_refine_demo(out: Path, pool, grasps: int = DEMO_GRASPS, budget: int = 16
 
     from .data.synth import DEFAULT_OBJECTS
     from .deepsim.noise import PAPER_LEVEL
-    from .evaluate import accuracy_metrics, evaluate_predictions, format_table, write_json
+    from .evaluation.evaluate import accuracy_metrics, evaluate_predictions, format_table, write_json
     from .hand import load_hand
     from .labels.cache import CachedLabeller, LabelCache
     from .data.grasp_sets import make_grasps
     from .labels.configs import Config
-    from .predictions import object_table, predictions_of_configs
+    from .evaluation.predictions import object_table, predictions_of_configs
     from .refine.options import SearchOptions
     from .refine.pictures import refinement_sheet
     from .refine.run import format_summary, refine_predictions, save_refined
@@ -110,14 +110,14 @@ def run_demo(out: Path, data: Path, pool, num: int = 240, image_size: int = 96, 
     (0 skips it)."""
     from protocol import DEFAULT_PROFILE_NAME, get_profile
 
-    from .config import load_config
+    from .training.config import load_config
     from .data.sheet import contact_sheet
     from .data.synth import SyntheticDataset, generate
-    from .device import torch_threads
-    from .evaluate import evaluate_checkpoint, format_table, write_json
+    from .training.device import torch_threads
+    from .evaluation.evaluate import evaluate_checkpoint, format_table, write_json
     from .hand import load_hand
-    from .plots import plot_history, plot_sd_histograms
-    from .train import train
+    from .pictures.plots import plot_history, plot_sd_histograms
+    from .training.train import train
 
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -188,7 +188,7 @@ def refine_demo(out: Path, pool, budget: int, log=print) -> dict:
     """Step 5: ``out``/predictions.npz refined through ``pool`` with the default surrogate, written as
     ``out``/refined.npz (and .csv, .json); the summary."""
     from .labels.cache import CachedLabeller, LabelCache
-    from .predictions import load_predictions, object_table
+    from .evaluation.predictions import load_predictions, object_table
     from .refine.options import SearchOptions
     from .refine.run import format_summary, refine_predictions, save_refined
 
@@ -210,7 +210,7 @@ def refine_demo(out: Path, pool, budget: int, log=print) -> dict:
 
 def render_examples(out: Path, pred: dict, run, threshold_m: float) -> list[Path]:
     """Before/after renders of one stable and one unstable test prediction (``run``: a factory.Run)."""
-    from .render_sim import render_configuration
+    from .pictures.render_sim import render_configuration
 
     sd = pred["sim_displacement_m"]
     paths = []

@@ -15,8 +15,8 @@ import torch
 
 from protocol import STATUS_OK, SimProfile
 
-from trainer.batches import ObjectTable
-from trainer.checkpoint_io import load_checkpoint_file
+from trainer.training.batches import ObjectTable
+from trainer.training.checkpoint_io import load_checkpoint_file
 from trainer.deepsim.models import SD_CLAMP_M, DeepSimFeatures, approximation_error_m
 from trainer.labels.configs import Config, GraspSet, make_grasps, simulate_configs
 from trainer.deepsim.noise import Noise, calibrate, errors_cm
@@ -75,7 +75,7 @@ def bootstrap_sr_diff(a: np.ndarray, b: np.ndarray, n: int = 10000, seed: int = 
     return [float(np.percentile(d, 2.5)), float(np.percentile(d, 97.5))]
 
 
-# DeepSim variants as the benchmarks' tables name them (trainer.config's deepsim.variant values)
+# DeepSim variants as the benchmarks' tables name them (trainer.training.config's deepsim.variant values)
 VARIANT_NAMES = {"mlp_s": "MLP+S", "mlp_t": "MLP+T", "mlp_rt": "MLP+RT", "lstm_t": "LSTM+T", "point": "PointNet",
                  "summary": "summary MLP"}
 
@@ -99,9 +99,9 @@ def pooled_mcnemar(base: dict, other: dict) -> dict:
 
 
 def predictions_of(setup, noisy, gt, articulation: bool = False) -> dict:
-    """A PREDICTIONS dict of configurations (trainer/predictions.py), with the ground truth; with
-    ``articulation``, the hand's too (trainer.predictions.predictions_of_configs)."""
-    from trainer.predictions import predictions_of_configs
+    """A PREDICTIONS dict of configurations (trainer/evaluation/predictions.py), with the ground truth; with
+    ``articulation``, the hand's too (trainer.evaluation.predictions.predictions_of_configs)."""
+    from trainer.evaluation.predictions import predictions_of_configs
 
     return predictions_of_configs(setup.hand, setup.table.names, noisy, gt, articulation)
 

@@ -5,7 +5,7 @@
   and of the object pose, passed through the hand model;
 - :func:`warm_up` (DeepSim alone) and :func:`joint`: the joint stage with the three label groups and the
   masked stability loss, or the accuracy losses alone ("w/o DeepSim"), or the simulator's
-  finite-difference gradient ("FD"); the steps of :mod:`trainer.algorithm` are reused.
+  finite-difference gradient ("FD"); the steps of :mod:`trainer.training.algorithm` are reused.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from torch import nn
 
 from protocol import STATUS_OK, SimProfile
 
-from trainer.algorithm import (
+from trainer.training.algorithm import (
     Pending,
     TrainState,
     DeepSimLearner,
@@ -30,11 +30,11 @@ from trainer.algorithm import (
     simulated_features,
     step_generator,
 )
-from trainer.batches import ObjectTable
+from trainer.training.batches import ObjectTable
 from trainer.deepsim.stability import fd_surrogate, pose_gradient_norms, predicted_sd, stability_mask
 from trainer.geometry import matrix_to_rot6d
 from trainer.hand.lbs import axis_angle_to_matrix
-from trainer.losses import mean_distance, symmetric_corner_error
+from trainer.training.losses import mean_distance, symmetric_corner_error
 from trainer.deepsim import nearfield as surrogate
 from trainer.deepsim.models import DeepSimFeatures, ReplayBuffer
 from trainer.labels.jobs import jobs_of

@@ -83,7 +83,7 @@ def _manifest(args):
 def run(args) -> int:
     from protocol import get_profile
 
-    from ..batches import ObjectTable
+    from ..training.batches import ObjectTable
     from ..deepsim.bank import build_bank
     from ..hand import load_hand
     from ..labels.pool import PoolError

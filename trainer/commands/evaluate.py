@@ -45,9 +45,9 @@ def run(args) -> int:
         if args.checkpoint:
             import dataclasses
 
-            from ..config import REAL_DATA_KINDS
+            from ..training.config import REAL_DATA_KINDS
             from ..data import open_dataset
-            from ..factory import load_trained
+            from ..training.factory import load_trained
 
             tr = load_trained(Path(args.checkpoint), args.device)
             kind = tr.cfg.data.kind
@@ -57,7 +57,7 @@ def run(args) -> int:
             data_cfg = dataclasses.replace(tr.cfg.data, root=args.data or tr.cfg.data.root)
             open_dataset(data_cfg, args.split or data_cfg.test_split)
         else:
-            from ..predictions import check_objects, data_kind, is_real_data, load_predictions
+            from ..evaluation.predictions import check_objects, data_kind, is_real_data, load_predictions
 
             pred = load_predictions(args.predictions)
             check_objects(pred, args.predictions)
@@ -66,7 +66,7 @@ def run(args) -> int:
                                        args.procedural_objects, args.predictions)
     except (FileNotFoundError, ValueError, KeyError) as exc:
         raise CliError(str(exc)) from None
-    from .. import evaluate as ev  # torch: after the checks, so that a usage error is quick
+    from ..evaluation import evaluate as ev  # torch: after the checks, so that a usage error is quick
     with open_pool(args) as pool:
         try:
             if args.checkpoint:

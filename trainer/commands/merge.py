@@ -82,7 +82,7 @@ def _merged(dicts: list[dict], n: list[int], summed) -> dict:
 
 
 def run(args) -> int:
-    from ..predictions import PredictionsError, _read
+    from ..evaluation.predictions import PredictionsError, _read
     from ..refine.run import REPORT_KEYS, RefineResult, save_refined
 
     try:

@@ -137,7 +137,7 @@ def _surrogate(args):
 
 def _driving_profile(args, surrogate) -> str:
     """The profile driving the search, ``auto`` resolved: the surrogate's, else the fast profile (every
-    file has a rest pose for its rigid parts once :func:`trainer.predictions.with_rest_pose` has run)."""
+    file has a rest pose for its rigid parts once :func:`trainer.evaluation.predictions.with_rest_pose` has run)."""
     from ..refine.options import SearchOptions
 
     if args.profile != "auto":
@@ -149,7 +149,7 @@ def _hand_and_screen(args, pred, opts, surrogate):
     """The hand model finger moves go through (None without them), after checking the surrogate against
     the predictions' hand and the driving profile (its template's points found on another mesh), before
     any worker starts."""
-    from ..predictions import topology
+    from ..evaluation.predictions import topology
     from ..refine.run import hand_for_fingers
     from ..deepsim.surrogates import SurrogateError
 
@@ -182,7 +182,7 @@ def _shard(text: str) -> tuple[int, int]:
 def shard_rows(pred: dict, shard: tuple[int, int]) -> tuple[dict, np.ndarray, list[str]]:
     """(the shard's rows of ``pred``, their indices in it, the per-row keys): every array with a row per
     prediction is cut, the shared ones (the hand's faces, parts, rest pose, names of one value) kept."""
-    from ..predictions import SHARED
+    from ..evaluation.predictions import SHARED
 
     from ..refine.options import ROW_BLOCK
 
@@ -212,7 +212,7 @@ def run(args) -> int:
     from tqdm import tqdm
 
     from ..labels.pool import PoolError
-    from ..predictions import PredictionsError, data_kind, load_predictions, object_table, with_rest_pose
+    from ..evaluation.predictions import PredictionsError, data_kind, load_predictions, object_table, with_rest_pose
     from ..refine.options import SearchOptions
     from ..refine.run import format_summary, refine_predictions, save_refined
 
@@ -227,7 +227,7 @@ def run(args) -> int:
     out, report_csv, report_json = _outputs(args)
     try:
         pred = load_predictions(args.predictions)
-        from ..predictions import is_real_data
+        from ..evaluation.predictions import is_real_data
 
         kind = data_kind(pred)
         ycb_root = scoring_objects(is_real_data(kind, pred["obj_name"]), kind, args.ycb_root, args.procedural_objects,

@@ -23,7 +23,7 @@ def run(args) -> int:
     from protocol import get_profile
     from simworker.configs import ConfigFileError
 
-    from ..render_sim import render_from_configs
+    from ..pictures.render_sim import render_from_configs
 
     gif = args.gif or str(Path(args.out).with_suffix(".gif"))
     try:

@@ -20,7 +20,7 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from ..objects import list_objects
-    from ..show import show
+    from ..pictures.show import show
 
     objects = []
     for name in args.object or []:

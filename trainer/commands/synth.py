@@ -52,7 +52,7 @@ def run(args) -> int:
     from protocol import get_profile
 
     from ..data.synth import generate
-    from ..device import torch_threads
+    from ..training.device import torch_threads
     from ..hand import load_hand
     from ..labels.pool import PoolError
 

@@ -9,7 +9,7 @@ from .common import EXIT_UNREPAIRED, CliError, add_parser, say
 
 
 def register(sub) -> None:
-    from ..config import NAMED
+    from ..training.config import NAMED
 
     p = add_parser(sub, "train", "train the base network and DeepSim (Algorithm 1)",
                    "Train the base network and DeepSim (DeepSimHO's Algorithm 1). Every value is checked against "
@@ -24,7 +24,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from ..config import load_config
+    from ..training.config import load_config
 
     try:
         cfg = load_config(args.config, args.overrides)
@@ -35,11 +35,11 @@ def run(args) -> int:
         return 0
     import logging
 
-    from ..plots import plot_history
-    from ..train import train
+    from ..pictures.plots import plot_history
+    from ..training.train import train
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", stream=sys.stderr)
-    from ..config import ConfigError
+    from ..training.config import ConfigError
 
     try:
         tr = train(cfg, resume=not args.no_resume, log_fn=say)

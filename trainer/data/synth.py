@@ -171,7 +171,7 @@ class SynthGenerator:
 
 def render_scene(renderer, sc: Scene, hand_faces: np.ndarray):
     """RGB image with a gradient background, and the segmentation (0 hand, 1 object, -1 background)."""
-    from ..render import MeshSpec
+    from ..pictures.render import MeshSpec
 
     meshes = [MeshSpec(sc.verts, hand_faces, sc.skin_rgba),
               MeshSpec(sc.obj.verts @ sc.obj_rot.T + sc.obj_trans, sc.obj.faces, sc.obj_rgba)]
@@ -212,7 +212,7 @@ def generate(out: Path, num: int, seed: int, image_size: int, labeller, hand: Ha
     of samples in the test split (1.0: a held-out test set, all of it test); the samples themselves do not
     depend on it, only the manifest's splits. ``views``: see the module's docstring. Resuming a data set
     whose manifest has another seed, image size or ``views`` is refused (its samples are other scenes)."""
-    from ..render import MeshRenderer
+    from ..pictures.render import MeshRenderer
 
     if not 0.0 <= test_fraction <= 1.0:
         raise ValueError(f"test_fraction must be in [0, 1], got {test_fraction}")

@@ -32,8 +32,8 @@ import torch
 
 from protocol import STATUS_OK, SimProfile
 
-from ..randomness import perturb, step_generator
-from ..device import torch_threads
+from ..training.randomness import perturb, step_generator
+from ..training.device import torch_threads
 from ..hand.lbs import axis_angle_to_matrix
 from ..labels.jobs import stable_flags
 

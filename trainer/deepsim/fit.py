@@ -243,7 +243,7 @@ def fit_on_bank(folder: Path, variant: str = "point", steps: int = 2000, batch: 
 
     import protocol
 
-    from ..batches import ObjectTable
+    from ..training.batches import ObjectTable
     from ..hand import load_hand
     from .nearfield import K_HAND, K_OBJ, NearFieldFeatures, make_surrogate
     from .bank import BankManifest, load_bank

@@ -514,8 +514,8 @@ def load_deepsim_weights(model: DeepSimBase, path, variant: str) -> dict:
     """Put the DeepSim of a checkpoint into ``model``: a bank-trained surrogate
     (trainer.deepsim.fit.save_surrogate) or a ``trainer train`` checkpoint. The variant must match;
     anything else is a ConfigError naming the file. Returns the checkpoint's ``meta``."""
-    from ..checkpoint_io import load_checkpoint_file
-    from ..config import ConfigError
+    from ..training.checkpoint_io import load_checkpoint_file
+    from ..training.config import ConfigError
 
     d = load_checkpoint_file(path, map_location="cpu")
     if not isinstance(d, dict) or "deepsim" not in d:

@@ -8,9 +8,9 @@ from dataclasses import dataclass, fields
 
 import torch
 
-from ..batches import ObjectTable
+from ..training.batches import ObjectTable
 from ..hand.lbs import axis_angle_to_matrix
-from ..losses import symmetric_corner_error
+from ..training.losses import symmetric_corner_error
 from ..labels.configs import Config
 
 # ------------------------------------------------------------------------------------------ noise

@@ -29,7 +29,7 @@ import torch.nn.functional as F
 import torchvision
 from torch import nn
 
-from ..config import ConfigError
+from ..training.config import ConfigError
 from ..geometry import rot6d_to_matrix
 from ..hand import HandModel
 from .ik import IKNet

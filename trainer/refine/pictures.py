@@ -5,7 +5,7 @@ The samples shown: the largest gains (unstable before, stable after, the largest
 kept as it was (the search found nothing better than the input) and one still unstable (the largest SD
 after). Each tile is the configuration as given (hand in skin, object in blue) with the object's pose
 after the profile's 0.2 s run drawn over it, ghosted: a stable grasp shows one object, an unstable one two.
-Every run is re-played in-process (trainer/render_sim.py), so the picture shows what was simulated.
+Every run is re-played in-process (trainer/pictures/render_sim.py), so the picture shows what was simulated.
 """
 
 from __future__ import annotations
@@ -36,8 +36,8 @@ def chosen_samples(report: dict, n_gains: int = 3) -> list[tuple[int, str]]:
 
 def _tile(renderer, hand_verts, faces, parts, obj, rot, trans, profile: str, size: int) -> tuple[np.ndarray, float]:
     """One configuration from the camera, the object after the run drawn over it; and the run's SD (m)."""
-    from ..render import MeshSpec
-    from ..render_sim import GHOST, OBJECT, SKIN, _views, simulate_frames
+    from ..pictures.render import MeshSpec
+    from ..pictures.render_sim import GHOST, OBJECT, SKIN, _views, simulate_frames
 
     frames, sd = simulate_frames(hand_verts, faces, parts, obj.verts, obj.faces, rot, trans, profile)
     (r0, t0), (r1, t1) = frames[0], frames[-1]
@@ -57,7 +57,7 @@ def refinement_sheet(before: dict, after: dict, report: dict, table, path, profi
     picture with ``profile``. None when there is nothing to show."""
     from PIL import Image, ImageDraw
 
-    from ..render import MeshRenderer
+    from ..pictures.render import MeshRenderer
 
     rows = chosen_samples(report, n_gains)
     if not rows:

@@ -1,7 +1,7 @@
 """Refinement under every front door: :func:`refine_rows` is the one refinement (the search of
 :mod:`trainer.refine.search`, DeepSim's descent of :mod:`trainer.refine.descent`, or both);
 :func:`refine` calls it with tensors, :func:`refine_predictions` with a PREDICTIONS file
-(trainer/predictions.py) and returns a :class:`RefineResult`, the refined file, its per-sample report and
+(trainer/evaluation/predictions.py) and returns a :class:`RefineResult`, the refined file, its per-sample report and
 the summary; :func:`save_refined` writes what ``trainer refine`` writes."""
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from .search import Rows, Screen, _rotvec, needs_rest_pose, search
 
 
 def rows_of(pred: dict, table, articulation=None, pivot: np.ndarray | None = None, ids: np.ndarray | None = None) -> Rows:
-    """The rows of a checked PREDICTIONS dict (trainer/predictions.py), ``table`` its ObjectTable;
+    """The rows of a checked PREDICTIONS dict (trainer/evaluation/predictions.py), ``table`` its ObjectTable;
     ``pivot`` (N, 3) the hand's root where the file has no joints (default: the vertices' mean); ``ids``
     (N,) the rows' ids in the whole set where these are a shard of it (their generators' seeds)."""
     rows = Rows.of(pred["hand_verts"], pred.get("joints3d"), pred["obj_rot"], pred["obj_trans"],
@@ -273,18 +273,18 @@ def refine_predictions(pred: dict, labels, table, opts: SearchOptions | None = N
     """The refined predictions, per-sample report and summary of a checked PREDICTIONS dict, searched
     through ``labels``: a :class:`~trainer.labels.service.LabelService`, a SimPool or a CachedLabeller around
     one; None at a budget of 0 (DeepSim's descent alone, nothing simulated). ``table``: the predictions'
-    ObjectTable (:func:`trainer.predictions.object_table`). ``surrogate``: a DeepSim surrogate that screens
+    ObjectTable (:func:`trainer.evaluation.predictions.object_table`). ``surrogate``: a DeepSim surrogate that screens
     the candidates (``"default"``, a checkpoint file, or a loaded :class:`~trainer.deepsim.surrogates.Surrogate`);
     None searches without one. ``hand``: the hand model finger moves go through (default:
     :func:`hand_for_fingers`). A file without ``hand_rest_verts`` gets one
-    (:func:`trainer.predictions.with_rest_pose`). The refined dict is the input's with ``hand_verts``,
+    (:func:`trainer.evaluation.predictions.with_rest_pose`). The refined dict is the input's with ``hand_verts``,
     ``joints3d``, ``obj_rot``, ``obj_trans`` (and, where the file has them, ``hand_pose`` and ``hand_trans``)
     replaced: a PREDICTIONS file of its own. ``row_ids``: where ``pred`` is a shard of a larger set, each row's
     index in that set; a row's answer is then the one it gets in the whole set (its candidates come from
     its own generator). ``rest``: (the rest pose, where it came from) when the caller derived it
-    (:func:`trainer.predictions.with_rest_pose`), as ``trainer refine`` does for the whole file before it
+    (:func:`trainer.evaluation.predictions.with_rest_pose`), as ``trainer refine`` does for the whole file before it
     cuts a shard, so that a shard's rest pose is the whole file's."""
-    from ..predictions import known_hand, topology as predictions_topology, with_rest_pose
+    from ..evaluation.predictions import known_hand, topology as predictions_topology, with_rest_pose
 
     opts = opts or SearchOptions()
     labels = getattr(labels, "labeller", labels)  # a LabelService: its pool behind its label cache
@@ -345,7 +345,7 @@ def refine(hand_verts, obj_rot, obj_trans, objects, *, hand, obj_index=None, joi
 
     - ``hand_verts`` (N, V, 3), ``obj_rot`` (N, 3, 3), ``obj_trans`` (N, 3), optional ``joints`` (N, 21, 3):
       camera frame (gravity +y), metres, x = R x_obj + t.
-    - ``objects``: an ObjectTable (trainer.batches) or a list of object names (trainer/objects); ``obj_index``
+    - ``objects``: an ObjectTable (trainer.training.batches) or a list of object names (trainer/objects); ``obj_index``
       (N,) into it (default: all the first).
     - ``hand``: the hand model of these meshes (trainer.hand: the procedural hand, MANO, any HandModel; finger
       moves go through it) or a ``protocol.HandTopology`` (faces, parts, a rest pose).
@@ -359,7 +359,7 @@ def refine(hand_verts, obj_rot, obj_trans, objects, *, hand, obj_index=None, joi
 
     from protocol import HandTopology
 
-    from ..batches import ObjectTable
+    from ..training.batches import ObjectTable
 
     table = objects if isinstance(objects, ObjectTable) else ObjectTable(list(objects))
     labels = getattr(labels, "labeller", labels)  # a LabelService: its pool behind its label cache

@@ -49,7 +49,7 @@ def hand_mesh(hand, pose: str, seed: int) -> np.ndarray:
 
 def object_grid(names: list[str], spacing_m: float = 0.03) -> list[MeshSpec]:
     """Objects standing on their base in rows; the camera looks along +y, so the tallest go to the back."""
-    from .objects import load_object
+    from ..objects import load_object
 
     objs = sorted((load_object(n) for n in names), key=lambda o: o.extents_m[2])
     cols = int(np.ceil(np.sqrt(len(objs) * 1.5)))
@@ -72,7 +72,7 @@ def show(hand_kind: str | None, pose: str, objects: list[str], out: str, width: 
 
     world: list[MeshSpec] = []
     if hand_kind:
-        from .hand import load_hand
+        from ..hand import load_hand
 
         hand = load_hand(hand_kind, mano_dir)
         world.append(MeshSpec(hand_mesh(hand, pose, seed), hand.faces.numpy(), SKIN))

@@ -1,6 +1,6 @@
 """Training batches by step, decoded ahead by worker processes and copied to the training device.
 
-A batch is a pure function of (seed, step) (:class:`trainer.batches.Batcher`), so worker processes can
+A batch is a pure function of (seed, step) (:class:`trainer.training.batches.Batcher`), so worker processes can
 decode the coming steps' images while the trainer works and still give exactly the batches the
 training process would have made: :class:`StepBatches` is a torch ``Dataset`` indexed by step, read
 by a ``DataLoader`` (``data.num_workers`` processes, 2 batches ahead each, pinned memory on CUDA)

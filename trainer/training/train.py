@@ -1,8 +1,8 @@
 """``trainer train`` as a function: build the run, resume it, attach the simulation pool, run
-:func:`trainer.algorithm.algorithm_1`, checkpoint.
+:func:`trainer.training.algorithm.algorithm_1`, checkpoint.
 
-The training loop itself is in :mod:`trainer.algorithm`; how a run is built, in :mod:`trainer.factory`;
-where its rows go, in :mod:`trainer.logs`. Here: the checkpoint (``OUT/checkpoint.pt``, written
+The training loop itself is in :mod:`trainer.training.algorithm`; how a run is built, in :mod:`trainer.training.factory`;
+where its rows go, in :mod:`trainer.training.logs`. Here: the checkpoint (``OUT/checkpoint.pt``, written
 atomically, with the resolved configuration beside it as ``OUT/config.yaml``) and the order of things.
 """
 
@@ -22,7 +22,7 @@ from .device import device_name
 from .factory import Run, attach_labels, build_run, load_ik_weights, open_pool, read_checkpoint
 from .logs import MetricsPublisher, RunLog
 
-log = logging.getLogger("trainer.train")
+log = logging.getLogger("trainer.training.train")
 
 CHECKPOINT = "checkpoint.pt"
 CONFIG_FILE = "config.yaml"
@@ -132,7 +132,7 @@ def train(cfg: TrainConfig, resume: bool = True, log_fn=None, until: int | None 
             rows.close()
         save_checkpoint(run, state)  # at the end, or where we were told to stop (resume continues from here)
         if pool is not None:
-            from .labels.repairs import audit_lines
+            from ..labels.repairs import audit_lines
 
             pool.wait_repairs(None, "before the end of training")
             audit = pool.stats()["audit"]

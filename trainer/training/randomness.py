@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .geometry import random_rotations
+from ..geometry import random_rotations
 
 
 def perturb(rot: torch.Tensor, trans: torch.Tensor, std_m: float, max_deg: float, gen: torch.Generator):
@@ -17,7 +17,7 @@ def perturb(rot: torch.Tensor, trans: torch.Tensor, std_m: float, max_deg: float
     if max_deg >= 180:
         r = random_rotations(b, gen)
     else:
-        from .hand.lbs import axis_angle_to_matrix
+        from ..hand.lbs import axis_angle_to_matrix
 
         axis = torch.nn.functional.normalize(torch.randn(b, 3, generator=gen), dim=1)
         r = axis_angle_to_matrix(axis * torch.rand(b, 1, generator=gen) * np.deg2rad(max_deg))

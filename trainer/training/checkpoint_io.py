@@ -19,7 +19,7 @@ import torch
 
 from .config import ConfigError
 
-log = logging.getLogger("trainer.checkpoint_io")
+log = logging.getLogger("trainer.training.checkpoint_io")
 
 UNSAFE_ENV = "DEEPSIMHO_UNSAFE_CHECKPOINTS"
 

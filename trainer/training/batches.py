@@ -13,10 +13,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .data.crop import training_arrays
-from .data.sample import HandObjectSample
-from .geometry import ObjectGeometry, SDFGrid
-from .objects import ObjectModel, load_object
+from ..data.crop import training_arrays
+from ..data.sample import HandObjectSample
+from ..geometry import ObjectGeometry, SDFGrid
+from ..objects import ObjectModel, load_object
 
 
 class ObjectTable:

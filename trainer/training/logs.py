@@ -18,7 +18,7 @@ import logging
 import math
 from pathlib import Path
 
-log = logging.getLogger("trainer.logs")
+log = logging.getLogger("trainer.training.logs")
 
 CONSOLE_KEYS = ("loss", "hand", "o2", "rot", "uvd", "deepsim_loss", "deepsim_ae_mm", "deepsim_ae_pred_mm",
                 "sim_sd_pred_cm", "mask_fraction", "stability_gated", "stab_grad_norm", "contact_lost")
@@ -34,7 +34,7 @@ def format_row(row: dict) -> str:
 
 
 def shortfall(row: dict) -> str:
-    """What the simulation lacks, from a row's feed figures (:meth:`trainer.algorithm.TrainState.feed`)."""
+    """What the simulation lacks, from a row's feed figures (:meth:`trainer.training.algorithm.TrainState.feed`)."""
     need = math.ceil(row["workers_needed"])
     has = row.get("workers")
     more = f", {need - has} more than the {has} there are" if has is not None and need > has else ""

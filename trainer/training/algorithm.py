@@ -37,12 +37,12 @@ from .device import autocast
 from .factory import Run
 from .randomness import perturb, step_generator  # noqa: F401  (the trainer's names for them)
 from .losses import accuracy_loss, accuracy_terms
-from .models.base import BaseOutput
-from .deepsim import stability
-from .deepsim.models import SD_CLAMP_M, SimTargets, object_sdf_at
-from .deepsim.stability import stability_mask
-from .labels.jobs import jobs_of
-from .labels.repairs import collect
+from ..models.base import BaseOutput
+from ..deepsim import stability
+from ..deepsim.models import SD_CLAMP_M, SimTargets, object_sdf_at
+from ..deepsim.stability import stability_mask
+from ..labels.jobs import jobs_of
+from ..labels.repairs import collect
 
 BASE, WARMUP, JOINT = "base", "warmup", "joint"
 GROUPS = ("pred", "perturbed", "gt")  # the three label groups of a batch, in this order

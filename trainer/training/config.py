@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-from .labels.audit import DEFAULT_FRACTION as DEFAULT_AUDIT_FRACTION
+from ..labels.audit import DEFAULT_FRACTION as DEFAULT_AUDIT_FRACTION
 
 
 class ConfigError(ValueError):

@@ -2,7 +2,7 @@
 optimisers, a label source and a simulation pool. ``trainer train``, ``trainer evaluate``, the demo and
 the benchmarks all build through here, so they cannot disagree about how a run is made.
 
-- :func:`build_run` -> :class:`Run`: everything :mod:`trainer.algorithm` trains, from a configuration.
+- :func:`build_run` -> :class:`Run`: everything :mod:`trainer.training.algorithm` trains, from a configuration.
 - :func:`open_pool` and :func:`attach_labels`: the simulation pool from ``[pool]``, and the run's assets
   registered with it behind the label cache.
 - :func:`load_trained`: the networks of a checkpoint, for evaluation and analysis.
@@ -26,13 +26,13 @@ from protocol import SimProfile, get_profile
 from .batches import Batch, Batcher, ObjectTable
 from .checkpoint_io import load_checkpoint_file
 from .config import REAL_DATA_KINDS, ConfigError, PoolSection, TrainConfig, checkpoint_config
-from .data import open_dataset
+from ..data import open_dataset
 from .loader import BatchStream
-from .models.base import BaseNet
-from .deepsim import nearfield as surrogate
-from .deepsim.models import DeepSimBase, DeepSimFeatures, ObjectGeometry, ReplayBuffer
+from ..models.base import BaseNet
+from ..deepsim import nearfield as surrogate
+from ..deepsim.models import DeepSimBase, DeepSimFeatures, ObjectGeometry, ReplayBuffer
 
-log = logging.getLogger("trainer.factory")
+log = logging.getLogger("trainer.training.factory")
 
 
 def load_samples(cfg: TrainConfig, split: str, limit: int | None = None) -> list:
@@ -43,7 +43,7 @@ def load_samples(cfg: TrainConfig, split: str, limit: int | None = None) -> list
 
 
 def load_hand_model(cfg: TrainConfig):
-    from .hand import load_hand
+    from ..hand import load_hand
 
     return load_hand(cfg.model.hand, cfg.data.mano_dir)
 
@@ -196,7 +196,7 @@ def build_run(cfg: TrainConfig) -> Run:
 def open_pool(pool: PoolSection, **options):
     """A SimPool from the ``[pool]`` section (local workers, or a router to connect to); ``options``
     override further ``PoolOptions`` fields."""
-    from .labels.pool import PoolOptions, SimPool
+    from ..labels.pool import PoolOptions, SimPool
 
     return SimPool(PoolOptions(namespace=pool.namespace, connect=list(pool.connect), zenoh_config=pool.zenoh_config,
                                local_workers=0 if pool.connect else pool.local_workers,
@@ -206,7 +206,7 @@ def open_pool(pool: PoolSection, **options):
 def attach_labels(pool, topology, table: ObjectTable, label_cache: str | None):
     """Serve the hand topology and the table's objects through ``pool`` and return a label source that
     answers repeated configurations from the label cache (``label_cache``: a SQLite path, or None)."""
-    from .labels.cache import CachedLabeller, LabelCache
+    from ..labels.cache import CachedLabeller, LabelCache
 
     labels = CachedLabeller(pool, LabelCache(label_cache) if label_cache else None)
     labels.add_assets(topology, *table.assets())
@@ -219,7 +219,7 @@ def load_ik_weights(run: Run, say=log.info) -> None:
     depends on nothing else, and pretraining costs minutes on a CPU."""
     from simworker.decompose import default_cache_dir
 
-    from .models.ik import pretrain_ik
+    from ..models.ik import pretrain_ik
 
     ik, steps = run.net.ik, run.cfg.model.ik_steps
     shapes = ",".join(f"{k}:{tuple(v.shape)}" for k, v in ik.state_dict().items())
@@ -280,5 +280,5 @@ def load_trained(path: str | Path, device: str | torch.device = "cpu") -> Traine
 def read_checkpoint(path: str | Path) -> dict:
     """A checkpoint's contents on the CPU (tensors saved on any device are mapped there), read with
     ``weights_only=True``: a file that needs more raises an UnsafeCheckpointError (a ConfigError) naming
-    it, unless DEEPSIMHO_UNSAFE_CHECKPOINTS=1 allows it (:mod:`trainer.checkpoint_io`)."""
+    it, unless DEEPSIMHO_UNSAFE_CHECKPOINTS=1 allows it (:mod:`trainer.training.checkpoint_io`)."""
     return load_checkpoint_file(path, map_location="cpu")

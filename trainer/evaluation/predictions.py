@@ -131,7 +131,7 @@ def load_predictions(path: str | Path) -> dict[str, np.ndarray]:
 def check_objects(pred: dict[str, np.ndarray], where: str = "predictions") -> None:
     """PredictionsError naming the first row whose ``obj_name`` is not a YCB object of the catalog
     (trainer/objects/ids.py)."""
-    from .objects.ids import resolve_name
+    from ..objects.ids import resolve_name
 
     for name in sorted(set(pred["obj_name"])):
         try:
@@ -142,10 +142,10 @@ def check_objects(pred: dict[str, np.ndarray], where: str = "predictions") -> No
 
 
 def object_table(pred: dict[str, np.ndarray], ycb_root: str | None, where: str = "predictions"):
-    """The predictions' objects as an :class:`~trainer.batches.ObjectTable` (the real models under
+    """The predictions' objects as an :class:`~trainer.training.batches.ObjectTable` (the real models under
     ``ycb_root``, else the procedural ones), after :func:`check_objects`; a missing model file is a
     PredictionsError naming it."""
-    from .batches import ObjectTable
+    from ..training.batches import ObjectTable
 
     check_objects(pred, where)
     try:
@@ -168,7 +168,7 @@ def known_hand(pred: dict, mano_dir=None):
     """The hand model of the file's mesh when the project knows it, else None: the procedural hand when
     its faces and parts are the file's; MANO (from ``mano_dir``) when the file names it (``hand_model``)
     or when ``mano_dir`` is given and MANO's faces and parts are the file's."""
-    from .hand import load_hand
+    from ..hand import load_hand
 
     name = str(pred["hand_model"]) if "hand_model" in pred else None
     same = lambda h: (h.n_verts == len(pred["hand_parts"]) and np.array_equal(h.faces.numpy(), pred["hand_faces"])  # noqa: E731
@@ -212,8 +212,8 @@ def data_kind(pred: dict) -> str | None:
 def is_real_data(kind: str | None, obj_names) -> bool:
     """Whether predictions are of a real data set (its objects the YCB models): by the data set kind
     where known, else by the objects, real when every one is a YCB object of the catalog."""
-    from .config import REAL_DATA_KINDS
-    from .objects.ids import resolve_name
+    from ..training.config import REAL_DATA_KINDS
+    from ..objects.ids import resolve_name
 
     if kind is not None:
         return str(kind) in REAL_DATA_KINDS

@@ -32,7 +32,7 @@ import torch
 
 from protocol import DEFAULT_PROFILE_NAME, HandTopology, SimProfile, get_profile
 
-from .batches import ObjectTable, make_batch
+from ..training.batches import ObjectTable, make_batch
 from .predictions import check_predictions, load_predictions, object_table
 from .predictions import topology as predictions_topology
 
@@ -82,7 +82,7 @@ def predict(net, samples, table: ObjectTable, image_size: int, batch_size: int =
 
 def simulate(labeller, pred: dict, topology: HandTopology, table: ObjectTable, profile: SimProfile):
     """The simulator's results for every prediction, in order (``labeller``: a pool or a CachedLabeller)."""
-    from .labels.jobs import jobs_of
+    from ..labels.jobs import jobs_of
 
     n = len(pred["obj_name"])
     jobs = jobs_of([f"eval-{i}" for i in range(n)], pred["hand_verts"], topology,
@@ -93,7 +93,7 @@ def simulate(labeller, pred: dict, topology: HandTopology, table: ObjectTable, p
             f.add_done_callback(lambda _: bar.update(1))
         results = [f.result() for f in futures]
     # the audit's repairs before anything is scored: corrected rows, a quarantined worker's simulated again
-    from .labels.repairs import settle_rows
+    from ..labels.repairs import settle_rows
 
     return settle_rows(labeller, jobs, results, None).results
 
@@ -136,7 +136,7 @@ def deepsim_error(deepsim, features, table: ObjectTable, pred: dict, results) ->
     """AE in mm on the predictions, or None without DeepSim (``features``: a DeepSimFeatures)."""
     if deepsim is None:
         return None
-    from .deepsim.models import approximation_error_m
+    from ..deepsim.models import approximation_error_m
 
     ok = np.array([r.status == "ok" for r in results])
     if not ok.any():
@@ -175,7 +175,7 @@ def evaluate_checkpoint(checkpoint, pool, data: str | None = None, split: str | 
     (default: its configuration's test split), simulated through ``pool``. Objects: the real models under
     ``ycb_root`` (default: the configuration's ``data.ycb_root``), the procedural ones without one or with
     ``procedural_objects``."""
-    from .factory import TrainedNets, load_samples, load_trained, object_table
+    from ..training.factory import TrainedNets, load_samples, load_trained, object_table
 
     tr = checkpoint if isinstance(checkpoint, TrainedNets) else load_trained(checkpoint)
     cfg = tr.cfg
