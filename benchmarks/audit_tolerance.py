@@ -52,7 +52,8 @@ def make_jobs(path: Path, num: int, seed: int, profile_name: str) -> None:
     from protocol import SimJob, get_profile, packb
     from trainer.data.synth import DEFAULT_OBJECTS, SynthGenerator
     from trainer.hand import load_hand
-    from trainer.labels.configs import Config, GraspSet
+    from trainer.data.grasp_sets import GraspSet
+    from trainer.labels.configs import Config
     from trainer.deepsim.noise import Noise
 
     hand = load_hand("procedural")

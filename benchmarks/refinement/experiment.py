@@ -18,7 +18,8 @@ from protocol import STATUS_OK, SimProfile
 from trainer.training.batches import ObjectTable
 from trainer.training.checkpoint_io import load_checkpoint_file
 from trainer.deepsim.models import SD_CLAMP_M, DeepSimFeatures, approximation_error_m
-from trainer.labels.configs import Config, GraspSet, make_grasps, simulate_configs
+from trainer.data.grasp_sets import GraspSet, make_grasps
+from trainer.labels.configs import Config, simulate_configs
 from trainer.deepsim.noise import Noise, calibrate, errors_cm
 from benchmarks.refinement.refiner import RefineConfig, RefineRun, build_refine_run, joint, posed, refine, warm_up
 

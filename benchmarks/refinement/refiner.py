@@ -38,7 +38,8 @@ from trainer.training.losses import mean_distance, symmetric_corner_error
 from trainer.deepsim import nearfield as surrogate
 from trainer.deepsim.models import DeepSimFeatures, ReplayBuffer
 from trainer.labels.jobs import jobs_of
-from trainer.labels.configs import Config, GraspSet, simulate_configs
+from trainer.data.grasp_sets import GraspSet
+from trainer.labels.configs import Config, simulate_configs
 from trainer.deepsim.noise import Noise
 
 
