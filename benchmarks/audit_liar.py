@@ -1,6 +1,7 @@
 """One lying worker among three, tried from outside as a user would: does any wrong label leave the service?
 
-    python benchmarks/audit_liar.py [--rows 720] [--audit-fraction 0.3] [--runs 4] [--out out/audit_liar]
+    python benchmarks/audit_liar.py [--rows 720] [--audit-fraction 0.3] [--runs 4] [--wrong-rate 1]
+        [--out out/audit_liar]
 
 A router (``simworker router``), two honest ``simworker serve`` workers and one that runs the real service
 but answers every ok job on the other stable side (tests/wrong_worker.py --invert), real processes on
@@ -79,7 +80,8 @@ def one_run(k: int, args, work: Path) -> dict:
         with SimPool(PoolOptions(namespace=ns, connect=[ep], audit_fraction=0.0)) as probe:
             probe.wait_for_workers(2, 120)
             honest = set(probe.workers)
-            procs.append(WorkerProcess(ep, ns, work, program=LIAR))
+            procs.append(WorkerProcess(ep, ns, work, program=LIAR + (("--rate", str(args.wrong_rate))
+                                                                     if args.wrong_rate < 1 else ())))
             probe.wait_for_workers(3, 120)
             (liar,) = set(probe.workers) - honest
         session = open_session("client", [ep], ())
@@ -146,6 +148,8 @@ def main(argv=None) -> int:
     ap.add_argument("--rows", type=int, default=720)
     ap.add_argument("--audit-fraction", type=float, default=0.3)
     ap.add_argument("--runs", type=int, default=4)
+    ap.add_argument("--wrong-rate", type=float, default=1.0,
+                    help="the share of the liar's answers that are wrong, at random (1: every one)")
     ap.add_argument("--out", type=Path, default=Path("out/audit_liar"))
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -164,9 +168,10 @@ def main(argv=None) -> int:
                   f"{r['second_client']['same_side_pct']:.1f}% with {r['second_client']['liar_jobs_in_it']} jobs to the "
                   f"liar | at the default {100 * DEFAULT_FRACTION:g}%: {r['default_fraction']['same_side_pct']:.1f}%",
                   flush=True)
-    (args.out / "audit_liar.json").write_text(json.dumps({"rows": args.rows, "audit_fraction": args.audit_fraction,
-                                                          "runs": runs}, indent=1))
-    print(f"wrote {args.out / 'audit_liar.json'}")
+    name = "audit_liar.json" if args.wrong_rate >= 1 else f"audit_liar-rate{args.wrong_rate:g}.json"
+    (args.out / name).write_text(json.dumps({"rows": args.rows, "audit_fraction": args.audit_fraction,
+                                             "wrong_rate": args.wrong_rate, "runs": runs}, indent=1))
+    print(f"wrote {args.out / name}")
     return 0
 
 

@@ -43,24 +43,65 @@ def test_two_answers_agree_only_on_status_side_and_sd_within_the_tolerance():
     assert disagreement(result(np.nan), result(0.002), tol, rel) is not None  # NaN never agrees
 
 
-def test_the_book_quarantines_after_the_stated_charges_in_its_window_and_keeps_the_unaudited_labels():
+def test_the_book_quarantines_after_the_stated_charges_in_its_window_and_keeps_every_label():
     book = AuditBook(0.5, window=4, quarantine_after=2, history=3, seed=0)
     for seq in range(5):
         book.record_label("w", seq, f"job{seq}")
     w = book.workers["w"]
     assert w.history_dropped == 2 and [s for s, _ in w.history] == [2, 3, 4]  # at most 3 kept
     book.passed("w", 3)
-    assert [s for s, _ in w.history] == [4]  # labels up to the passed audit are trusted
+    assert [s for s, _ in w.history] == [2, 3, 4]  # a passed audit clears nothing: a worker wrong now and then passes most
     assert not book.charge("w")
     for _ in range(3):
         book.passed("w", 3)  # 1 charge in the last 4: no
-    assert not book.charge("w")  # the first charge left the window: still 1 of 4
+    assert not book.charge("w")  # the first charge left the window: still 1 of 4 (and evidence 6.7 < 11.5)
     assert book.charge("w")  # 2 of the last 4
-    assert book.quarantine("w") == ["job4"] and w.quarantined and w.quarantined_after == 7
+    assert book.quarantine("w") == ["job2", "job3", "job4"] and w.quarantined and w.quarantined_after == 7
     # a fair share is sampled, from the seed
     half, never = AuditBook(0.5, seed=1), AuditBook(0.0)
     assert 400 < sum(half.sample() for _ in range(1000)) < 600
     assert not any(never.sample() for _ in range(100))
+
+
+def test_the_sequential_rule_quarantines_a_worker_wrong_now_and_then_and_no_honest_one():
+    """Charges against a worker's audits, drawn at random: wrong on a tenth of them, it is quarantined within
+    60 audits in most runs (P(at least 4 charges) = 0.87); wrong on every one, at its fourth; honest (charged
+    at the tolerance study's bound, one in 1,000), never in 20 runs of 5,000 audits; two charges among many
+    passes are not enough."""
+    import random
+
+    from trainer.labels.audit import EVIDENCE_THRESHOLD
+
+    def run(rate, audits, seed, window=10, after=3):
+        book, rng = AuditBook(0.01, window=window, quarantine_after=after, seed=seed), random.Random(seed)
+        for k in range(audits):
+            if rng.random() < rate:
+                if book.charge("w"):
+                    return k + 1
+            else:
+                book.passed("w", k)
+        return None
+
+    tenth = [run(0.1, 60, seed, window=1000, after=1000) for seed in range(200)]  # the sequential rule alone
+    assert sum(t is not None for t in tenth) >= 160
+    assert run(1.0, 10, 0, window=1000, after=1000) == 4
+    assert all(run(0.001, 5000, seed, window=1000, after=1000) is None for seed in range(20))
+    book = AuditBook(0.01, seed=0)
+    book.charge("w")
+    for k in range(100):
+        book.passed("w", k)
+    assert not book.charge("w") and not book.charge("w") and book.workers["w"].evidence < EVIDENCE_THRESHOLD
+
+
+def test_a_workers_first_labels_are_all_audited_and_again_after_a_charge():
+    book = AuditBook(0.0001, probation=30, seed=0)
+    sampled = []
+    for seq in range(100):
+        book.record_label("w", seq, f"job{seq}")
+        sampled.append(book.sample("w"))
+        if seq == 59:
+            book.charge("w")  # a failed audit: its record starts again
+    assert all(sampled[:30]) and not any(sampled[30:60]) and all(sampled[60:90]) and not any(sampled[90:])
 
 
 @pytest.mark.parametrize("bad", [dict(fraction=1.5), dict(fraction=-0.1), dict(fraction=0.1, quarantine_after=11),
@@ -213,7 +254,11 @@ def test_an_honest_pool_raises_no_alarm_over_2000_jobs(pool_and_workers, tmp_pat
     assert pool.drain_audit(120)
     audit = pool.stats()["audit"]
     assert audit["disagreed"] == 0 and audit["quarantined"] == [] and audit["unresolved"] == 0
-    assert 150 <= audit["audited"] <= 250 and audit["skipped"] == 0
+    # each worker's first MESH_PROBATION labels (3 workers, 90), then a tenth of the other 1,910 (191)
+    from trainer.labels.audit import MESH_PROBATION
+
+    expected = 3 * MESH_PROBATION + 0.1 * (2000 - 3 * MESH_PROBATION)
+    assert expected - 60 <= audit["audited"] <= expected + 60 and audit["skipped"] == 0
     assert audit["same_side_fraction"] == 1.0 and audit["dsd_p95_m"] < 1e-6
     assert audit["cost_pct"] == pytest.approx(100 * audit["audited"] / 2000, abs=0.01)
     per_worker = collections.Counter({w: d["audited"] for w, d in audit["workers"].items()})

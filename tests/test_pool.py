@@ -83,7 +83,9 @@ def test_killed_worker_loses_no_job_and_duplicates_none(endpoint, namespace, wor
 def test_stopped_worker_is_routed_around_within_the_timeout(endpoint, namespace, workers):
     batch = cube_workload(120, seed=1)
     timeout_s = 2.0
-    with make_pool(endpoint, namespace, query_timeout_s=timeout_s, suspend_s=60.0) as pool:
+    # no audit: with two workers an audit of the healthy one's label can only run on the hung one, and the
+    # pool's close would wait out its 60 s suspension for it (the routing is what this test is about)
+    with make_pool(endpoint, namespace, query_timeout_s=timeout_s, suspend_s=60.0, audit_fraction=0.0) as pool:
         pool.add_assets(batch.topology, batch.object)
         hung = workers(endpoint, namespace)
         workers(endpoint, namespace)

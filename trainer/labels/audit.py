@@ -6,10 +6,14 @@ status and, when ok, the same stable side and SDs within the tolerance: ``sd_tol
 ``sd_rel_tolerance`` of the larger SD, whichever is larger. When they disagree a third
 worker referees: the answer it agrees with stands and the other worker is charged with a disagreement;
 when it agrees with both or neither, or when there is no third worker, nobody is charged
-(``unresolved``). A worker charged ``quarantine_after`` times within its last ``window`` audits is
-quarantined: the pool sends it no more jobs, drops its answers still in flight, and simulates again
-elsewhere every label it returned since its last passed audit (the book keeps up to ``history`` of them
-per worker); the new answers go to the pool's relabel listeners (the label cache replaces its rows).
+(``unresolved``). A worker is quarantined when charged ``quarantine_after`` times within its last
+``window`` audits, or when its charges are more than honest variation explains (a sequential test:
+EVIDENCE_THRESHOLD below), so that one wrong on a tenth of its answers goes as surely as one wrong on
+all. A worker's first labels are all audited (its probation: MESH_PROBATION on a mesh), and again after
+each charge. Quarantined, it gets no more jobs, its answers still in flight are dropped, and every label
+it returned (the book keeps its last ``history``) is simulated again elsewhere: a worker wrong now and then
+passes most audits, so a passed audit clears nothing. The new answers go to the pool's relabel listeners
+(the label cache replaces its rows).
 
 The tolerance: on one CPU, labels are bit-identical; between CPU kinds they differ in the last bits
 (libm and numpy choose their code by the CPU's features) and contact amplifies that, in proportion to
@@ -49,8 +53,26 @@ DEFAULT_WINDOW = 10
 DEFAULT_QUARANTINE_AFTER = 3
 DEFAULT_HISTORY = 5000
 # each worker's first labels to a client are all audited (its probation), whatever the fraction: a worker
-# that lies from the start is quarantined on its first answers, not after 3 / fraction of them
+# that lies from the start is quarantined on its first answers, not after 3 / fraction of them. On a mesh
+# (workers the client did not start) the probation is long enough that a worker wrong on a tenth of its
+# answers shows it (3 disagreements expected in 30; P(at least 2) = 0.82), and it starts again after a
+# charge; a pool of local workers alone keeps the short one (the user's own processes, usually 2: no referee).
 DEFAULT_PROBATION = 3
+MESH_PROBATION = 30
+# The sequential rule (CUSUM of the log-likelihood ratio per audit): an honest worker disagrees beyond the
+# tolerance at a rate of at most HONEST_RATE (the tolerance study: no disagreement in 3,200 pairs of CPU-like
+# variants and one-ulp moves, docs/operations.md, whose 95% bound is 3 / 3,200), a faulty one at FAULTY_RATE
+# or more (a worker wrong on 3% of its answers). Each charge adds log(FAULTY/HONEST) = 3.4, each passed audit
+# log((1 - FAULTY) / (1 - HONEST)) = -0.03, never below 0; at EVIDENCE_THRESHOLD = log(10^5) = 11.5 the
+# worker is quarantined: 4 charges close together (within about 70 audits). A worker wrong on every answer
+# goes at its 4th, one wrong on a tenth within its first 60 audits in about 9 runs of 10 (the probation
+# restarts at each charge, so it stays audited); one honest but at the bound would go once in about 10^5
+# audits (the average run length of this CUSUM under the honest rate), an honest one as measured, never.
+HONEST_RATE = 1e-3
+FAULTY_RATE = 0.03
+EVIDENCE_THRESHOLD = math.log(1e5)
+CHARGE_EVIDENCE = math.log(FAULTY_RATE / HONEST_RATE)
+PASS_EVIDENCE = math.log((1 - FAULTY_RATE) / (1 - HONEST_RATE))
 
 
 def disagreement(a: SimResult, b: SimResult, sd_tolerance_m: float = DEFAULT_SD_TOLERANCE_M,
@@ -89,6 +111,8 @@ class WorkerAudit:
     unresolved: int = 0
     quarantined: bool = False
     quarantined_after: int = 0  # its audits when it was quarantined
+    evidence: float = 0.0  # the sequential rule's statistic (see EVIDENCE_THRESHOLD)
+    probation_from: int = 0  # its probation counts labels returned from this one (after a charge: again)
     history_dropped: int = 0  # labels older than the history kept: they cannot be simulated again
     recent: collections.deque = field(default_factory=collections.deque)  # charged (True) or not, newest last
     history: collections.deque = field(default_factory=collections.deque)
@@ -104,6 +128,7 @@ class WorkerAudit:
         return {"worker_id": self.worker_id, "host": self.host, "pid": self.pid, "cpu_model": self.cpu_model, "backend": self.backend,
                 "simulator": self.simulator, "audited": self.audited, "agreed": self.agreed,
                 "disagreements": self.disagreements, "unresolved": self.unresolved, "quarantined": self.quarantined,
+                "evidence": round(self.evidence, 3),
                 "quarantined_after": self.quarantined_after, "unaudited_labels": len(self.history), "history_dropped": self.history_dropped}
 
 
@@ -172,9 +197,11 @@ class AuditBook:
         drawn with probability ``fraction`` (the audit off, fraction 0: never)."""
         if self.fraction <= 0:
             return False
-        if wid is not None and self.worker(wid).returned <= self.probation:
-            self.counts["probation"] += 1
-            return True
+        if wid is not None:
+            w = self.worker(wid)
+            if w.returned - w.probation_from <= self.probation:
+                self.counts["probation"] += 1
+                return True
         return self._rng.random() < self.fraction
 
     def record_label(self, wid: str, seq: int, job: SimJob) -> None:
@@ -196,13 +223,14 @@ class AuditBook:
         return why
 
     def passed(self, wid: str, upto_seq: int) -> None:
-        """Worker ``wid`` agreed in an audit: its labels up to ``upto_seq`` need not be simulated again."""
+        """Worker ``wid`` agreed in an audit. Its other labels stay in its history: a worker wrong now and
+        then passes most audits, so a passed one proves nothing about the labels around it (``upto_seq``
+        is kept for the callers)."""
         w = self.worker(wid)
         w.audited += 1
         w.agreed += 1
         w.recent.append(False)
-        while w.history and w.history[0][0] <= upto_seq:
-            w.history.popleft()
+        w.evidence = max(0.0, w.evidence + PASS_EVIDENCE)
 
     def unresolved(self, wid: str) -> None:
         w = self.worker(wid)
@@ -211,15 +239,26 @@ class AuditBook:
         w.recent.append(False)
 
     def charge(self, wid: str) -> bool:
-        """A disagreement resolved against ``wid``; whether it must be quarantined now."""
+        """A disagreement resolved against ``wid``; whether it must be quarantined now: ``quarantine_after``
+        charges within its last ``window`` audits, or the sequential rule's evidence over its threshold.
+        The charge starts its probation again (its next labels all audited)."""
         w = self.worker(wid)
         w.audited += 1
         w.disagreements += 1
         w.recent.append(True)
-        return not w.quarantined and w.charged_recently() >= self.quarantine_after
+        w.evidence += CHARGE_EVIDENCE
+        w.probation_from = w.returned
+        return not w.quarantined and (w.charged_recently() >= self.quarantine_after or w.evidence >= EVIDENCE_THRESHOLD)
+
+    def why_quarantined(self, wid: str) -> str:
+        w = self.worker(wid)
+        if w.charged_recently() >= self.quarantine_after:
+            return f"{w.charged_recently()} of its last {len(w.recent)} audits went against it"
+        return (f"{w.disagreements} of its {w.audited} audits went against it, more than honest variation explains "
+                f"(evidence {w.evidence:.1f} >= {EVIDENCE_THRESHOLD:.1f})")
 
     def quarantine(self, wid: str) -> list[SimJob]:
-        """Mark ``wid`` quarantined; the jobs of its labels since its last passed audit (to simulate again)."""
+        """Mark ``wid`` quarantined; the jobs of every label it returned (the last ``history``) to simulate again."""
         w = self.worker(wid)
         w.quarantined = True
         w.quarantined_after = w.audited
@@ -386,8 +425,8 @@ class AuditDesk:
         return out
 
     def quarantine(self, wid: str, adopted: str = "") -> None:
-        """Mark the worker (its WorkerState reads the same book) and queue every label it returned since
-        its last passed audit to be simulated again by another worker. ``adopted``: why, when another
+        """Mark the worker (its WorkerState reads the same book) and queue every label it returned (the last
+        ``audit_history``) to be simulated again by another worker. ``adopted``: why, when another
         client's record quarantines it (this audit's own finding is published by the pool)."""
         book = self.book.worker(wid)
         jobs = self.book.quarantine(wid)
@@ -395,11 +434,11 @@ class AuditDesk:
         for other in [o for o in self.book.workers.values() if login and o.worker_id != wid and not o.quarantined
                       and self.book.login_of(o.worker_id) == login]:  # its login's other workers with it
             self.quarantine(other.worker_id, adopted=f"the same login ({login}) as {wid}")
-        why = adopted or f"{book.charged_recently()} of its last {len(book.recent)} audits went against it"
+        why = adopted or self.book.why_quarantined(wid)
         if not adopted:
             self.new_quarantines.append(wid)
         log.warning("audit: worker %s (host %s, CPU %s, %s) quarantined: %s; "
-                    "%d labels it returned since its last passed audit are simulated again elsewhere%s",
+                    "the %d labels it returned are simulated again elsewhere%s",
                     wid, book.host or "?", book.cpu_model or "?", book.simulator or "?", why, len(jobs),
                     f" ({book.history_dropped} older ones were not kept)" if book.history_dropped else "")
         relabels = {False: [], True: []}

@@ -40,6 +40,7 @@ from .audit import (
     DEFAULT_FRACTION,
     DEFAULT_HISTORY,
     DEFAULT_PROBATION,
+    MESH_PROBATION,
     DEFAULT_QUARANTINE_AFTER,
     DEFAULT_SD_REL_TOLERANCE,
     DEFAULT_SD_TOLERANCE_M,
@@ -96,7 +97,9 @@ class PoolOptions:
     # "Identity"): a quarantine then holds for the login, the worker's restarts included. With one login
     # shared by every worker it would quarantine them all: leave it False there and on a plain mesh.
     audit_logins: bool = False
-    audit_probation: int = DEFAULT_PROBATION  # each worker's first labels audited, whatever the fraction
+    # each worker's first labels audited, whatever the fraction (and again after a charge); None: MESH_PROBATION
+    # on a mesh, DEFAULT_PROBATION for a pool of local workers alone (trainer/labels/audit.py)
+    audit_probation: int | None = None
     # closing waits this long for the audit's jobs still to run (a quarantined worker's labels simulated
     # again, audits and referees in flight), saying so on the log; 0: close at once and drop them
     close_wait_s: float = 120.0
@@ -136,7 +139,9 @@ class SimPool(PoolAudit):
         self.batch_timings: collections.deque[BatchTiming] = collections.deque(maxlen=100_000)
         self.audit = AuditBook(opts.audit_fraction, opts.audit_sd_tolerance_m, opts.audit_sd_rel_tolerance,
                                opts.audit_window, opts.audit_quarantine_after, opts.audit_history, opts.audit_seed,
-                               logins=opts.audit_logins, probation=opts.audit_probation)
+                               logins=opts.audit_logins,
+                               probation=opts.audit_probation if opts.audit_probation is not None else
+                               (DEFAULT_PROBATION if opts.local_workers and not opts.connect else MESH_PROBATION))
         self.desk = AuditDesk(self.audit, self._workers, self.queues, lambda: f"{next(self._seq)}",
                               local_only=bool(opts.local_workers and not opts.connect))
         self.corrections = Corrections()  # the audit's replacement labels, by the caller's job id

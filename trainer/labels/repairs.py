@@ -1,7 +1,7 @@
 """What the audit's repairs mean for the rows a caller already has: corrections, and settling a set of rows.
 
 The audit (:mod:`.audit`) replaces labels after they went out: every label a quarantined worker returned
-since its last passed audit is simulated again elsewhere, and a label a referee found wrong is replaced
+(its last ``audit_history``) is simulated again elsewhere, and a label a referee found wrong is replaced
 by the agreed answer. :class:`Corrections` keeps those new answers by the caller's job id, so that any
 rows still in the caller's hands can be corrected; :func:`settle` (through ``SimPool.settle``) makes a
 list of rows trustworthy before it is written or used: a corrected row takes its correction, a row a
