@@ -131,6 +131,16 @@ def test_the_scale_benchmarks_targets_are_the_searched_answer_only_where_it_was_
     assert not np.array_equal(data["answer_trans"][1], data["noisy_trans"][1])  # the data set itself is untouched
 
 
+def _state_files(folder) -> dict:
+    """Every file a benchmark keeps its work in (not its reports, nor the label cache), with its size and
+    modification time: a resumed run that redoes anything writes one of them again."""
+    from pathlib import Path
+
+    report = (".json", ".md", ".png", ".log")
+    return {str(p.relative_to(folder)): (p.stat().st_size, p.stat().st_mtime_ns) for p in Path(folder).rglob("*")
+            if p.is_file() and not p.name.endswith(report) and ".sqlite" not in p.name}
+
+
 @pytest.mark.timeout(300)
 def test_the_scale_benchmark_runs_end_to_end_quickly(tmp_path, quick_grasps, capsys):
     """The search data set, the distilled refiner and its baseline, the named JSON (benchmarks/refine_scale.py)."""
@@ -147,9 +157,12 @@ def test_the_scale_benchmark_runs_end_to_end_quickly(tmp_path, quick_grasps, cap
     stats = json.loads((tmp_path / "refine_scale_runs.json").read_text())["search_data"]
     assert stats["pairs"] == 24 and stats["lost"] == 0 and stats["SR_after_pct"] >= stats["SR_before_pct"]
     assert stats["sims_per_sample"] == 8
-    # a second run resumes: no chunk searched, no refiner trained again
+    # a second run resumes: no chunk searched, no refiner trained again (no state file written again, whatever
+    # the log says)
+    before = _state_files(tmp_path)
     p = run_benchmark(capsys, "refine_scale", "--quick", "--out", tmp_path)
     assert p.returncode == 0 and "pairs chunk" not in p.stdout and "trained in" not in p.stdout
+    assert before and _state_files(tmp_path) == before
     # Algorithm 1 at scale: its rows merged into the same JSON, each arm at each mark, then resumed
     # the fine-tuned arm first: its labels are the first this process asks for (the assets served by it)
     p = run_benchmark(capsys, "refine_scale", "--quick", "--out", tmp_path, "--stage", "alg1", "--alg1-arms", "tuned",
@@ -167,8 +180,10 @@ def test_the_scale_benchmark_runs_end_to_end_quickly(tmp_path, quick_grasps, cap
     assert tuned["labels"] == 4 * 4 * 3 and tuned["labels_failed"] == 0  # 4 steps of 4, three groups each
     # the other arms simulate nothing
     assert runs["alg1"]["arms"]["Algorithm 1, bank DeepSim frozen (4 steps)"]["seeds"]["0"]["labels"] == 0
+    before = _state_files(tmp_path)
     p = run_benchmark(capsys, "refine_scale", "--quick", "--out", tmp_path, "--stage", "alg1")
     assert p.returncode == 0 and " steps: SR" not in p.stdout
+    assert _state_files(tmp_path) == before
     # and the distillation's report, written again, keeps Algorithm 1's rows
     p = run_benchmark(capsys, "refine_scale", "--quick", "--out", tmp_path)
     assert p.returncode == 0 and set(json.loads((tmp_path / "refine_scale.json").read_text())) == set(merged)

@@ -14,7 +14,10 @@ from scipy.spatial.transform import Rotation
 from trainer.deepsim import bank as bk
 from trainer.data.grasp_sets import grasp_arrays
 from trainer.hand import load_hand
-from trainer.evaluation.predictions import PredictionsError, check_predictions, object_table
+from protocol import get_profile
+from trainer.evaluation.evaluate import simulate
+from trainer.evaluation.predictions import PredictionsError, check_predictions, object_table, topology
+from trainer.labels.jobs import stable_flags
 from trainer.refine.fingers import FINGER_JOINTS, FINGERS, Articulation, fit_articulation, flexion_axes, palm_frame
 from trainer.deepsim.noise import Noise
 from trainer.refine.options import Layout, SearchOptions
@@ -57,6 +60,13 @@ def predictions(hand, tmp_path_factory):
     path = tmp_path_factory.mktemp("fingers") / "pred.npz"
     np.savez(path, **pred)
     return check_predictions(pred), path
+
+
+def _beyond(pose_aa: np.ndarray, hand) -> np.ndarray:
+    """(N, 15, 3) how far each finger joint's axis-angle is outside its limits (0 inside)."""
+    lim = hand.joint_limits.double().numpy()
+    f = pose_aa.reshape(-1, 16, 3)[:, 1:]
+    return np.maximum(lim[..., 0] - f, 0.0) + np.maximum(f - lim[..., 1], 0.0)
 
 
 def _within(pose_aa: np.ndarray, hand) -> bool:
@@ -131,8 +141,12 @@ def test_finger_moves_go_through_the_hand_model_and_keep_the_guarantee(hand, pre
         v = hand(torch.tensor(out["hand_pose"]).float(), torch.tensor(out["hand_betas"]).float(),
                  torch.tensor(out["hand_trans"]).float()).verts.double().numpy()
     assert np.abs(v - out["hand_verts"]).max() < 1e-5
+    # every joint of every moved hand within its limits, or no further out than the input had it
     moved_fingers = rep["fingers_curl_deg"] > 0
-    assert _within(out["hand_pose"][moved_fingers], hand) or not _within(pred["hand_pose"][moved_fingers], hand)
+    assert (_beyond(out["hand_pose"][moved_fingers], hand) <= _beyond(pred["hand_pose"][moved_fingers], hand) + 1e-9).all()
+    # never worse, simulated again from the file: every input stable under the scoring profile still is
+    again = stable_flags(simulate(shared_pool, out, topology(out), table, get_profile(res.summary["options"]["score_profile"])))
+    assert (again | ~rep["stable_before"]).all() and (again == rep["stable_after"]).all()
     # a file with vertices alone: the articulation is fitted, and a zero move is still the input exactly
     bare = {k: v for k, v in pred.items() if k not in ("hand_model", "hand_pose", "hand_betas", "hand_trans")}
     from trainer.refine.fingers import articulation_of
