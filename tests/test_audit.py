@@ -306,6 +306,35 @@ def test_an_audit_goes_to_another_host_when_the_pool_has_one():
     assert not desk.queues.audit and desk.book.counts["skipped"] == 1
 
 
+def test_a_referee_shares_a_build_with_neither_party():
+    """Two workers of one build (host, CPU, simulator) disagree with a third of another: the referee is a
+    fourth worker of a build neither shares, never the first party's twin; with no such worker, any other."""
+    from trainer.labels.audit import AuditCase, AuditDesk
+    from trainer.labels.jobqueue import REFEREE, JobQueues, WorkerState
+
+    def desk_of(*workers):  # (worker id, host, cpu)
+        book = AuditBook(1.0, seed=0)
+        states = {wid: WorkerState(wid, book=book.worker(wid)) for wid, *_ in workers}
+        for wid, host, cpu in workers:
+            book.worker(wid).host, book.worker(wid).cpu_model, book.worker(wid).simulator = host, cpu, "mujoco 4.0.1"
+        ids = iter(range(10**6))
+        return AuditDesk(book, states, JobQueues(PoolOptions(audit_fraction=1.0), states), lambda: f"{next(ids)}")
+
+    job = cube_workload(1).job(0, DEEPSIMHO_V1, "j0")
+    case = AuditCase(job, "bad1", result(0.002), 0, "good", result(0.05), 1)
+    desk = desk_of(("bad1", "h", "X"), ("bad2", "h", "X"), ("good", "g", "Y"), ("other", "o", "Z"))
+    assert desk._queue_check(case, REFEREE, {"bad1", "good"}, False)
+    (ref,) = desk.queues.audit
+    q, w = desk.queues, desk.workers
+    assert ref.role == REFEREE and q.audits_for(w["bad2"], 4) == [] and q.audits_for(w["other"], 4) == [ref]
+    # no worker of a third build: the twin may referee (better than no referee), the parties never
+    desk = desk_of(("bad1", "h", "X"), ("bad2", "h", "X"), ("good", "g", "Y"))
+    assert desk._queue_check(case, REFEREE, {"bad1", "good"}, False)
+    (ref,) = desk.queues.audit
+    assert desk.queues.audits_for(desk.workers["bad2"], 4) == [ref]
+    assert desk.queues.audits_for(desk.workers["bad1"], 4) == [] == desk.queues.audits_for(desk.workers["good"], 4)
+
+
 def test_the_audit_says_when_it_cannot_act_once_per_reason(caplog):
     """Fewer than three workers: no referee; every worker on one host: no audit on another host."""
     from trainer.labels.audit import AuditDesk

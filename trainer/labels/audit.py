@@ -374,10 +374,17 @@ class AuditDesk:
             return False
         host = self.book.worker(case.first).host
         avoid = host if role == AUDIT and host and any(w.host and w.host != host for w in others) else ""
+        # A referee shares a build (host, CPU, simulator) with neither party where the pool has such a
+        # worker: two workers of one bad build must not referee each other.
+        builds = frozenset()
+        if role == REFEREE:
+            parties = {self.workers[x].build for x in exclude if x in self.workers}
+            if all(b[0] for b in parties) and any(w.build not in parties for w in others):
+                builds = frozenset(parties)
         # The second answer needs the label, not a finite-difference gradient (13x the simulations).
         job = dataclasses.replace(case.job, gradient=False) if case.job.gradient else case.job
         self.queues.audit.append(self._internal_job(job, role, gpu, exclude=frozenset(exclude), avoid_host=avoid,
-                                                    case=case))
+                                                    avoid_builds=builds, case=case))
         return True
 
     def _audit_answer(self, worker, j, r: SimResult) -> list[tuple[SimJob, SimResult]]:

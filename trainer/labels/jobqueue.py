@@ -55,6 +55,8 @@ class QueuedJob:
     # AUDIT and REFEREE jobs run only on a worker not in ``exclude`` and, with ``avoid_host``, on another host
     exclude: frozenset = frozenset()
     avoid_host: str = ""
+    # a REFEREE job: the builds (host, CPU, simulator) of the two parties, which its worker shares with neither
+    avoid_builds: frozenset = frozenset()
     case: object = None  # the audit's AuditCase of an AUDIT or REFEREE job
 
     @classmethod
@@ -90,6 +92,12 @@ class WorkerState:
     def host(self) -> str:
         """Its host, from its stats ("" until they arrive)."""
         return self.book.host if self.book is not None else ""
+
+    @property
+    def build(self) -> tuple[str, str, str]:
+        """What it runs on, from its stats: (host, CPU model, simulator); empty strings until they arrive."""
+        b = self.book
+        return (b.host, b.cpu_model, b.simulator) if b is not None else ("", "", "")
 
     @property
     def quarantined(self) -> bool:
@@ -150,7 +158,8 @@ class JobQueues:
         for j in self.audit:
             if len(out) >= limit:
                 break
-            if w.worker_id not in j.exclude and (w.gpu or not j.gpu) and not (j.avoid_host and w.host == j.avoid_host):
+            if w.worker_id not in j.exclude and (w.gpu or not j.gpu) and not (j.avoid_host and w.host == j.avoid_host) \
+                    and w.build not in j.avoid_builds:
                 out.append(j)
         return out
 
