@@ -395,3 +395,28 @@ def test_the_wait_before_writing_says_what_it_waits_for():
     words = desk.describe_work()
     assert words.startswith("3 labels of quarantined workers being simulated again") and "2 audits" in words
     assert "referee" in words
+
+
+def test_a_workers_record_outlives_the_client_in_the_label_cache(tmp_path):
+    """A worker that passed its probation keeps its record in the label cache: a client opened on the file
+    later trusts it at the sampled fraction at once; a charge resets the record, and so the probation."""
+    from trainer.labels.cache import LabelCache
+
+    cache = LabelCache(tmp_path / "labels.sqlite")
+    book = AuditBook(0.0001, probation=30, seed=0)
+    book.record_listeners.append(cache.keep_audit_record)
+    for k in range(30):
+        book.passed("w", k)
+    book.passed("v", 0)
+    again = AuditBook(0.0001, probation=30, seed=0)  # a new client on the same file
+    for r in LabelCache(tmp_path / "labels.sqlite").audit_records():
+        again.adopt_record(r)
+    again.record_label("w", 0, "job")
+    again.record_label("v", 0, "job")
+    assert not again.sample("w") and again.sample("v")  # w's record stands for its probation, v's does not
+    book.charge("w")  # a failed audit: the kept record starts again
+    third = AuditBook(0.0001, probation=30, seed=0)
+    for r in LabelCache(tmp_path / "labels.sqlite").audit_records():
+        third.adopt_record(r)
+    third.record_label("w", 0, "job")
+    assert third.sample("w") and third.workers["w"].evidence > 3.0

@@ -112,6 +112,7 @@ class WorkerAudit:
     quarantined: bool = False
     quarantined_after: int = 0  # its audits when it was quarantined
     evidence: float = 0.0  # the sequential rule's statistic (see EVIDENCE_THRESHOLD)
+    agreed_since_charge: int = 0  # its record: audits passed since its last charge (kept in the label cache)
     probation_from: int = 0  # its probation counts labels returned from this one (after a charge: again)
     history_dropped: int = 0  # labels older than the history kept: they cannot be simulated again
     recent: collections.deque = field(default_factory=collections.deque)  # charged (True) or not, newest last
@@ -176,6 +177,7 @@ class AuditBook:
         self.quarantined_logins: set[str] = set()
         self._rng = random.Random(seed)
         self.workers: dict[str, WorkerAudit] = {}
+        self.record_listeners: list = []  # fn(record) for every change of a worker's record (the label cache's)
         self.counts = collections.Counter()  # audited, agreed, disagreed, refereed, unresolved, skipped, ...
         self.same_side = collections.Counter()  # over pairs of ok answers: same / differs
         self._dsd_m: collections.deque = collections.deque(maxlen=max_pairs)  # |dSD| of every ok pair
@@ -231,6 +233,8 @@ class AuditBook:
         w.agreed += 1
         w.recent.append(False)
         w.evidence = max(0.0, w.evidence + PASS_EVIDENCE)
+        w.agreed_since_charge += 1
+        self._changed(w)
 
     def unresolved(self, wid: str) -> None:
         w = self.worker(wid)
@@ -248,7 +252,33 @@ class AuditBook:
         w.recent.append(True)
         w.evidence += CHARGE_EVIDENCE
         w.probation_from = w.returned
+        w.agreed_since_charge = 0
+        self._changed(w)
         return not w.quarantined and (w.charged_recently() >= self.quarantine_after or w.evidence >= EVIDENCE_THRESHOLD)
+
+    def _changed(self, w: WorkerAudit) -> None:
+        for fn in self.record_listeners:
+            fn(self.record_of(w.worker_id))
+
+    def record_of(self, wid: str) -> dict:
+        """A worker's record, as the label cache keeps it across clients: the audits it passed since its
+        last charge (a record of ``probation`` or more is trusted at the sampled fraction) and its evidence."""
+        w = self.worker(wid)
+        return {"worker_id": wid, "agreed_since_charge": w.agreed_since_charge, "evidence": round(w.evidence, 6),
+                "audited": w.audited, "disagreements": w.disagreements}
+
+    def adopt_record(self, record: dict) -> None:
+        """A record kept by an earlier client: the worker's probation is done when it had passed
+        ``probation`` audits since its last charge, and its evidence carries over."""
+        try:
+            wid, agreed, evidence = str(record["worker_id"]), int(record["agreed_since_charge"]), float(record["evidence"])
+        except (KeyError, TypeError, ValueError):
+            return
+        w = self.worker(wid)
+        w.evidence = max(w.evidence, evidence if math.isfinite(evidence) else 0.0)
+        w.agreed_since_charge = max(w.agreed_since_charge, agreed)
+        if agreed >= self.probation:
+            w.probation_from = w.returned - self.probation - 1  # its record stands for the probation
 
     def why_quarantined(self, wid: str) -> str:
         w = self.worker(wid)

@@ -66,6 +66,9 @@ class LabelCache:
         # The audit's quarantines (trainer/labels/quarantine.py), kept across runs: a quarantined worker's
         # rows are never answered (they count as misses, are simulated again and replaced).
         self._db.execute("CREATE TABLE IF NOT EXISTS quarantine (worker TEXT PRIMARY KEY, record TEXT NOT NULL)")
+        # The audit's records of the workers (trainer/labels/audit.py: audits passed since the last charge),
+        # so that a client started again does not put every worker on probation again.
+        self._db.execute("CREATE TABLE IF NOT EXISTS audit_records (worker TEXT PRIMARY KEY, record TEXT NOT NULL)")
         self.hits = 0  # this process's lookups
         self.misses = 0
         self.refused = 0  # results not stored: another simulator than this cache's
@@ -137,6 +140,28 @@ class LabelCache:
             else:
                 self._db.execute("DELETE FROM quarantine WHERE worker = ?", (record["worker_id"],))
 
+    def keep_audit_record(self, record: dict) -> None:
+        """Keep a worker's audit record (AuditBook.record_of), replacing the one before."""
+        import json
+
+        with self._lock, self._db:
+            self._db.execute("INSERT OR REPLACE INTO audit_records VALUES (?, ?)",
+                             (str(record["worker_id"]), json.dumps(record)))
+
+    def audit_records(self) -> list[dict]:
+        """The workers' audit records this file keeps."""
+        import json
+
+        with self._lock:
+            rows = self._db.execute("SELECT record FROM audit_records ORDER BY worker").fetchall()
+        out = []
+        for (text,) in rows:
+            try:
+                out.append(json.loads(text))
+            except ValueError:
+                pass
+        return out
+
     def quarantine_records(self) -> list[dict]:
         """The quarantine records this file keeps."""
 
@@ -183,6 +208,9 @@ class CachedLabeller:
             for record in pool.quarantine_records():  # learnt from the mesh before the file was opened
                 cache.keep_quarantine(record)
             pool.add_quarantine_listener(cache.keep_quarantine)
+        if cache is not None and hasattr(pool, "adopt_audit_records"):  # the workers' records, across clients
+            pool.adopt_audit_records(cache.audit_records())
+            pool.add_audit_record_listener(cache.keep_audit_record)
 
     def _relabelled(self, job: SimJob, result: SimResult) -> None:
         """The pool's audit simulated an already returned label again: the new answer replaces the row."""

@@ -39,6 +39,18 @@ class PoolAudit:
         with self._cond:
             self.desk.listeners.append(fn)
 
+    def adopt_audit_records(self, records: list[dict]) -> None:
+        """Workers' audit records kept by an earlier client (the label cache's): a worker with a record of
+        its probation's length is trusted at the sampled fraction at once."""
+        with self._cond:
+            for r in records:
+                self.audit.adopt_record(r)
+
+    def add_audit_record_listener(self, fn) -> None:
+        """Call ``fn(record)`` (under the pool's lock) whenever a worker's audit record changes."""
+        with self._cond:
+            self.audit.record_listeners.append(fn)
+
     def add_quarantine_listener(self, fn) -> None:
         """Call ``fn(record)`` for every quarantine this pool learns of (its audit's or another client's)
         and every lift (``record["quarantined"]`` False): the label cache keeps them."""
