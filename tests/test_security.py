@@ -260,15 +260,18 @@ def test_a_worker_answers_only_under_its_own_login(secure_router, tmp_path):
         tokens = [worker.liveliness().declare_token(keys.worker_alive(wid)) for wid in ("trainer.host-1-abcd",
                                                                                         "host-1-abcd")]
         own = worker.declare_queryable(keys.worker_jobs("worker.host-1-abcd"), lambda q: q.reply(str(q.key_expr), b"own"))
-        time.sleep(0.5)
+        # the positive control first, waited for: once the queryable declared last answers, the declarations
+        # before it have reached the router too, so the refusals below are the router's, not a slow start
+        own_answers = lambda: [r.ok.payload.to_bytes() for r in session_get(trainer, keys.worker_jobs("worker.host-1-abcd"))  # noqa: E731
+                               if r.ok is not None]
+        assert wait_until(lambda: own_answers() == [b"own"], 30, "the worker's own queryable", 0.1)
         for wid in ("trainer.host-1-abcd", "host-1-abcd", "workerX.host-1-abcd"):
             assert [r for r in session_get(trainer, keys.worker_jobs(wid)) if r.ok is not None] == []
         alive = {str(r.ok.key_expr) for r in trainer.liveliness().get(keys.all_workers_alive, timeout=1.0)
                  if r.ok is not None}
         assert keys.worker_alive(real[0]["worker_id"]) in alive
         assert not alive & {keys.worker_alive("trainer.host-1-abcd"), keys.worker_alive("host-1-abcd")}
-        assert [r.ok.payload.to_bytes() for r in session_get(trainer, keys.worker_jobs("worker.host-1-abcd"))
-                if r.ok is not None] == [b"own"]  # under its own login it may (one login shared by all workers)
+        assert own_answers() == [b"own"]  # under its own login it may (one login shared by all workers)
         for q in (*forged, own):
             q.undeclare()
         for t in tokens:
