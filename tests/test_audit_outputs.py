@@ -267,7 +267,9 @@ def test_evaluate_refine_and_synth_write_only_honest_labels(mesh, tmp_path):
     from trainer.objects import load_object
 
     topo = load_hand("procedural").topology()
-    for f in sorted((tmp_path / "synth" / "samples").glob("*.npz")):
+    files = sorted((tmp_path / "synth" / "samples").glob("*.npz"))
+    assert len(files) == 12  # every sample checked, not a loop over nothing
+    for f in files:
         with np.load(f) as d:
             from simworker.configs import ConfigBatch
 
