@@ -94,24 +94,25 @@ def test_the_circle_finder_finds_a_circle():
     assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
 
 
+def reach(graph: dict[str, set[str]], mod: str) -> set[str]:
+    """Every project module reachable from ``mod``."""
+    seen, todo = set(), [mod]
+    while todo:
+        for n in graph[todo.pop()]:
+            if n not in seen:
+                seen.add(n)
+                todo.append(n)
+    return seen
+
+
 def test_the_parts_keep_their_boundaries():
     graph = import_graph()
-
-    def reach(mod):  # every project module reachable from mod
-        seen, todo = set(), [mod]
-        while todo:
-            for n in graph[todo.pop()]:
-                if n not in seen:
-                    seen.add(n)
-                    todo.append(n)
-        return seen
-
     for mod in graph:
         top = mod.split(".")[0]
         if top == "protocol":
-            assert not {m.split(".")[0] for m in reach(mod)} - {"protocol"}, mod
+            assert not {m.split(".")[0] for m in reach(graph, mod)} - {"protocol"}, mod
         if top == "simworker":
-            assert not {m.split(".")[0] for m in reach(mod)} & {"trainer"}, mod
+            assert not {m.split(".")[0] for m in reach(graph, mod)} & {"trainer"}, mod
     for path in (ROOT / "simworker").rglob("*.py"):
         tree = ast.parse(path.read_text())
         names = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
@@ -125,13 +126,8 @@ def test_the_label_client_reaches_no_data_set_training_or_pictures():
     above = ("trainer.data", "trainer.training", "trainer.evaluation", "trainer.pictures", "trainer.models",
              "trainer.refine", "trainer.deepsim", "trainer.commands", "trainer.demo", "trainer.cli")
     for mod in (m for m in graph if m.startswith("trainer.labels")):
-        seen, todo = set(), [mod]
-        while todo:
-            for n in graph[todo.pop()]:
-                if n not in seen:
-                    seen.add(n)
-                    todo.append(n)
-        assert not {m for m in seen if m.startswith(above)}, (mod, sorted(m for m in seen if m.startswith(above)))
+        bad = sorted(m for m in reach(graph, mod) if m.startswith(above))
+        assert not bad, (mod, bad)
 
 
 def test_importing_simworker_leaves_the_importers_threads_alone_and_its_processes_use_one():

@@ -110,7 +110,7 @@ class NearFieldFeatures:
         self._points = torch.stack([g.points for g in objects]) if same else None
         self._normals = torch.stack(self.normals) if same else None
         self.fans = vertex_fans(hand_faces, n_hand_verts)  # (V, degree, 2), (v, v) padded
-        self._floors: dict[int, float] = {}  # per object, the least distance on its grid's boundary
+        self.floors = [g.sdf.boundary_min_m() for g in objects]  # per object, the least distance on its grid's boundary
         self._kernel_tables: dict | None = None
         self.use_kernel = True  # the compiled pass where it applies (without gradient, on the CPU)
 
@@ -190,7 +190,7 @@ class NearFieldFeatures:
             lo, hi = grid.lo.to(p), grid.hi.to(p)
             outside = torch.linalg.norm(p - torch.max(torch.min(p, hi), lo), dim=-1)
             inb = outside == 0
-            floor = self._floors.setdefault(k, grid.boundary_min_m())
+            floor = self.floors[k]
             v = outside + floor
             v[inb] = grid.query(p[inb]).to(v.dtype)
             short = (v < floor).sum(1) < n_exact  # rows whose nearest vertices the bound does not settle
@@ -212,7 +212,7 @@ class NearFieldFeatures:
                     "values": f32(torch.stack([g.sdf.values for g in self.objects])),
                     "lo": f32(torch.stack([g.sdf.lo for g in self.objects])),
                     "hi": f32(torch.stack([g.sdf.hi for g in self.objects])),
-                    "floors": np.array([g.sdf.boundary_min_m() for g in self.objects], np.float32),
+                    "floors": np.array(self.floors, np.float32),
                     "points": f32(self._points), "points_t": f32(self._points.transpose(1, 2)), "normals": f32(self._normals), "descriptors": f32(self.descriptors),
                     "fans": np.ascontiguousarray(self.fans.cpu().numpy(), dtype=np.int64)}
         return self._kernel_tables or None

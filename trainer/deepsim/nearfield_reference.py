@@ -13,67 +13,23 @@ import torch.nn.functional as F
 from ..geometry import vertex_faces
 from .models import ObjectGeometry, object_sdf_at
 from .nearfield import (CONTACT_BAND_M, DISTANCE_CLIP_M, DISTANCE_SCALE, FINE_DISTANCE_M, K_HAND, K_OBJ,
-                        N_GLOBAL, NEAR_CANDIDATES, POINT_CHANNELS, POSITION_SCALE, object_descriptor, object_normals)
+                        NEAR_CANDIDATES, POSITION_SCALE, NearFieldFeatures)
 
 
-class ReferenceNearFieldFeatures:
-    """The near-field layout: call with hand_verts (B, V, 3), root (B, 3), obj_rot (B, 3, 3), obj_trans
-    (B, 3), obj_index (B,) (camera frame, metres) for (B, dim) features: ``k_hand + k_obj`` points of
-    POINT_CHANNELS values, then N_GLOBAL per-sample values: the root's offset from the object (3), the
-    soft counts of hand vertices within 5 mm and inside and the summed depth (3), and the object's
-    :func:`object_descriptor` (4). Nothing in the layout depends on which objects a table holds, so a
-    surrogate trained on one set of objects runs on another.
-
-    ``hand_faces`` and ``n_hand_verts`` are the mesh the surrogate reads (its template's); with
-    ``hand_points`` (trainer/deepsim/hand_points.py), the hands given to a call are another mesh of the
-    same parts, read as the template's points found on it. Nothing in the layout then depends on the
-    given mesh's vertex count or order either."""
+class ReferenceNearFieldFeatures(NearFieldFeatures):
+    """:class:`~trainer.deepsim.nearfield.NearFieldFeatures`' layout and tables, computed as first written:
+    the hand's normals from its padded face lists and every step in the camera frame. Only the
+    computation differs from the class it extends; it never takes the compiled pass."""
 
     def __init__(self, objects: list[ObjectGeometry], hand_faces: torch.Tensor, n_hand_verts: int,
                  k_hand: int = K_HAND, k_obj: int = K_OBJ, hand_points=None):
-        self.objects = objects
-        self.hand_points = hand_points
-        self.hand_faces = hand_faces
-        self.n_hand_verts = n_hand_verts
-        self.k_hand, self.k_obj = k_hand, k_obj
-        self.normals = [object_normals(g) for g in objects]
-        self.descriptors = torch.stack([object_descriptor(g) for g in objects])  # (n_objects, 4)
-        # the objects' samples stacked once, when they are of one size (the procedural and YCB tables):
-        # a batch of thousands of candidates indexes them instead of stacking per row
-        same = len({len(g.points) for g in objects}) == 1
-        self._points = torch.stack([g.points for g in objects]) if same else None
-        self._normals = torch.stack(self.normals) if same else None
+        super().__init__(objects, hand_faces, n_hand_verts, k_hand, k_obj, hand_points)
         self.vert_faces = vertex_faces(hand_faces, n_hand_verts)  # (V, degree), -1 padded
 
-    @property
-    def n_points(self) -> int:
-        return self.k_hand + self.k_obj
-
-    @property
-    def n_input_verts(self) -> int:
-        """The vertex count of the hands a call takes."""
-        return self.n_hand_verts if self.hand_points is None else self.hand_points.n_in
-
-    @property
-    def dim(self) -> int:
-        return self.n_points * POINT_CHANNELS + N_GLOBAL
-
     def to(self, device) -> "ReferenceNearFieldFeatures":
-        self.normals = [n.to(device) for n in self.normals]
-        self.descriptors = self.descriptors.to(device)
-        self.hand_faces = self.hand_faces.to(device)
+        super().to(device)
         self.vert_faces = self.vert_faces.to(device)
-        if self._points is not None:
-            self._points, self._normals = self._points.to(device), self._normals.to(device)
         return self
-
-    def _object_samples(self, obj_index, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, P, 3) surface points and their normals of each row's object, in its own frame."""
-        if self._points is not None:
-            i = obj_index.to(self._points.device).long()
-            return self._points[i].to(like), self._normals[i].to(like)
-        return (torch.stack([self.objects[int(i)].points.to(like) for i in obj_index]),
-                torch.stack([self.normals[int(i)].to(like) for i in obj_index]))
 
     def _hand_normals(self, hand_verts: torch.Tensor, ih: torch.Tensor) -> torch.Tensor:
         """(B, k, 3) area-weighted vertex normals of the hand vertices ``ih`` (B, k) alone: the faces

@@ -189,14 +189,17 @@ class Surrogate:
         """(predicted SD in metres, logit of stable), each (K,), of K configurations: hand ``verts``
         (K, V, 3), ``root`` (K, 3), the object pose (K, 3, 3) and (K, 3), ``obj_index`` (K,) into the
         features' objects."""
-        sd, logit = [], []
         f32 = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
+        return self._forward_batches(len(verts), lambda s: features(
+            f32(verts[s]), f32(root[s]), f32(obj_rot[s]), f32(obj_trans[s]), torch.as_tensor(obj_index[s]).long()))
+
+    def _forward_batches(self, n: int, features_of) -> tuple[np.ndarray, np.ndarray]:
+        """(SD in metres, logit of stable) of n configurations, BATCH at a time: ``features_of(slice)`` gives
+        a batch's features."""
+        sd, logit = [], []
         with torch.no_grad():
-            for lo in range(0, len(verts), BATCH):
-                s = slice(lo, lo + BATCH)
-                x = features(f32(verts[s]), f32(root[s]), f32(obj_rot[s]), f32(obj_trans[s]),
-                             torch.as_tensor(obj_index[s]).long())
-                y = self.model.outputs(x)
+            for lo in range(0, n, BATCH):
+                y = self.model.outputs(features_of(slice(lo, lo + BATCH)))
                 sd.append(self.model._sd(y[:, 0]))
                 logit.append(y[:, 1])
         return torch.cat(sd).double().numpy(), torch.cat(logit).double().numpy()
@@ -206,18 +209,11 @@ class Surrogate:
                        obj_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`Surrogate.predict` of configurations whose hands are rigid moves of a few hands: configuration
         k's hand is ``hand_rot[k] @ base_verts[base_index[k]] + hand_off[k]`` (NearFieldFeatures.rigid)."""
-        sd, logit = [], []
         f32 = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
         base = f32(base_verts)
-        with torch.no_grad():
-            for lo in range(0, len(base_index), BATCH):
-                s = slice(lo, lo + BATCH)
-                x = features.rigid(base, torch.as_tensor(np.asarray(base_index[s])), f32(hand_rot[s]), f32(hand_off[s]),
-                                   f32(root[s]), f32(obj_rot[s]), f32(obj_trans[s]), torch.as_tensor(obj_index[s]).long())
-                y = self.model.outputs(x)
-                sd.append(self.model._sd(y[:, 0]))
-                logit.append(y[:, 1])
-        return torch.cat(sd).double().numpy(), torch.cat(logit).double().numpy()
+        return self._forward_batches(len(base_index), lambda s: features.rigid(
+            base, torch.as_tensor(np.asarray(base_index[s])), f32(hand_rot[s]), f32(hand_off[s]), f32(root[s]),
+            f32(obj_rot[s]), f32(obj_trans[s]), torch.as_tensor(obj_index[s]).long()))
 
 
 def load_surrogate(name_or_path: str | Path) -> Surrogate:
