@@ -34,7 +34,7 @@ import trimesh
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from examples.make_example import make_configs  # noqa: E402
-from protocol import DEEPSIMHO_V1, DEEPSIMHO_V1_FAST  # noqa: E402
+from protocol import DEEPSIMHO_V1, DEEPSIMHO_V1_FAST, get_profile  # noqa: E402
 from simworker.batch import make_simulator, simulate_configs  # noqa: E402
 from simworker.measure import displacement_m, penetration_depth_m  # noqa: E402
 from simworker.run import rot_to_quat  # noqa: E402
@@ -202,6 +202,7 @@ def main() -> None:
         ("deepsimho-v1-fast", "ours fast (-fast)", lambda p: run_ours(batch, DEEPSIMHO_V1_FAST, p)),
     ]
     runs = {}
+    limits = {p.name: [] for p in (DEEPSIMHO_V1, DEEPSIMHO_V1_FAST)}
     for procs in [1] + ([args.procs] if args.procs > 1 else []):
         walls = {key: [] for key, _, _ in variants}
         timings = {key: [] for key, _, _ in variants}
@@ -211,6 +212,8 @@ def main() -> None:
                 walls[key].append(wall)
                 timings[key] += [o[3] for o in out] if key.startswith("base") else [r.timing_s for r in out]
                 runs[key + "_out"] = out
+                if procs == 1 and key in limits:  # the physics limit, right after the same profile's run
+                    limits[key].append(mj_step_only(batch, sim, get_profile(key)))
         for key, name, _ in variants:
             runs[(key, procs)] = _row(name, walls[key], len(batch), timings[key], procs)
 
@@ -220,7 +223,7 @@ def main() -> None:
             b = runs[(key, procs)]
             print(f"speed-up per core, {procs} proc(s), vs {what}: exact {runs[('deepsimho-v1', procs)] / b:.2f}x, "
                   f"fast {runs[('deepsimho-v1-fast', procs)] / b:.2f}x  (targets: 2x and 4x)")
-    limit = {p.name: mj_step_only(batch, sim, p) for p in (DEEPSIMHO_V1, DEEPSIMHO_V1_FAST)}
+    limit = {name: float(np.median(v)) for name, v in limits.items()}
     for p in (DEEPSIMHO_V1, DEEPSIMHO_V1_FAST):
         rate = runs[(p.name, 1)]
         print(f"{p.name}: {rate:.1f} labels/s per core, {100 * rate * limit[p.name]:.0f}% of its scenes' mj_step-only "

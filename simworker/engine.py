@@ -32,6 +32,7 @@ from protocol.profile import ENGINE_MUJOCO, HAND_GEOMETRY_RIGID
 from .hand import HandParts, degenerate_part_problem, hand_parts
 from .measure import displacement_m, penetration_depth_m
 from .objects import ObjectMeshError, PreparedObject, prepare_object
+from .exact import ExactHandScene
 from .rigid import RigidHandScene
 from .run import fd_gradient, quat_to_rot, run_profile
 from .scene import Scene, build_scene
@@ -95,6 +96,7 @@ class Simulator:
         self._parts: dict[str, HandParts] = {}
         self._prepared = _LRU(max_objects)
         self._rigid = _LRU(max_objects)
+        self._exact = _LRU(max_objects)
         self.decompositions: dict[str, int] = {}  # how prepared objects got their pieces: convex/cache/coacd
 
     # ---------------------------------------------------------------- assets
@@ -215,10 +217,11 @@ class Simulator:
             model, data = rigid.model, rigid.data
             build_s, compile_s = t3 - t2, (0.0 if compiled_before else t2 - t1)
         else:
-            scene = build_scene(profile, obj, self.part_meshes(job), job.gravity_mps2)
+            key = (job.hand_topology, job.object, profile.hash)
+            exact = self._exact.get_or_make(key, lambda: ExactHandScene(profile, obj, parts, job.hand_verts))
             t2 = time.perf_counter()
             try:
-                model = scene.compile()
+                model = exact.compile(job.hand_verts)
             except ValueError as exc:
                 res.error = f"MuJoCo could not compile the scene: {str(exc).splitlines()[0]}"
                 return res

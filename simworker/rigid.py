@@ -29,13 +29,7 @@ def kabsch_many(refs: list[np.ndarray], poseds: list[np.ndarray]) -> tuple[np.nd
     """Kabsch for many point sets at once: rotations (K, 3, 3) and translations (K, 3)."""
     cr = np.stack([r.mean(axis=0) for r in refs])
     cp = np.stack([p.mean(axis=0) for p in poseds])
-    h = np.stack([(r - a).T @ (p - b) for r, p, a, b in zip(refs, poseds, cr, cp)])
-    u, _, vt = np.linalg.svd(h)
-    v, ut = np.swapaxes(vt, 1, 2), np.swapaxes(u, 1, 2)
-    d = np.sign(np.linalg.det(v @ ut))
-    d[d == 0] = 1.0
-    v[:, :, 2] *= d[:, None]
-    rot = v @ ut
+    rot = _kabsch_rotations(np.stack([(r - a).T @ (p - b) for r, p, a, b in zip(refs, poseds, cr, cp)]))
     return rot, cp - np.einsum("kij,kj->ki", rot, cr)
 
 
@@ -56,24 +50,35 @@ class BodyBVH:
             raise RuntimeError("unexpected BVH layout: a child precedes its parent")
         self.rot_i = quat_to_mat(model.body_iquat[body])
         self.pos_i = model.body_ipos[body].copy()
+        self.leaves = np.flatnonzero((self.child < 0).all(axis=1))
+        self.leaves = self.leaves[np.argsort(self.geom[self.leaves], kind="stable")]
+        self.leaf_geoms = self.geom[self.leaves]
+        # Inner nodes grouped by depth, so that one level is refitted at once from the one below it.
+        depth = np.zeros(num, int)
+        for k in range(num):
+            depth[self.child[k][self.child[k] >= 0]] = depth[k] + 1
+        inner = np.flatnonzero((self.child >= 0).any(axis=1))
+        self.levels = []
+        for d in sorted(set(depth[inner].tolist()), reverse=True):
+            nodes = inner[depth[inner] == d]
+            a, b = self.child[nodes, 0].copy(), self.child[nodes, 1].copy()
+            a[a < 0], b[b < 0] = b[a < 0], a[b < 0]
+            self.levels.append((nodes, a, b))
 
-    def refit(self, geom_rot: dict[int, np.ndarray]) -> None:
-        """``geom_rot``: geom id -> its rotation matrix in the body frame (all leaf geoms)."""
+    def refit(self, geom_rot: np.ndarray) -> None:
+        """``geom_rot``: (G, 3, 3) rotation matrices in the body frame of the leaves' geoms, in the order of
+        ``self.leaf_geoms`` (the geoms this body's tree holds, by geom id)."""
         m = self.model
-        n = len(self.nodes)
-        lo, hi = np.empty((n, 3)), np.empty((n, 3))
-        leaves = np.flatnonzero((self.child < 0).all(axis=1))
-        g = self.geom[leaves]
+        g = self.leaf_geoms
         # Each leaf: its geom's box (geom frame) in the inertial frame.
-        rot = np.einsum("ji,kjl->kil", self.rot_i, np.stack([geom_rot[int(x)] for x in g]))
+        rot = np.einsum("ji,kjl->kil", self.rot_i, geom_rot)
         centre = np.einsum("kij,kj->ki", rot, m.geom_aabb[g, :3]) + (m.geom_pos[g] - self.pos_i) @ self.rot_i
         half = np.einsum("kij,kj->ki", np.abs(rot), m.geom_aabb[g, 3:])
-        lo[leaves], hi[leaves] = centre - half, centre + half
-        for k in range(n - 1, -1, -1):  # children come after their parents
-            kids = [c for c in self.child[k] if c >= 0]
-            if kids:
-                lo[k] = lo[kids].min(axis=0)
-                hi[k] = hi[kids].max(axis=0)
+        lo, hi = np.empty((len(self.nodes), 3)), np.empty((len(self.nodes), 3))
+        lo[self.leaves], hi[self.leaves] = centre - half, centre + half
+        for nodes, a, b in self.levels:  # deepest inner nodes first; b is a where a node has one child
+            lo[nodes] = np.minimum(lo[a], lo[b])
+            hi[nodes] = np.maximum(hi[a], hi[b])
         m.bvh_aabb[self.nodes, :3] = (lo + hi) / 2
         m.bvh_aabb[self.nodes, 3:] = (hi - lo) / 2
 
@@ -98,19 +103,35 @@ class RigidHandScene:
         )
         self.ref_geom_pos = self.model.geom_pos[self.geom_ids].copy()
         self.ref_geom_quat = self.model.geom_quat[self.geom_ids].copy()
+        # the parts' rows of the tree's leaves, in the tree's order
+        self.leaf_part = np.array([int(np.flatnonzero(self.geom_ids == g)[0]) for g in self.hand_bvh.leaf_geoms])
+        # All parts at once, padded to the largest: (K, N) vertex indices and a mask. A padded row adds
+        # exact zeros to every sum, so the fit is the per-part fit's arithmetic.
+        k, n = len(parts.vert_index), max(len(i) for i in parts.vert_index)
+        self.pad_index = np.zeros((k, n), np.int64)
+        self.pad_mask = np.zeros((k, n, 1))
+        for j, idx in enumerate(parts.vert_index):
+            self.pad_index[j, :len(idx)] = idx
+            self.pad_mask[j, :len(idx)] = 1.0
+        self.pad_count = np.array([len(i) for i in parts.vert_index], np.float64)[:, None]
+        self.ref_centre = np.stack([r.mean(axis=0) for r in self.ref_part_verts])
+        self.ref_pad = np.asarray(rest_verts, np.float64)[self.pad_index] * self.pad_mask
+        self.ref_centred_t = np.swapaxes((self.ref_pad - self.ref_centre[:, None]) * self.pad_mask, 1, 2)
 
     def part_poses(self, hand_verts: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
         """Where the part geoms (``geom_ids``) go for ``hand_verts``, in the hand body's frame:
         positions (K, 3), quaternions (K, 4), and the largest vertex fit residual in metres. Changes
         nothing (the Warp backend places the parts of many configurations at once with it)."""
-        posed = [hand_verts[idx] for idx in self.parts.vert_index]
-        rots, ts = kabsch_many(self.ref_part_verts, posed)
-        residual = max(float(np.abs(r @ rot.T + t - p).max())
-                       for r, rot, t, p in zip(self.ref_part_verts, rots, ts, posed))
-        pos, quats = np.empty((len(self.geom_ids), 3)), np.empty((len(self.geom_ids), 4))
+        posed = np.asarray(hand_verts, np.float64)[self.pad_index] * self.pad_mask  # (K, N, 3)
+        cp = posed.sum(axis=1) / self.pad_count
+        rots = _kabsch_rotations(self.ref_centred_t @ ((posed - cp[:, None]) * self.pad_mask))
+        ts = cp - np.einsum("kij,kj->ki", rots, self.ref_centre)
+        fitted = self.ref_pad @ np.swapaxes(rots, 1, 2) + ts[:, None]
+        residual = float((np.abs(fitted - posed) * self.pad_mask).max())
+        pos = (rots @ self.ref_geom_pos[:, :, None])[:, :, 0] + ts  # as rots[k] @ pos[k], bit for bit
+        quats = np.empty((len(self.geom_ids), 4))
         quat_r = np.zeros(4)
         for k in range(len(self.geom_ids)):
-            pos[k] = rots[k] @ self.ref_geom_pos[k] + ts[k]
             mujoco.mju_mat2Quat(quat_r, rots[k].ravel())
             mujoco.mju_mulQuat(quats[k], quat_r, self.ref_geom_quat[k])
         return pos, quats, residual
@@ -120,5 +141,25 @@ class RigidHandScene:
         pos, quats, residual = self.part_poses(hand_verts)
         self.model.geom_pos[self.geom_ids] = pos
         self.model.geom_quat[self.geom_ids] = quats
-        self.hand_bvh.refit({int(g): quat_to_mat(q) for g, q in zip(self.geom_ids, quats)})
+        self.hand_bvh.refit(_quat_mats(quats[self.leaf_part]))
         return residual
+
+
+def _kabsch_rotations(h: np.ndarray) -> np.ndarray:
+    """The proper rotations (K, 3, 3) of Kabsch's method from the cross-covariances ``h`` (K, 3, 3)."""
+    u, _, vt = np.linalg.svd(h)
+    v, ut = np.swapaxes(vt, 1, 2), np.swapaxes(u, 1, 2)
+    d = np.sign(np.linalg.det(v @ ut))
+    d[d == 0] = 1.0
+    v[:, :, 2] *= d[:, None]
+    return v @ ut
+
+
+def _quat_mats(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices (K, 3, 3) of unit quaternions (K, 4) (w, x, y, z)."""
+    w, x, y, z = q.T
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], 1)

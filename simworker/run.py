@@ -60,10 +60,14 @@ def quat_to_rot(quat: np.ndarray) -> np.ndarray:
     return mat.reshape(3, 3)
 
 
+_WARNING_IDS = np.array([int(w) for w in _DIVERGENCE_WARNINGS])
+
+
 def _divergence(data: mujoco.MjData, qs: slice) -> str | None:
-    for w, what in _DIVERGENCE_WARNINGS.items():
-        if data.warning[w].number:
-            return f"MuJoCo warning: {what} at t={data.time:.3f} s"
+    if data.warning.number[_WARNING_IDS].any():  # all counters in one read
+        for w, what in _DIVERGENCE_WARNINGS.items():
+            if data.warning[w].number:
+                return f"MuJoCo warning: {what} at t={data.time:.3f} s"
     if not (np.isfinite(data.qpos[qs]).all() and np.isfinite(data.qvel).all()):
         return f"state became NaN/Inf at t={data.time:.3f} s"
     return None
@@ -100,9 +104,11 @@ def run_profile(
     for k in range(profile.n_trajectory_samples):
         if divergence:
             break
-        for i in range(profile.trajectory_every_steps):
-            mujoco.mj_step(model, data)
-            if observer is not None:
+        if observer is None:
+            mujoco.mj_step(model, data, nstep=profile.trajectory_every_steps)  # the same steps, one call
+        else:
+            for i in range(profile.trajectory_every_steps):
+                mujoco.mj_step(model, data)
                 observer(k * profile.trajectory_every_steps + i + 1, data)
         divergence = _divergence(data, qs)
         traj[k] = data.qpos[qs][:3]

@@ -104,7 +104,58 @@ def test_culling_gives_the_pd_of_every_vertex(mug, monkeypatch):
         checked += 1
         inside += want > 0
     assert checked == 60 and inside >= 30  # the random and adversarial trials do penetrate
-    assert 0 < sum(fallbacks) < 60 * 300  # both paths ran: the cached tree's sign, and libigl's for a few
+    assert sum(fallbacks) < 60 * 30  # libigl's own call only for the few within rounding of its thresholds
+
+
+@pytest.fixture(scope="module")
+def wedge():
+    """A 20-degree wedge: outside its sharp edges a face's own normal gives the wrong sign, only the
+    edge's and the corners' pseudonormals the right one."""
+    import trimesh
+
+    from protocol import ObjectMesh
+
+    w = 0.06 * np.tan(np.deg2rad(20.0) / 2)
+    corners = np.array([[0, 0, 0], [0.06, w, 0], [0.06, -w, 0], [0, 0, 0.03], [0.06, w, 0.03], [0.06, -w, 0.03]])
+    hull = trimesh.convex.convex_hull(corners - corners.mean(axis=0))
+    # small faces (libigl's distance branch), each no more than 4 mm across
+    m = trimesh.Trimesh(*trimesh.remesh.subdivide_to_size(hull.vertices, hull.faces, max_edge=0.004))
+    return prepare_object(ObjectMesh(np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64), "wedge"),
+                          DEEPSIMHO_V1)
+
+
+@pytest.mark.parametrize("which", ["mug", "wedge"])
+def test_the_pseudonormal_sign_is_libigls_point_by_point(which, request):
+    """The sign taken from the cached pseudonormals equals igl.signed_distance's for every point it does
+    not leave to libigl: points on faces, on edges, at corners, inside and outside, on small faces and on
+    the large ones where libigl classifies by barycentric coordinates."""
+    from simworker import measure
+
+    obj = request.getfixturevalue(which)
+    rng = np.random.default_rng(1)
+    lo, hi = obj.aabb_min_m, obj.aabb_max_m
+    q = np.concatenate([adversarial_points(obj, rng), rng.uniform(lo - 0.01, hi + 0.01, (3000, 3)),
+                        obj.verts + rng.normal(scale=1e-3, size=obj.verts.shape)])  # corners' pseudonormals
+    mug = obj
+    s = measure._signing(mug)
+    sqrd, face, c = s.tree.squared_distance(mug.verts, mug.faces, q)
+    face = np.asarray(face).ravel()
+    tri = mug.verts[mug.faces[face]]
+    edge = np.stack([measure._segment_distance(c, tri[:, (k + 1) % 3], tri[:, (k + 2) % 3]) for k in range(3)], 1)
+    n, ambiguous = s.pseudonormals(face, c, tri, edge)
+    ours = np.where(np.einsum("ij,ij->i", q - c, n) >= 0, 1.0, -1.0)
+    sd, _, _, _ = igl.signed_distance(q, mug.verts, mug.faces, sign_type=igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL)
+    theirs = np.where(sd >= 0, 1.0, -1.0)
+    decided = ~ambiguous & (sqrd > 0)
+    assert decided.sum() > 0.99 * len(q) - (sqrd == 0).sum()
+    on_edge = decided & (edge.min(axis=1) < 1e-12)
+    assert on_edge.sum() > 500  # edges' and corners' pseudonormals decide many
+    if which == "mug":
+        assert s.big[face].sum() > 100  # libigl's barycentric branch is exercised too
+    else:  # here a face normal would get some of them wrong
+        own = np.where(np.einsum("ij,ij->i", q - c, s.face_n[face]) >= 0, 1.0, -1.0)
+        assert (own[decided] != theirs[decided]).sum() > 20
+    assert np.array_equal(ours[decided], theirs[decided])
 
 
 def test_the_hull_holds_the_mesh(mug):
