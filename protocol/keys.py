@@ -106,6 +106,21 @@ class Keys:
             raise ValueError(f"{key!r} is not a quarantine key of namespace {self.namespace!r}")
         return check_name(key[len(head):], "worker id")
 
+    # the audit's records of workers: audits passed since the last charge, evidence (trainer/labels/audit.py)
+    def audit_record(self, worker_id: str) -> str:
+        return f"{self.prefix}/audit/{check_name(worker_id, 'worker id')}"
+
+    @property
+    def all_audit_records(self) -> str:
+        return f"{self.prefix}/audit/*"
+
+    def audited_worker_of(self, key: str) -> str:
+        """The worker id in an ``audit/<id>`` key of this namespace."""
+        head = f"{self.prefix}/audit/"
+        if not key.startswith(head):
+            raise ValueError(f"{key!r} is not an audit record key of namespace {self.namespace!r}")
+        return check_name(key[len(head):], "worker id")
+
     # training
     def train_metrics(self, run_id: str) -> str:
         return f"{self.prefix}/train/{check_name(run_id, 'run id')}/metrics"

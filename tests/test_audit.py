@@ -420,3 +420,47 @@ def test_a_workers_record_outlives_the_client_in_the_label_cache(tmp_path):
         third.adopt_record(r)
     third.record_label("w", 0, "job")
     assert third.sample("w") and third.workers["w"].evidence > 3.0
+
+
+def test_a_workers_record_travels_on_the_mesh_and_a_charge_anywhere_resets_it():
+    """Audit records on the mesh (trainer/labels/quarantine.py, AuditRecordBoard): a client that starts
+    beside one that audited a worker 30 times (no label cache shared) puts it on no probation; a charge in
+    the first client starts the record and the probation again in the second, and a client that starts
+    after the charge gets the charged record from the others' answers. A malformed record is ignored."""
+    import json
+
+    import zenoh
+
+    endpoint, namespace = free_loopback_endpoint(), unique_namespace()
+    opts = dict(namespace=namespace, audit_probation=30, audit_fraction=0.0001, audit_seed=0)
+    a = SimPool(PoolOptions(listen=[endpoint], **opts))
+    b = c = None
+    try:
+        with a._cond:
+            for k in range(30):
+                a.audit.passed("w", k)  # what the audit does as w's answers agree
+        a._publish_audit_records()
+        b = SimPool(PoolOptions(connect=[endpoint], **opts))  # asks the mesh at its start
+        rec = b.audit.workers["w"]
+        assert rec.agreed_since_charge == 30 and rec.last_charge_unix == 0.0
+        b.audit.record_label("w", 0, "job")
+        assert not b.audit.sample("w")  # its record stands for the probation
+        b.audit.record_label("v", 0, "job")
+        assert b.audit.sample("v")  # a worker without a record is on probation
+
+        a.session.put(a.keys.audit_record("w"), json.dumps({"agreed_since_charge": "lots"}),
+                      encoding=zenoh.Encoding.APPLICATION_JSON)  # not a record: ignored
+        with a._cond:
+            a.audit.charge("w")
+        a._publish_audit_records()
+        wait_until(lambda: b.audit.workers["w"].last_charge_unix > 0, 10.0, "the charged record in b")
+        assert b.audit.workers["w"].agreed_since_charge == 0 and b.audit.workers["w"].evidence > 3.0
+        b.audit.record_label("w", 1, "job")
+        assert b.audit.sample("w")  # on probation again
+        c = SimPool(PoolOptions(connect=[endpoint], **opts))
+        assert c.audit.workers["w"].last_charge_unix == a.audit.workers["w"].last_charge_unix
+        assert c.audit.workers["w"].agreed_since_charge == 0
+    finally:
+        for p in (c, b, a):
+            if p is not None:
+                p.close()

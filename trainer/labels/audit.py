@@ -113,6 +113,7 @@ class WorkerAudit:
     quarantined_after: int = 0  # its audits when it was quarantined
     evidence: float = 0.0  # the sequential rule's statistic (see EVIDENCE_THRESHOLD)
     agreed_since_charge: int = 0  # its record: audits passed since its last charge (kept in the label cache)
+    last_charge_unix: float = 0.0  # when it was last charged, here or by another client (0: never)
     probation_from: int = 0  # its probation counts labels returned from this one (after a charge: again)
     history_dropped: int = 0  # labels older than the history kept: they cannot be simulated again
     recent: collections.deque = field(default_factory=collections.deque)  # charged (True) or not, newest last
@@ -253,6 +254,7 @@ class AuditBook:
         w.evidence += CHARGE_EVIDENCE
         w.probation_from = w.returned
         w.agreed_since_charge = 0
+        w.last_charge_unix = max(time.time(), w.last_charge_unix)
         self._changed(w)
         return not w.quarantined and (w.charged_recently() >= self.quarantine_after or w.evidence >= EVIDENCE_THRESHOLD)
 
@@ -261,24 +263,36 @@ class AuditBook:
             fn(self.record_of(w.worker_id))
 
     def record_of(self, wid: str) -> dict:
-        """A worker's record, as the label cache keeps it across clients: the audits it passed since its
-        last charge (a record of ``probation`` or more is trusted at the sampled fraction) and its evidence."""
+        """A worker's record, as the label cache and the mesh keep it across clients: the audits it passed
+        since its last charge (a record of ``probation`` or more is trusted at the sampled fraction), when
+        that charge was, and its evidence."""
         w = self.worker(wid)
         return {"worker_id": wid, "agreed_since_charge": w.agreed_since_charge, "evidence": round(w.evidence, 6),
-                "audited": w.audited, "disagreements": w.disagreements}
+                "audited": w.audited, "disagreements": w.disagreements, "last_charge_unix": w.last_charge_unix}
 
-    def adopt_record(self, record: dict) -> None:
-        """A record kept by an earlier client: the worker's probation is done when it had passed
-        ``probation`` audits since its last charge, and its evidence carries over."""
+    def adopt_record(self, record: dict) -> bool:
+        """A record kept by an earlier client or published by another: its evidence carries over; where it
+        tells of a charge later than any known here, the worker's record starts again from that one (and
+        its probation, unless the record has passed one since); a record since the same charge counts
+        its passed audits. The probation is done when the record has ``probation`` passed audits.
+        Whether anything changed."""
         try:
-            wid, agreed, evidence = str(record["worker_id"]), int(record["agreed_since_charge"]), float(record["evidence"])
+            wid, agreed = str(record["worker_id"]), int(record["agreed_since_charge"])
+            evidence, charged = float(record["evidence"]), float(record.get("last_charge_unix", 0.0))
         except (KeyError, TypeError, ValueError):
-            return
+            return False
         w = self.worker(wid)
+        before = (w.evidence, w.agreed_since_charge, w.last_charge_unix, w.probation_from)
         w.evidence = max(w.evidence, evidence if math.isfinite(evidence) else 0.0)
-        w.agreed_since_charge = max(w.agreed_since_charge, agreed)
-        if agreed >= self.probation:
+        if math.isfinite(charged) and charged > w.last_charge_unix:  # charged elsewhere, after any charge here
+            w.last_charge_unix, w.agreed_since_charge = charged, agreed
+            if agreed < self.probation:
+                w.probation_from = w.returned
+        elif charged == w.last_charge_unix:
+            w.agreed_since_charge = max(w.agreed_since_charge, agreed)
+        if w.agreed_since_charge >= self.probation and w.returned - w.probation_from <= self.probation:
             w.probation_from = w.returned - self.probation - 1  # its record stands for the probation
+        return before != (w.evidence, w.agreed_since_charge, w.last_charge_unix, w.probation_from)
 
     def why_quarantined(self, wid: str) -> str:
         w = self.worker(wid)

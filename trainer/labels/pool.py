@@ -53,7 +53,7 @@ from .dispatch import BatchTiming, send_batch
 from .jobqueue import FAILED_COUNTER, JOB, JobQueues, NoWorkersError, PoolError, QueuedJob, WorkerState, needs_gpu
 from .local import LocalWorkers
 from .pool_audit import PoolAudit
-from .quarantine import QuarantineBoard
+from .quarantine import AuditRecordBoard, QuarantineBoard
 from .repairs import Corrections, Settled
 
 log = logging.getLogger("trainer.labels.pool")
@@ -155,6 +155,10 @@ class SimPool(PoolAudit):
         self._records: dict[str, dict] = {}  # worker id -> the record of its quarantine (ours or adopted)
         self._quarantine_listeners: list = []
         self._board = QuarantineBoard(session, self.keys, zenoh, self.adopt, self.quarantine_records)
+        # ... and the workers' audit records: their probations carry over between clients
+        self._audit_out: list[dict] = []  # records our audit changed, put on the mesh outside the lock
+        self.audit.record_listeners.append(self._audit_out.append)
+        self._audit_board = AuditRecordBoard(session, self.keys, zenoh, self._adopt_mesh_record, self._held_records)
         self._dispatcher = threading.Thread(target=self._dispatch_loop, name="simpool-dispatch", daemon=True)
         self._dispatcher.start()
         self._local = None
@@ -271,7 +275,7 @@ class SimPool(PoolAudit):
         self._dispatcher.join(5.0)
         if self._local is not None:
             self._local.stop()
-        for part in (self._discovery, self._assets, self._stats, self._board):
+        for part in (self._discovery, self._assets, self._stats, self._board, self._audit_board):
             part.close()
         if self._own_session:
             self.session.close()
@@ -379,6 +383,8 @@ class SimPool(PoolAudit):
             self._cond.notify_all()
         if new_quarantine:
             self._publish_quarantines()
+        if self._audit_out:
+            self._publish_audit_records()
         for fut, value, ok in settle:
             if ok:
                 fut.set_result(value)

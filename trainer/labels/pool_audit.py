@@ -3,7 +3,8 @@ quarantine records shared on the mesh (adopted, lifted, published), the listener
 label cache), and the repairs a command waits for before it writes (``wait_repairs``, ``settle``).
 
 It reads the pool's state under the pool's lock: ``_cond``, ``desk`` and ``audit`` (trainer/labels/audit.py),
-``_records``, ``_quarantine_listeners`` and ``_board`` (trainer/labels/quarantine.py), ``corrections`` and
+``_records``, ``_quarantine_listeners``, ``_board``, ``_audit_board`` and ``_audit_out``
+(trainer/labels/quarantine.py), ``corrections`` and
 ``settled`` (trainer/labels/repairs.py), ``_workers``, ``options``, ``client_id`` and ``submit_many``.
 """
 
@@ -45,6 +46,23 @@ class PoolAudit:
         with self._cond:
             for r in records:
                 self.audit.adopt_record(r)
+
+    def _adopt_mesh_record(self, record: dict) -> None:
+        """An audit record another client put on the mesh or holds (trainer/labels/quarantine.py)."""
+        with self._cond:
+            self.audit.adopt_record(record)
+
+    def _held_records(self) -> list[dict]:
+        """The audit records this pool answers the mesh's queries with: every worker it has audited."""
+        with self._cond:
+            return [self.audit.record_of(wid) for wid, w in sorted(self.audit.workers.items()) if w.audited]
+
+    def _publish_audit_records(self) -> None:
+        """Put the records our audit changed (the latest of each worker's), outside the lock."""
+        with self._cond:
+            out, self._audit_out[:] = list(self._audit_out), []
+        for record in {r["worker_id"]: r for r in out}.values():
+            self._audit_board.publish(record)
 
     def add_audit_record_listener(self, fn) -> None:
         """Call ``fn(record)`` (under the pool's lock) whenever a worker's audit record changes."""

@@ -11,6 +11,8 @@ client, when and why, with what the worker said it runs on. Every pool
 
 The records live as long as some client on the mesh holds them; the label cache file keeps them across
 runs (:class:`~trainer.labels.cache.LabelCache`), and a client opened on that file publishes them again.
+Workers' audit records (``deepsimho/<ns>/audit/<worker id>``: audits passed since the last charge, when
+that was, the sequential rule's evidence) are shared the same way (:class:`AuditRecordBoard`).
 A worker cannot put or answer these keys on a secure mesh (deploy/zenoh, the ``trainer`` role only).
 """
 
@@ -53,43 +55,47 @@ def make_record(worker, by: str, reason: str, quarantined: bool = True) -> dict:
             "simulator": worker.simulator, "audited": worker.audited, "disagreements": worker.disagreements}
 
 
-class QuarantineBoard:
-    """This pool's part in the shared records: ``on_record(record)`` for every record another client
-    publishes or holds (and for this pool's own, which it ignores as already known); ``held()`` gives
-    the records this pool answers queries with."""
+class RecordBoard:
+    """This pool's part in one family of shared per-worker records (``all_key``: ``.../<worker id>``):
+    ``on_record(record)`` for every record another client publishes or holds (and for this pool's own);
+    ``held()`` gives the records this pool answers queries with; ``parse(payload, wid)`` checks one."""
 
-    def __init__(self, session, keys, zenoh, on_record, held):
-        self.session, self.keys, self._zenoh, self._on_record, self._held = session, keys, zenoh, on_record, held
-        self._queryable = session.declare_queryable(keys.all_quarantines, self._on_query)
-        self._sub = session.declare_subscriber(keys.all_quarantines, self._on_sample)
+    what = "records"
+
+    def __init__(self, session, zenoh, all_key: str, key_of, worker_of, parse, on_record, held):
+        self.session, self._zenoh = session, zenoh
+        self._all, self._key_of, self._worker_of, self._parse = all_key, key_of, worker_of, parse
+        self._on_record, self._held = on_record, held
+        self._queryable = session.declare_queryable(all_key, self._on_query)
+        self._sub = session.declare_subscriber(all_key, self._on_sample)
         self.ask()
 
     def ask(self, timeout_s: float = STARTUP_QUERY_S) -> int:
         """Ask the clients on the mesh for the records they hold (waits for their answers); how many."""
         n = 0
         try:
-            for reply in self.session.get(self.keys.all_quarantines, timeout=timeout_s):
+            for reply in self.session.get(self._all, timeout=timeout_s):
                 if reply.ok is not None and self._take(str(reply.ok.key_expr), reply.ok.payload.to_bytes()):
                     n += 1
         except Exception as exc:  # noqa: BLE001 - a mesh that denies the key (an older router config): no sharing
-            log.warning("quarantine records: could not ask the mesh (%s)", exc)
+            log.warning("%s: could not ask the mesh (%s)", self.what, exc)
         return n
 
     def publish(self, record: dict) -> None:
         try:
-            self.session.put(self.keys.quarantine(record["worker_id"]), json.dumps(record),
+            self.session.put(self._key_of(record["worker_id"]), json.dumps(record),
                              encoding=self._zenoh.Encoding.APPLICATION_JSON)
         except Exception as exc:  # noqa: BLE001 - the session may be closing, or the key denied
-            log.warning("quarantine record of %s not published: %s", record["worker_id"], exc)
+            log.warning("%s of %s not published: %s", self.what, record["worker_id"], exc)
 
     def _take(self, key: str, payload: bytes) -> bool:
         try:
-            wid = self.keys.quarantined_worker_of(key)
+            wid = self._worker_of(key)
         except ValueError:
             return False
-        record = parse_record(payload, wid)
+        record = self._parse(payload, wid)
         if record is None:
-            log.warning("quarantine record on %s ignored: not a record", key)
+            log.warning("%s on %s ignored: not a record", self.what, key)
             return False
         self._on_record(record)
         return True
@@ -101,7 +107,7 @@ class QuarantineBoard:
         with query:
             for record in self._held():
                 try:
-                    query.reply(self.keys.quarantine(record["worker_id"]), json.dumps(record),
+                    query.reply(self._key_of(record["worker_id"]), json.dumps(record),
                                 encoding=self._zenoh.Encoding.APPLICATION_JSON)
                 except Exception:  # noqa: BLE001 - the querier left
                     return
@@ -109,3 +115,47 @@ class QuarantineBoard:
     def close(self) -> None:
         undeclare(self._sub)
         undeclare(self._queryable)
+
+
+class QuarantineBoard(RecordBoard):
+    """The quarantine records (``quarantine/<worker id>``, :func:`parse_record`)."""
+
+    what = "quarantine records"
+
+    def __init__(self, session, keys, zenoh, on_record, held):
+        super().__init__(session, zenoh, keys.all_quarantines, keys.quarantine, keys.quarantined_worker_of,
+                         parse_record, on_record, held)
+
+
+def parse_audit_record(payload: bytes, wid: str) -> dict | None:
+    """A worker's audit record from the mesh (AuditBook.record_of), its fields checked, or None."""
+    try:
+        d = json.loads(payload)
+    except (ValueError, UnicodeDecodeError):
+        return None
+    if not isinstance(d, dict):
+        return None
+    out = {"worker_id": wid}
+    for k in ("agreed_since_charge", "audited", "disagreements"):
+        v = d.get(k)
+        if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+            return None
+        out[k] = v
+    for k in ("evidence", "last_charge_unix"):
+        v = d.get(k, 0.0)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0 or v == float("inf"):
+            return None
+        out[k] = float(v)
+    return out
+
+
+class AuditRecordBoard(RecordBoard):
+    """Workers' audit records (``audit/<worker id>``, :func:`parse_audit_record`): a worker's record
+    before trust, shared so that a client new to the mesh does not put a known worker on probation
+    again, and a charge anywhere starts it again everywhere."""
+
+    what = "audit records"
+
+    def __init__(self, session, keys, zenoh, on_record, held):
+        super().__init__(session, zenoh, keys.all_audit_records, keys.audit_record, keys.audited_worker_of,
+                         parse_audit_record, on_record, held)
