@@ -28,7 +28,7 @@ from trainer.hand.lbs import axis_angle_to_matrix
 ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
 ap.add_argument("--steps", type=int, default=300)
 ap.add_argument("--grasps", type=int, default=12)
-ap.add_argument("--stability-weight", type=float, default=0.5)
+ap.add_argument("--stability-weight", type=float, default=1.0)  # 0: the accuracy term alone
 args = ap.parse_args()
 
 hand = load_hand("procedural")  # your MANO: load_hand("mano", "models/mano")
@@ -58,6 +58,7 @@ class MyRefiner(nn.Module):
         return axis_angle_to_matrix(0.1 * d[:, 3:]) @ rot, trans + 0.01 * d[:, :3]
 
 
+torch.manual_seed(0)  # the network's initial weights, so that runs compare
 net = MyRefiner()
 opt = torch.optim.Adam(net.parameters(), lr=1e-3)
 stability = StabilityLoss("default", hand=hand, objects=[object_from_mesh(obj.verts, obj.faces)])  # stability

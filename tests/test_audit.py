@@ -181,9 +181,9 @@ def pool_and_workers(tmp_path):
         pools.append(pool)
         return pool
 
-    def worker(*, procs=1, wrong=False, env=None):
+    def worker(*, procs=1, wrong=False, env=None, wrong_args=()):
         w = WorkerProcess(endpoint, namespace, tmp_path, procs=procs, env=env,
-                          **({"program": WRONG_WORKER} if wrong else {}))
+                          **({"program": WRONG_WORKER + tuple(wrong_args)} if wrong else {}))
         started.append(w)
         return w
 
@@ -241,6 +241,33 @@ def test_a_wrong_worker_is_quarantined_and_the_cache_ends_with_the_honest_labels
     assert labels.replaced >= audit["relabelled"] > 0
     assert audit["extra_sims"] == audit["audit_sims"] + audit["referee_sims"] + audit["relabel_sims"]
     assert audit["cost_pct"] == pytest.approx(100 * audit["extra_sims"] / 120, abs=0.01)
+
+
+def test_at_the_defaults_a_worker_wrong_now_and_then_is_caught_and_every_settled_label_is_honest(pool_and_workers):
+    """The audit as a user runs it (the default 1% share, window and rules, the mesh's probation of 30), a
+    worker wrong on a third of its answers (tests/wrong_worker.py --invert --rate 0.33) beside two honest
+    ones: it is quarantined on its probation, and every label settle() gives is the simulator's offline
+    answer, the rows it answered simulated again by the others."""
+    from trainer.labels.audit import MESH_PROBATION
+
+    start, worker = pool_and_workers
+    pool = start(batch_size=PoolOptions().batch_size)  # the defaults but the fixture's seed
+    assert pool.audit.fraction == PoolOptions().audit_fraction == 0.01 and pool.audit.probation == MESH_PROBATION
+    worker(procs=2)
+    pool.wait_for_workers(2, 60)
+    honest = set(pool.workers)
+    worker(wrong=True, wrong_args=("--invert", "--rate", "0.33"))
+    pool.wait_for_workers(3, 60)
+    (liar,) = set(pool.workers) - honest
+    batch = cube_workload(240, seed=5)
+    jobs, results = submit(pool, batch, "sometimes")
+    assert any(r.worker_id == liar for r in results)  # it answered
+    wait_until(lambda: liar in pool.quarantined(), 60, "the liar's quarantine")
+    settled = pool.settle(jobs, results, wait_s=None)
+    want = honest_results(batch)
+    assert not settled.unrepaired and sum(r.worker_id == liar for r in settled.results) == 0
+    assert all(same_label(a, b) for a, b in zip(settled.results, want))
+    assert pool.audit.counts["probation"] >= MESH_PROBATION and not (honest & pool.quarantined())
 
 
 def test_an_honest_pool_raises_no_alarm_over_2000_jobs(pool_and_workers, tmp_path):
@@ -464,3 +491,33 @@ def test_a_workers_record_travels_on_the_mesh_and_a_charge_anywhere_resets_it():
         for p in (c, b, a):
             if p is not None:
                 p.close()
+
+
+def test_the_wait_for_repairs_gives_up_at_close_wait_s_and_says_what_is_left(caplog):
+    """With the audit's work unfinished and a worker that could run it, a command's wait before writing
+    lasts ``close_wait_s`` and no longer, returns False and names the work left on the log."""
+    import logging
+    import time
+
+    from trainer.labels.jobqueue import RELABEL, WorkerState
+
+    pool = SimPool(PoolOptions(namespace=unique_namespace(), listen=[free_loopback_endpoint()], close_wait_s=0.4))
+    try:
+        with pool._cond:
+            w = WorkerState("w-1")
+            w.book = pool.audit.worker("w-1")
+            pool._workers["w-1"] = w  # a worker is there, but it never answers
+            pool.desk.work, pool.desk.work_by_role[RELABEL] = 2, 2
+        caplog.set_level(logging.INFO, logger="trainer.labels.pool")
+        t0 = time.monotonic()
+        assert pool.wait_repairs(why="before writing") is False
+        waited = time.monotonic() - t0
+        assert 0.4 <= waited < 3.0
+        lines = [r.getMessage() for r in caplog.records]
+        assert any("up to 0.4 s" in m and "2 labels of quarantined workers" in m for m in lines), lines
+        assert any("could not finish" in m for m in lines), lines
+        assert pool.wait_repairs(timeout_s=0.0) is False  # no wait at all when told so
+    finally:
+        with pool._cond:
+            pool._workers.clear()
+        pool.close()

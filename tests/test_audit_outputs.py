@@ -43,6 +43,24 @@ def worker_jobs(session, namespace: str, worker_id: str) -> int:
     raise AssertionError(f"no stats from {worker_id}")
 
 
+def settled_jobs(session, namespace: str, worker_id: str, timeout_s: float = 60.0) -> int:
+    """The jobs a worker ran once it has nothing queued and its count holds across two reads: a batch a
+    closed client left in flight ends (and is counted) before this returns."""
+    import time
+
+    deadline, last = time.monotonic() + timeout_s, None
+    while time.monotonic() < deadline:
+        for reply in session.get(Keys(namespace).worker_stats(worker_id), timeout=10.0):
+            if reply.ok is not None:
+                d = json.loads(reply.ok.payload.to_bytes())
+                now = (int(d["jobs"]), int(d.get("queue_depth", 0)))
+                if now[1] == 0 and now == last:
+                    return now[0]
+                last = now
+        time.sleep(0.25)
+    raise AssertionError(f"{worker_id}'s job count did not settle in {timeout_s} s")
+
+
 @pytest.fixture
 def mesh(tmp_path):
     """A router, two honest workers (one process) and the liar, all seen by a client; yields (endpoint,
@@ -97,7 +115,7 @@ def test_trainer_label_writes_only_honest_rows_and_a_quarantine_outlives_the_cli
     c.close()
     session = stats_session(endpoint)
     try:
-        ran = worker_jobs(session, namespace, liar_id)
+        ran = settled_jobs(session, namespace, liar_id)  # batches the first client left in flight counted
         assert ran > 0  # it did answer, and was caught
 
         # A second run on the same label cache file trusts it with nothing, from its start.
@@ -159,9 +177,9 @@ def test_settle_takes_corrections_resimulates_a_quarantined_workers_rows_and_mar
     from protocol import SimJob
 
     jobs = [SimJob.of(f"j{i}", hand_verts=np.zeros((3, 3)) + i, hand="h" * 64, obj="o" * 64, obj_rot=np.eye(3),
-                      obj_trans=np.zeros(3), profile=DEEPSIMHO_V1) for i in range(4)]
+                      obj_trans=np.zeros(3), profile=DEEPSIMHO_V1) for i in range(5)]
     first = [_result("j0", "good", 0.001), _result("j1", "liar", 0.5), _result("j2", "liar", 0.5),
-             _result("j3", "good", 0.003)]
+             _result("j3", "good", 0.003), _result("j4", "liar", 0.5)]
     fixes = Corrections()
     fixes.add(jobs[1], _result("j1", "good", 0.002))  # the audit's relabel of a row the liar answered
     resubmitted = []
@@ -176,8 +194,9 @@ def test_settle_takes_corrections_resimulates_a_quarantined_workers_rows_and_mar
         return out
 
     s = settle(jobs, first, fixes, lambda: {"liar"}, resubmit)
-    assert s.relabelled == [1] and s.resimulated == [] and s.unrepaired == [2] and s.quarantined == ["liar"]
+    assert s.relabelled == [1] and s.resimulated == [4] and s.unrepaired == [2] and s.quarantined == ["liar"]
     assert s.results[1].displacement_m == 0.002 and s.results[0] is first[0] and s.results[3] is first[3]
+    assert s.results[4].worker_id == "b" and s.results[4].displacement_m == 0  # simulated again, by another
     assert is_unrepaired(s.results[2]) and s.results[2].status == STATUS_ERROR and "liar" in s.results[2].error
     assert resubmitted.count("j2") == 3  # tried again each round
     other = SimJob.of("j1", hand_verts=np.full((3, 3), 7.0), hand="h" * 64, obj="o" * 64, obj_rot=np.eye(3),
@@ -254,15 +273,20 @@ def test_evaluate_refine_and_synth_write_only_honest_labels(mesh, tmp_path):
     np.testing.assert_array_equal(stable_after, offline_after[0])
     np.testing.assert_allclose(sd_after, offline_after[1], rtol=1e-9, atol=1e-12)
 
-    # trainer evaluate: its SR is offline's
+    # trainer evaluate: its SR and its mean SD are offline's (a flipped row moves the mean SD even where
+    # flips in both directions leave the SR as it was); the liar answered this client too, and was caught
     p = trainer("evaluate", "--predictions", str(pred), "--json", str(tmp_path / "m.json"), *via)
     assert p.returncode == 0, p.stderr[-3000:]
+    assert f"quarantined: {liar_id}" in p.stderr
     m = next(iter(json.loads((tmp_path / "m.json").read_text()).values()))
-    assert m["SR_pct"] == pytest.approx(100 * _offline(pred, "deepsimho-v1")[0].mean())
+    stable_v1, sd_v1 = _offline(pred, "deepsimho-v1")
+    assert m["SR_pct"] == pytest.approx(100 * stable_v1.mean())
+    assert m["SD_cm"] == pytest.approx(100 * sd_v1.mean(), rel=1e-9)
 
     # trainer synth: every sample's label is offline's
     p = trainer("synth", "--out", str(tmp_path / "synth"), "--num", "12", "--image-size", "32", *via)
     assert p.returncode == 0, p.stderr[-3000:]
+    assert f"quarantined: {liar_id}" in p.stderr
     from trainer.hand import load_hand
     from trainer.objects import load_object
 

@@ -304,3 +304,33 @@ def test_refine_pictures_draws_the_chosen_samples_before_and_after(required, tmp
     tiles = [img[k * (TILE_PX + 22) + 22:(k + 1) * (TILE_PX + 22), c * TILE_PX:(c + 1) * TILE_PX]
              for k in range(len(rows)) for c in (0, 1)]
     assert all((t < 200).mean() > 0.02 for t in tiles)  # every tile shows a hand and an object, not the background
+
+
+def test_a_row_the_audit_could_not_repair_is_marked_and_the_command_exits_3(required, tmp_path, capsys, monkeypatch):
+    """What ``trainer refine`` does with a row the audit's settle marks (a quarantined worker's label that
+    could not be simulated again): the output is written, the row's ``refine_audit_unrepaired`` is set and
+    the summary counts it, and the command exits with status 3. The audit's settle is the real one, with
+    the first scored row of the run then marked as settle marks it (repairs.unrepaired_result)."""
+    from trainer.labels import pool as pool_mod
+    from trainer.labels.repairs import unrepaired_result
+
+    real = pool_mod.SimPool.settle
+    marked = []
+
+    def settle(self, jobs, results, wait_s=0.0, timeout_s=None):
+        out = real(self, jobs, results, wait_s, timeout_s)
+        if wait_s != 0.0 and not marked:  # the scored rows the output reports (waited for)
+            out.results[0] = unrepaired_result(out.results[0], "the label came from worker w, quarantined")
+            out.unrepaired.append(0)
+            marked.append(jobs[0].job_id)
+        return out
+
+    monkeypatch.setattr(pool_mod.SimPool, "settle", settle)
+    _, path = required
+    out = tmp_path / "r.npz"
+    code, _, err = _run(capsys, "refine", str(path), "--out", out, "--budget", "4", "--local-workers", "2",
+                        "--procedural-objects", "--profile", "deepsimho-v1-fast")
+    assert code == 3 and marked, err[-2000:]
+    with np.load(out) as d:
+        assert d["refine_audit_unrepaired"].sum() == 1
+    assert _summary(out)["unrepaired"] == 1

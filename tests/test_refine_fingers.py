@@ -158,7 +158,50 @@ def test_finger_moves_go_through_the_hand_model_and_keep_the_guarantee(hand, pre
     assert np.array_equal(m.verts, bare["hand_verts"]) and np.array_equal(m.joints, bare["joints3d"])
 
 
-def test_the_default_surrogate_screens_and_never_makes_an_output_worse(predictions, tmp_path):
+def _watch_the_screen(monkeypatch) -> list:
+    """Record every Screen.score_moves call (rows, moves, guesses) and every Rows.move call after it."""
+    from trainer.refine.search import Rows, Screen
+
+    calls, score, move = [], Screen.score_moves, Rows.move
+
+    def scored(self, rows, i, d, layout, by="sd"):
+        out = score(self, rows, i, d, layout, by)
+        calls.append(("screen", np.array(i), np.array(d), out[1].copy(), out[2].copy()))
+        return out
+
+    def moved(self, i, d, layout):
+        calls.append(("move", np.array(i), np.array(d)))
+        return move(self, i, d, layout)
+
+    monkeypatch.setattr(Screen, "score_moves", scored)
+    monkeypatch.setattr(Rows, "move", moved)
+    return calls
+
+
+def _assert_the_simulated_are_the_best_ranked(calls: list, opts) -> None:
+    """After each screened round, the candidates simulated for a row are its best ranked ones: no candidate
+    left out ranks better (the surrogate's SD plus the proximity cost) than one simulated, except the
+    round's first (the input or the start), which is always simulated."""
+    from trainer.refine.search import proximity_cm
+
+    rounds = 0
+    for k, c in enumerate(calls):
+        if c[0] != "screen":
+            continue
+        _, i, d, guess, fingers_sq = c
+        nxt = next(x for x in calls[k + 1:] if x[0] == "move")  # the simulated candidates of this round
+        rank = guess + proximity_cm(d, opts, fingers_sq)
+        for r in np.unique(i):
+            cand, g, picked = d[i == r], rank[i == r], nxt[2][nxt[1] == r]
+            chosen = np.array([np.flatnonzero((cand == p).all(1))[0] for p in picked])  # each one screened
+            chosen = chosen[chosen != 0] if rounds == 0 else chosen  # the given first is not ranked
+            left = np.setdiff1d(np.arange(1 if rounds == 0 else 0, len(cand)), chosen)
+            assert len(chosen) and g[chosen].max() <= g[left].min(), (rounds, r)
+        rounds += 1
+    assert rounds >= 1
+
+
+def test_the_default_surrogate_screens_and_never_makes_an_output_worse(predictions, tmp_path, monkeypatch):
     from trainer.labels.service import LabelService
 
     pred, _ = predictions
@@ -167,6 +210,11 @@ def test_the_default_surrogate_screens_and_never_makes_an_output_worse(predictio
     with LabelService(local_workers=2, label_cache=tmp_path / "labels.sqlite") as service:  # the Python API's way in
         res = refine_predictions(pred, service, table, SearchOptions(budget=16, screen=64, start="input"),
                                  surrogate=sur)  # the screen alone (with a surrogate the default starts from DeepSim)
+        # the screen's picks, watched: every screened round's scores, then the candidates moved to be simulated
+        watched = _watch_the_screen(monkeypatch)
+        opts = SearchOptions(budget=16, screen=64, start="input")
+        refine_predictions(pred, service, table, opts, surrogate=sur)
+    _assert_the_simulated_are_the_best_ranked(watched, opts)
     rep, s = res.report, res.summary
     assert (rep["cost_after_cm"] <= rep["cost_before_cm"] + 1e-9).all() and s["lost"] == 0
     assert (rep["simulations"] == 16).all()  # screening costs no simulation
@@ -205,3 +253,32 @@ def test_the_articulation_keys_come_together(predictions):
         check_predictions({k: v for k, v in pred.items() if k not in ("hand_betas", "hand_trans")})
     with pytest.raises(PredictionsError, match="'hand_pose' has shape"):
         check_predictions({**pred, "hand_pose": pred["hand_pose"][:, :15]})
+
+
+def test_the_move_sets_and_the_finger_weight_from_the_command_line(predictions, tmp_path, capsys):
+    """``--moves object+fingers`` curls fingers and leaves the root; ``object+root+fingers`` moves both; a
+    larger ``--finger-weight`` makes the fingers' moves dearer, so they curl less; ``--search-hand`` with
+    another ``--moves`` is one line and exit 2. DeepSim alone (budget 0): no workers needed."""
+    _, path = predictions
+
+    def refine(name, *extra):
+        out = tmp_path / f"{name}.npz"
+        p = run_trainer(capsys, "refine", str(path), "--out", out, "--budget", "0", "--surrogate", "default",
+                        *extra)
+        assert p.returncode == 0, p.stderr[-2000:]
+        with np.load(out) as d:
+            return {k: d[f"refine_{k}"] for k in ("hand_moved_mm", "hand_turned_deg", "fingers_curl_deg",
+                                                   "obj_moved_mm")}
+
+    fingers = refine("f", "--moves", "object+fingers")
+    assert (fingers["hand_moved_mm"] == 0).all() and (fingers["hand_turned_deg"] == 0).all()
+    assert (fingers["fingers_curl_deg"] > 0).sum() >= N // 2
+    both = refine("rf", "--moves", "object+root+fingers")
+    assert (both["hand_moved_mm"] > 0).sum() >= N // 2 and (both["fingers_curl_deg"] > 0).sum() >= N // 2
+    cheap = refine("cheap", "--moves", "object+fingers", "--finger-weight", "0.05")
+    dear = refine("dear", "--moves", "object+fingers", "--finger-weight", "500")
+    assert dear["fingers_curl_deg"].mean() < 0.5 * cheap["fingers_curl_deg"].mean()
+    p = run_trainer(capsys, "refine", str(path), "--out", tmp_path / "x.npz", "--budget", "0", "--surrogate",
+                    "default", "--search-hand", "--moves", "object+fingers")
+    err = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(err) == 1 and "--search-hand" in err[0] and not (tmp_path / "x.npz").exists()

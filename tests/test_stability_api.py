@@ -58,6 +58,43 @@ def test_the_same_prediction_as_the_searchs_batched_screen(setup):
     np.testing.assert_allclose(sd.numpy(), sd_batched, atol=1e-6)
     np.testing.assert_allclose(p.numpy(), 1 / (1 + np.exp(-logit)), atol=1e-6)
     np.testing.assert_allclose(sd_regressed.numpy(), sd.numpy(), atol=2e-3)
+    # With a gradient asked the loss takes the torch path, not the compiled pass the screen takes: the two
+    # implementations agree on these configurations.
+    trans_g = trans.clone().requires_grad_(True)
+    assert not loss.features._kernel_applies(trans_g)
+    sd_torch = loss.sd(h.verts, rot, trans_g, root=h.joints[:, 0])
+    np.testing.assert_allclose(sd_torch.detach().numpy(), sd_batched, atol=1e-4)
+
+
+def test_several_objects_each_row_read_against_its_own(setup):
+    """obj_index picks each row's object: the same SD as a loss made with that object alone."""
+    hand, m, _, h = setup
+    other = load_object("003_cracker_box")
+    two = StabilityLoss("default", hand=hand, objects=[object_from_mesh(m.verts, m.faces),
+                                                       object_from_mesh(other.verts, other.faces)])
+    alone = StabilityLoss("default", hand=hand, objects=[object_from_mesh(other.verts, other.faces)])
+    rot, trans = torch.eye(3).repeat(3, 1, 1), h.joints[:, 0] + torch.tensor([0.0, 0.0, 0.05])
+    with torch.no_grad():
+        mixed = two.sd(h.verts, rot, trans, torch.tensor([0, 1, 0]))
+        first = two.sd(h.verts, rot, trans)
+        second = alone.sd(h.verts, rot, trans)
+    np.testing.assert_allclose(mixed.numpy()[[0, 2]], first.numpy()[[0, 2]], atol=1e-6)
+    np.testing.assert_allclose(mixed.numpy()[1], second.numpy()[1], atol=1e-6)
+    assert not np.allclose(first.numpy(), second.numpy(), atol=1e-4)  # the two objects do differ
+
+
+def test_a_step_against_the_gradient_lowers_the_predicted_sd(setup):
+    """Known without the code: a small enough step along minus the gradient lowers a smooth function."""
+    hand, _, loss, h = setup
+    rot = torch.eye(3).repeat(3, 1, 1)
+    trans = (h.joints[:, 0] + torch.tensor([0.0, 0.02, 0.05])).requires_grad_(True)
+    value = loss(h.verts, rot, trans)
+    value.backward()
+    step = 1e-3 * trans.grad / trans.grad.norm()  # 1 mm in all
+    with torch.no_grad():
+        lower = loss(h.verts, rot, trans - step)
+        higher = loss(h.verts, rot, trans + step)
+    assert lower < value < higher
 
 
 def test_an_object_far_from_the_hand_is_predicted_to_fall(setup):
@@ -93,6 +130,12 @@ def test_the_loss_keeps_what_the_mask_keeps_and_is_zero_when_none(setup):
     assert (trans.grad == 0).all()
     with pytest.raises(ValueError, match="gt_stable"):
         loss(h.verts, rot, trans, sim_sd_m=other)
+    # the simulator agreeing with DeepSim's side on rows 0 and 2 only: the loss is their mean
+    agree = torch.where(sd < loss.threshold_m, torch.tensor(0.001), torch.tensor(0.5))
+    partly = agree.clone()
+    partly[1] = other[1]
+    kept = loss(h.verts, rot, trans, gt_stable=torch.ones(3, dtype=torch.bool), sim_sd_m=partly)
+    assert torch.isclose(kept, sd[[0, 2]].mean())
 
 
 def test_a_mano_topology_hand_with_the_default_and_with_its_own_surrogate(tmp_path):
@@ -145,11 +188,22 @@ def test_wrong_inputs_are_refused_with_what_is_wrong(setup):
 
 
 def test_the_readme_example_runs_and_the_stability_term_goes_down():
+    """The example's SD falls with the stability term, and falls less without it (weight 0): the term's
+    gradient is live, not the accuracy term's side effect."""
     env = {**os.environ, "MUJOCO_GL": "egl"}
-    out = subprocess.run([sys.executable, str(ROOT / "examples" / "stability_loss.py"), "--steps", "100",
-                          "--grasps", "4"], capture_output=True, text=True, env=env, cwd=ROOT, timeout=240)
-    assert out.returncode == 0, out.stderr
-    lines = [ln for ln in out.stdout.splitlines() if ln.startswith("step")]
-    sd = [float(ln.split("DeepSim's SD ")[1].split(" cm")[0]) for ln in lines]
-    err = [float(ln.split("object error ")[1].split(" cm")[0]) for ln in lines]
-    assert len(lines) == 2 and err[-1] < err[0] and sd[-1] < sd[0]
+
+    def run(weight):
+        out = subprocess.run([sys.executable, str(ROOT / "examples" / "stability_loss.py"), "--steps", "100",
+                              "--grasps", "4", "--stability-weight", str(weight)],
+                             capture_output=True, text=True, env=env, cwd=ROOT, timeout=240)
+        assert out.returncode == 0, out.stderr
+        lines = [ln for ln in out.stdout.splitlines() if ln.startswith("step")]
+        assert len(lines) == 2
+        sd = [float(ln.split("DeepSim's SD ")[1].split(" cm")[0]) for ln in lines]
+        err = [float(ln.split("object error ")[1].split(" cm")[0]) for ln in lines]
+        return sd, err
+
+    sd, err = run(1.0)  # the example's weight
+    sd_off, _ = run(0.0)
+    assert err[-1] < err[0] and sd[-1] < sd[0]
+    assert sd_off[0] == sd[0] and sd[-1] < sd_off[-1] - 0.1  # the same start; lower with the term than without

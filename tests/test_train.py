@@ -35,12 +35,26 @@ def tiny_config(root, out, *over):
     return load_config("synthetic-cpu", tiny_overrides(root, out, *over))
 
 
-def test_two_iterations_of_algorithm_1_end_to_end(tiny_synth, tmp_path, pool):
+def test_two_iterations_of_algorithm_1_end_to_end(tiny_synth, tmp_path, pool, monkeypatch):
+    from trainer.labels.cache import CachedLabeller
+
+    settled = []  # every batch's labels pass through the labeller's settle (the audit's repairs) before use
+    real_settle = CachedLabeller.settle
+
+    def spy(self, jobs, results, *a, **k):
+        out = real_settle(self, jobs, results, *a, **k)
+        settled.append(([j.job_id for j in jobs], [r.job_id for r in results], out.results))
+        return out
+
+    monkeypatch.setattr(CachedLabeller, "settle", spy)
     root, _ = tiny_synth
     cfg = tiny_config(root, tmp_path / "run")
     before = {k: v.clone() for k, v in build_run(cfg).deepsim.state_dict().items()}  # same seed, same init
     tr = train(cfg, resume=False, pool=pool)
     assert tr.state.step == 2
+    # train() itself settled both batches: 3 groups of the batch's 4 samples each, in job order
+    assert [ids for ids, _, _ in settled] == [[f"{step}-{k}" for k in range(12)] for step in (0, 1)]
+    assert all(ids == got for ids, got, _ in settled)
     rows = [r for r in tr.state.history if "deepsim_loss" in r]
     assert len(rows) == 2  # both batches went through DeepSim's and the base network's updates
     for r in rows:
