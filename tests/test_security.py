@@ -280,3 +280,60 @@ def test_a_worker_answers_only_under_its_own_login(secure_router, tmp_path):
         for s in (trainer, worker):
             s.close()
         w.stop()
+
+
+def _two_login_router(tmp_path, credentials):
+    """The secure router with a second worker login, ``liar``, with its own rules (its ids begin with it)."""
+    credentials.write_text(credentials.read_text() + "liar:change-me-liar\n")
+    ep = free_loopback_endpoint()
+    text = (DEPLOY / "zenoh" / "router-secure.json5").read_text()
+    rules = '''      { id: "liar-serves", flows: ["ingress"], permission: "allow", messages: ["declare_queryable", "reply"],
+        key_exprs: ["deepsimho/default/workers/liar.$*/jobs", "deepsimho/default/workers/liar.$*/stats"] },
+      { id: "liar-token", flows: ["ingress"], permission: "allow", messages: ["liveliness_token"],
+        key_exprs: ["deepsimho/default/workers/liar.$*/alive"] },
+'''
+    anchor = '      // (queries reach it on any worker'
+    assert anchor in text
+    text = text.replace(anchor, rules + anchor, 1)
+    anchor = '      { id: "trainers", usernames: ["trainer"] },'
+    text = text.replace(anchor, '      { id: "liars", usernames: ["liar"] },\n' + anchor, 1)
+    anchor = '      { id: "trainer-policy", subjects: ["trainers"],'
+    text = text.replace(anchor, '      { id: "liar-policy", subjects: ["liars"], rules: ["liar-serves", "liar-token", '
+                                '"worker-gets-jobs", "worker-fetches-assets", "worker-receives-assets"] },\n' + anchor, 1)
+    text = text.replace("tcp/[::]:7447", ep).replace("/run/secrets/zenoh-credentials.txt", str(credentials))
+    (tmp_path / "router-two-logins.json5").write_text(text)
+    return ep, zenoh.open(zenoh.Config.from_file(str(tmp_path / "router-two-logins.json5")))
+
+
+def test_with_logins_a_restarted_liar_stays_quarantined(tmp_path, credentials):
+    """``audit_logins`` on a secure mesh where the liar has its own login: once the audit quarantines it,
+    the liar restarted (a new process, a new id under the same login) is quarantined from its first
+    appearance and gets no job; the honest workers of the other login keep serving."""
+    from test_audit import WRONG_WORKER
+
+    ep, router = _two_login_router(tmp_path, credentials)
+    honest = WorkerProcess(ep, "default", tmp_path, "--zenoh-config", str(client_cfg(tmp_path)), procs=2)
+    liar_cfg = str(client_cfg(tmp_path, "liar", "change-me-liar"))
+    liars = [WorkerProcess(ep, "default", tmp_path, "--zenoh-config", liar_cfg, program=WRONG_WORKER)]
+    try:
+        with SimPool(PoolOptions(connect=[ep], zenoh_config=str(client_cfg(tmp_path, "trainer", "change-me-trainer")),
+                                 audit_logins=True, audit_fraction=1.0, batch_size=2, audit_seed=0)) as pool:
+            batch = cube_workload(40, seed=21)
+            pool.add_assets(batch.topology, batch.object)
+            pool.wait_for_workers(3, 60)
+            first = {w for w in pool.workers if w.startswith("liar.")}
+            assert len(first) == 1 and all(w.startswith(("liar.", "worker.")) for w in pool.workers)
+            pool.map(batch.jobs(DEEPSIMHO_V1))
+            wait_until(lambda: first <= pool.quarantined(), 60, "the liar's quarantine")
+            assert liars[0].stop() == 0
+            liars.append(WorkerProcess(ep, "default", tmp_path, "--zenoh-config", liar_cfg, program=WRONG_WORKER))
+            again = wait_until(lambda: {w for w in pool.workers if w.startswith("liar.")} - first, 60, "the restart")
+            assert again <= pool.quarantined()  # quarantined before it answered anything
+            more = cube_workload(40, seed=22)
+            got = pool.map(more.jobs(DEEPSIMHO_V1))
+            assert all(r.status == "ok" and r.worker_id.startswith("worker.") for r in got)
+            assert not any(w.startswith("worker.") for w in pool.quarantined())
+    finally:
+        for w in (honest, *liars):
+            w.stop()
+        router.close()
