@@ -521,3 +521,30 @@ def test_the_wait_for_repairs_gives_up_at_close_wait_s_and_says_what_is_left(cap
         with pool._cond:
             pool._workers.clear()
         pool.close()
+
+
+def test_what_the_audit_cannot_do_is_in_the_stats_and_in_a_commands_summary():
+    """Two workers on two hosts: no referee. The pool's stats carry it (``audit.cannot_act``, as ``trainer
+    status`` shows it) and a command's summary says it in its ``audit: cannot act:`` line."""
+    from trainer.labels.jobqueue import WorkerState
+    from trainer.labels.repairs import audit_lines
+
+    pool = SimPool(PoolOptions(namespace=unique_namespace(), listen=[free_loopback_endpoint()]))
+    try:
+        with pool._cond:
+            for wid, host in (("w-1", "a"), ("w-2", "b")):
+                w = WorkerState(wid, book=pool.audit.worker(wid))
+                w.book.host = host
+                pool._workers[wid] = w
+        audit = pool.stats()["audit"]
+        assert "no referee" in audit["cannot_act"]
+        assert [ln for ln in audit_lines(audit) if ln.startswith("audit: cannot act: ")] == [
+            f"audit: cannot act: {audit['cannot_act']}"]
+        with pool._cond:
+            pool.audit.worker("w-3").host = "c"
+            pool._workers["w-3"] = WorkerState("w-3", book=pool.audit.worker("w-3"))
+        assert pool.stats()["audit"]["cannot_act"] is None and audit_lines(pool.stats()["audit"]) == []
+    finally:
+        with pool._cond:
+            pool._workers.clear()
+        pool.close()
