@@ -61,6 +61,8 @@ class PoolAudit:
         """Put the records our audit changed (the latest of each worker's), outside the lock."""
         with self._cond:
             out, self._audit_out[:] = list(self._audit_out), []
+            if self._closed:  # a batch that ended as the pool closed: its session is gone
+                return
         for record in {r["worker_id"]: r for r in out}.values():
             self._audit_board.publish(record)
 
