@@ -64,10 +64,7 @@ class Keys:
 
     def worker_id_of(self, key: str) -> str:
         """The worker id in a ``workers/<id>/...`` key of this namespace."""
-        head = f"{self.prefix}/workers/"
-        if not key.startswith(head):
-            raise ValueError(f"{key!r} is not a worker key of namespace {self.namespace!r}")
-        return key[len(head):].split("/", 1)[0]
+        return self._tail(key, "workers", "a worker key").split("/", 1)[0]
 
     # assets
     def asset(self, content_hash: str) -> str:
@@ -78,10 +75,7 @@ class Keys:
         return f"{self.prefix}/assets/*"
 
     def asset_hash_of(self, key: str) -> str:
-        head = f"{self.prefix}/assets/"
-        if not key.startswith(head):
-            raise ValueError(f"{key!r} is not an asset key of namespace {self.namespace!r}")
-        return key[len(head):]
+        return self._tail(key, "assets", "an asset key")
 
     # pool clients
     def client_stats(self, client_id: str) -> str:
@@ -101,10 +95,7 @@ class Keys:
 
     def quarantined_worker_of(self, key: str) -> str:
         """The worker id in a ``quarantine/<id>`` key of this namespace."""
-        head = f"{self.prefix}/quarantine/"
-        if not key.startswith(head):
-            raise ValueError(f"{key!r} is not a quarantine key of namespace {self.namespace!r}")
-        return check_name(key[len(head):], "worker id")
+        return check_name(self._tail(key, "quarantine", "a quarantine key"), "worker id")
 
     # the audit's records of workers: audits passed since the last charge, evidence (trainer/labels/audit.py)
     def audit_record(self, worker_id: str) -> str:
@@ -116,10 +107,14 @@ class Keys:
 
     def audited_worker_of(self, key: str) -> str:
         """The worker id in an ``audit/<id>`` key of this namespace."""
-        head = f"{self.prefix}/audit/"
+        return check_name(self._tail(key, "audit", "an audit record key"), "worker id")
+
+    def _tail(self, key: str, family: str, what: str) -> str:
+        """What follows ``<prefix>/<family>/`` in ``key``; ValueError naming ``what`` it is not."""
+        head = f"{self.prefix}/{family}/"
         if not key.startswith(head):
-            raise ValueError(f"{key!r} is not an audit record key of namespace {self.namespace!r}")
-        return check_name(key[len(head):], "worker id")
+            raise ValueError(f"{key!r} is not {what} of namespace {self.namespace!r}")
+        return key[len(head):]
 
     # training
     def train_metrics(self, run_id: str) -> str:
