@@ -25,12 +25,43 @@ from .objects import PreparedObject
 from .scene import HAND_BODY, build_scene, part_mesh_name
 
 
+class KabschFits:
+    """Kabsch fits of K reference point sets onto posed copies of them, all at once: the sets padded to
+    the largest with a mask. A padded row adds exact zeros to every sum, so each fit is the one-set fit's
+    arithmetic."""
+
+    def __init__(self, refs: list[np.ndarray]):
+        k, n = len(refs), max(len(r) for r in refs)
+        self.mask = np.zeros((k, n, 1))
+        self.ref = np.zeros((k, n, 3))
+        for j, r in enumerate(refs):
+            self.ref[j, :len(r)], self.mask[j, :len(r)] = r, 1.0
+        self.count = np.array([len(r) for r in refs], np.float64)[:, None]
+        self.centre = self.ref.sum(axis=1) / self.count
+        self.centred_t = np.swapaxes((self.ref - self.centre[:, None]) * self.mask, 1, 2)
+
+    def pad(self, sets: list[np.ndarray]) -> np.ndarray:
+        """(K, N, 3) of K point sets, each as long as its reference."""
+        out = np.zeros_like(self.ref)
+        for j, p in enumerate(sets):
+            out[j, :len(p)] = p
+        return out
+
+    def fit(self, posed: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        """Rotations (K, 3, 3), translations (K, 3) and the largest vertex residual of the fits onto
+        ``posed`` (K, N, 3, padded rows zero)."""
+        cp = posed.sum(axis=1) / self.count
+        rots = _kabsch_rotations(self.centred_t @ ((posed - cp[:, None]) * self.mask))
+        ts = cp - np.einsum("kij,kj->ki", rots, self.centre)
+        fitted = self.ref @ np.swapaxes(rots, 1, 2) + ts[:, None]
+        return rots, ts, float((np.abs(fitted - posed) * self.mask).max())
+
+
 def kabsch_many(refs: list[np.ndarray], poseds: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """Kabsch for many point sets at once: rotations (K, 3, 3) and translations (K, 3)."""
-    cr = np.stack([r.mean(axis=0) for r in refs])
-    cp = np.stack([p.mean(axis=0) for p in poseds])
-    rot = _kabsch_rotations(np.stack([(r - a).T @ (p - b) for r, p, a, b in zip(refs, poseds, cr, cp)]))
-    return rot, cp - np.einsum("kij,kj->ki", rot, cr)
+    fits = KabschFits(refs)
+    rots, ts, _ = fits.fit(fits.pad(poseds))
+    return rots, ts
 
 
 class BodyBVH:
@@ -92,7 +123,6 @@ def quat_to_mat(quat: np.ndarray) -> np.ndarray:
 class RigidHandScene:
     def __init__(self, profile: SimProfile, obj: PreparedObject, parts: HandParts, rest_verts: np.ndarray):
         self.parts = parts
-        self.ref_part_verts = [np.asarray(rest_verts[idx], np.float64) for idx in parts.vert_index]
         meshes = [(label, rest_verts[idx], f) for label, idx, f in zip(parts.labels, parts.vert_index, parts.faces)]
         self.scene = build_scene(profile, obj, meshes)
         self.model = self.scene.compile()
@@ -105,29 +135,17 @@ class RigidHandScene:
         self.ref_geom_quat = self.model.geom_quat[self.geom_ids].copy()
         # the parts' rows of the tree's leaves, in the tree's order
         self.leaf_part = np.array([int(np.flatnonzero(self.geom_ids == g)[0]) for g in self.hand_bvh.leaf_geoms])
-        # All parts at once, padded to the largest: (K, N) vertex indices and a mask. A padded row adds
-        # exact zeros to every sum, so the fit is the per-part fit's arithmetic.
-        k, n = len(parts.vert_index), max(len(i) for i in parts.vert_index)
-        self.pad_index = np.zeros((k, n), np.int64)
-        self.pad_mask = np.zeros((k, n, 1))
+        # every part's fit at once: its vertices' indices padded as KabschFits pads the reference parts
+        self.fits = KabschFits([np.asarray(rest_verts[idx], np.float64) for idx in parts.vert_index])
+        self.pad_index = np.zeros(self.fits.mask.shape[:2], np.int64)
         for j, idx in enumerate(parts.vert_index):
             self.pad_index[j, :len(idx)] = idx
-            self.pad_mask[j, :len(idx)] = 1.0
-        self.pad_count = np.array([len(i) for i in parts.vert_index], np.float64)[:, None]
-        self.ref_centre = np.stack([r.mean(axis=0) for r in self.ref_part_verts])
-        self.ref_pad = np.asarray(rest_verts, np.float64)[self.pad_index] * self.pad_mask
-        self.ref_centred_t = np.swapaxes((self.ref_pad - self.ref_centre[:, None]) * self.pad_mask, 1, 2)
 
     def part_poses(self, hand_verts: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
         """Where the part geoms (``geom_ids``) go for ``hand_verts``, in the hand body's frame:
         positions (K, 3), quaternions (K, 4), and the largest vertex fit residual in metres. Changes
         nothing (the Warp backend places the parts of many configurations at once with it)."""
-        posed = np.asarray(hand_verts, np.float64)[self.pad_index] * self.pad_mask  # (K, N, 3)
-        cp = posed.sum(axis=1) / self.pad_count
-        rots = _kabsch_rotations(self.ref_centred_t @ ((posed - cp[:, None]) * self.pad_mask))
-        ts = cp - np.einsum("kij,kj->ki", rots, self.ref_centre)
-        fitted = self.ref_pad @ np.swapaxes(rots, 1, 2) + ts[:, None]
-        residual = float((np.abs(fitted - posed) * self.pad_mask).max())
+        rots, ts, residual = self.fits.fit(np.asarray(hand_verts, np.float64)[self.pad_index] * self.fits.mask)
         pos = (rots @ self.ref_geom_pos[:, :, None])[:, :, 0] + ts  # as rots[k] @ pos[k], bit for bit
         quats = np.empty((len(self.geom_ids), 4))
         quat_r = np.zeros(4)
@@ -141,7 +159,7 @@ class RigidHandScene:
         pos, quats, residual = self.part_poses(hand_verts)
         self.model.geom_pos[self.geom_ids] = pos
         self.model.geom_quat[self.geom_ids] = quats
-        self.hand_bvh.refit(_quat_mats(quats[self.leaf_part]))
+        self.hand_bvh.refit(np.stack([quat_to_mat(q) for q in quats[self.leaf_part]]))
         return residual
 
 
@@ -153,13 +171,3 @@ def _kabsch_rotations(h: np.ndarray) -> np.ndarray:
     d[d == 0] = 1.0
     v[:, :, 2] *= d[:, None]
     return v @ ut
-
-
-def _quat_mats(q: np.ndarray) -> np.ndarray:
-    """Rotation matrices (K, 3, 3) of unit quaternions (K, 4) (w, x, y, z)."""
-    w, x, y, z = q.T
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], 1)
