@@ -286,23 +286,21 @@ def _two_login_router(tmp_path, credentials):
     """The secure router with a second worker login, ``liar``, with its own rules (its ids begin with it)."""
     credentials.write_text(credentials.read_text() + "liar:change-me-liar\n")
     ep = free_loopback_endpoint()
-    text = (DEPLOY / "zenoh" / "router-secure.json5").read_text()
-    rules = '''      { id: "liar-serves", flows: ["ingress"], permission: "allow", messages: ["declare_queryable", "reply"],
-        key_exprs: ["deepsimho/default/workers/liar.$*/jobs", "deepsimho/default/workers/liar.$*/stats"] },
-      { id: "liar-token", flows: ["ingress"], permission: "allow", messages: ["liveliness_token"],
-        key_exprs: ["deepsimho/default/workers/liar.$*/alive"] },
-'''
-    anchor = '      // (queries reach it on any worker'
-    assert anchor in text
-    text = text.replace(anchor, rules + anchor, 1)
-    anchor = '      { id: "trainers", usernames: ["trainer"] },'
-    text = text.replace(anchor, '      { id: "liars", usernames: ["liar"] },\n' + anchor, 1)
-    anchor = '      { id: "trainer-policy", subjects: ["trainers"],'
-    text = text.replace(anchor, '      { id: "liar-policy", subjects: ["liars"], rules: ["liar-serves", "liar-token", '
-                                '"worker-gets-jobs", "worker-fetches-assets", "worker-receives-assets"] },\n' + anchor, 1)
-    text = text.replace("tcp/[::]:7447", ep).replace("/run/secrets/zenoh-credentials.txt", str(credentials))
-    (tmp_path / "router-two-logins.json5").write_text(text)
-    return ep, zenoh.open(zenoh.Config.from_file(str(tmp_path / "router-two-logins.json5")))
+    rules = '      // (queries reach it on any worker'
+    subjects = '      { id: "trainers", usernames: ["trainer"] },'
+    policies = '      { id: "trainer-policy", subjects: ["trainers"],'
+    liar_rules = (
+        '      { id: "liar-serves", flows: ["ingress"], permission: "allow", messages: ["declare_queryable", "reply"],\n'
+        '        key_exprs: ["deepsimho/default/workers/liar.$*/jobs", "deepsimho/default/workers/liar.$*/stats"] },\n'
+        '      { id: "liar-token", flows: ["ingress"], permission: "allow", messages: ["liveliness_token"],\n'
+        '        key_exprs: ["deepsimho/default/workers/liar.$*/alive"] },\n')
+    cfg = render("router-secure.json5", tmp_path, **{
+        "tcp/[::]:7447": ep, "/run/secrets/zenoh-credentials.txt": str(credentials),
+        rules: liar_rules + rules,
+        subjects: '      { id: "liars", usernames: ["liar"] },\n' + subjects,
+        policies: '      { id: "liar-policy", subjects: ["liars"], rules: ["liar-serves", "liar-token", '
+                  '"worker-gets-jobs", "worker-fetches-assets", "worker-receives-assets"] },\n' + policies})
+    return ep, zenoh.open(zenoh.Config.from_file(str(cfg)))
 
 
 def test_with_logins_a_restarted_liar_stays_quarantined(tmp_path, credentials):
