@@ -53,7 +53,7 @@ from .dispatch import BatchTiming, send_batch
 from .jobqueue import FAILED_COUNTER, JOB, JobQueues, NoWorkersError, PoolError, QueuedJob, WorkerState, needs_gpu
 from .local import LocalWorkers
 from .pool_audit import PoolAudit
-from .quarantine import AuditRecordBoard, QuarantineBoard
+from .quarantine import AuditRecordBoard, QuarantineBoard, ask_all
 from .repairs import Corrections, Settled
 
 log = logging.getLogger("trainer.labels.pool")
@@ -159,6 +159,7 @@ class SimPool(PoolAudit):
         self._audit_out: list[dict] = []  # records our audit changed, put on the mesh outside the lock
         self.audit.record_listeners.append(self._audit_out.append)
         self._audit_board = AuditRecordBoard(session, self.keys, zenoh, self._adopt_mesh_record, self._held_records)
+        ask_all([self._board, self._audit_board])  # both families asked for at once: one wait, not two
         self._dispatcher = threading.Thread(target=self._dispatch_loop, name="simpool-dispatch", daemon=True)
         self._dispatcher.start()
         self._local = None

@@ -63,21 +63,32 @@ class RecordBoard:
     what = "records"
 
     def __init__(self, session, zenoh, all_key: str, key_of, worker_of, parse, on_record, held):
+        """Declares its queryable and subscriber; the owner asks the mesh (:meth:`ask`, :func:`ask_all`)."""
         self.session, self._zenoh = session, zenoh
         self._all, self._key_of, self._worker_of, self._parse = all_key, key_of, worker_of, parse
         self._on_record, self._held = on_record, held
         self._queryable = session.declare_queryable(all_key, self._on_query)
         self._sub = session.declare_subscriber(all_key, self._on_sample)
-        self.ask()
 
     def ask(self, timeout_s: float = STARTUP_QUERY_S) -> int:
         """Ask the clients on the mesh for the records they hold (waits for their answers); how many."""
+        return ask_all([self], timeout_s)[0]
+
+    def _query(self, timeout_s: float):
+        """The query for the records the mesh's clients hold, sent; its replies come as they arrive."""
+        try:
+            return self.session.get(self._all, timeout=timeout_s)
+        except Exception as exc:  # noqa: BLE001 - a mesh that denies the key (an older router config): no sharing
+            log.warning("%s: could not ask the mesh (%s)", self.what, exc)
+            return ()
+
+    def _take_replies(self, replies) -> int:
         n = 0
         try:
-            for reply in self.session.get(self._all, timeout=timeout_s):
+            for reply in replies:
                 if reply.ok is not None and self._take(str(reply.ok.key_expr), reply.ok.payload.to_bytes()):
                     n += 1
-        except Exception as exc:  # noqa: BLE001 - a mesh that denies the key (an older router config): no sharing
+        except Exception as exc:  # noqa: BLE001 - as above
             log.warning("%s: could not ask the mesh (%s)", self.what, exc)
         return n
 
@@ -115,6 +126,12 @@ class RecordBoard:
     def close(self) -> None:
         undeclare(self._sub)
         undeclare(self._queryable)
+
+
+def ask_all(boards: list[RecordBoard], timeout_s: float = STARTUP_QUERY_S) -> list[int]:
+    """Ask the mesh for every board's records at once (one wait, not one per board); how many each got."""
+    queries = [(b, b._query(timeout_s)) for b in boards]
+    return [b._take_replies(q) for b, q in queries]
 
 
 class QuarantineBoard(RecordBoard):
