@@ -493,58 +493,67 @@ def test_a_workers_record_travels_on_the_mesh_and_a_charge_anywhere_resets_it():
                 p.close()
 
 
-def test_the_wait_for_repairs_gives_up_at_close_wait_s_and_says_what_is_left(caplog):
+@pytest.fixture
+def lone_pool():
+    """``make(**options)``: a pool on its own loopback mesh; ``stand_in(pool, wid, host)``: a worker state it
+    believes in (stats read, never answering). The stand-ins are dropped before the pools close."""
+    from trainer.labels.jobqueue import WorkerState
+
+    pools = []
+
+    def make(**over):
+        pools.append(SimPool(PoolOptions(namespace=unique_namespace(), listen=[free_loopback_endpoint()], **over)))
+        return pools[-1]
+
+    def stand_in(pool, wid, host=""):
+        with pool._cond:
+            w = WorkerState(wid, book=pool.audit.worker(wid))
+            w.book.host = host
+            pool._workers[wid] = w
+
+    yield make, stand_in
+    for pool in pools:
+        with pool._cond:
+            pool._workers.clear()
+        pool.close()
+
+
+def test_the_wait_for_repairs_gives_up_at_close_wait_s_and_says_what_is_left(caplog, lone_pool):
     """With the audit's work unfinished and a worker that could run it, a command's wait before writing
     lasts ``close_wait_s`` and no longer, returns False and names the work left on the log."""
     import logging
     import time
 
-    from trainer.labels.jobqueue import RELABEL, WorkerState
+    from trainer.labels.jobqueue import RELABEL
 
-    pool = SimPool(PoolOptions(namespace=unique_namespace(), listen=[free_loopback_endpoint()], close_wait_s=0.4))
-    try:
-        with pool._cond:
-            w = WorkerState("w-1")
-            w.book = pool.audit.worker("w-1")
-            pool._workers["w-1"] = w  # a worker is there, but it never answers
-            pool.desk.work, pool.desk.work_by_role[RELABEL] = 2, 2
-        caplog.set_level(logging.INFO, logger="trainer.labels.pool")
-        t0 = time.monotonic()
-        assert pool.wait_repairs(why="before writing") is False
-        waited = time.monotonic() - t0
-        assert 0.4 <= waited < 3.0
-        lines = [r.getMessage() for r in caplog.records]
-        assert any("up to 0.4 s" in m and "2 labels of quarantined workers" in m for m in lines), lines
-        assert any("could not finish" in m for m in lines), lines
-        assert pool.wait_repairs(timeout_s=0.0) is False  # no wait at all when told so
-    finally:
-        with pool._cond:
-            pool._workers.clear()
-        pool.close()
+    make, stand_in = lone_pool
+    pool = make(close_wait_s=0.4)
+    stand_in(pool, "w-1")  # a worker is there, but it never answers
+    with pool._cond:
+        pool.desk.work, pool.desk.work_by_role[RELABEL] = 2, 2
+    caplog.set_level(logging.INFO, logger="trainer.labels.pool")
+    t0 = time.monotonic()
+    assert pool.wait_repairs(why="before writing") is False
+    waited = time.monotonic() - t0
+    assert 0.4 <= waited < 3.0
+    lines = [r.getMessage() for r in caplog.records]
+    assert any("up to 0.4 s" in m and "2 labels of quarantined workers" in m for m in lines), lines
+    assert any("could not finish" in m for m in lines), lines
+    assert pool.wait_repairs(timeout_s=0.0) is False  # no wait at all when told so
 
 
-def test_what_the_audit_cannot_do_is_in_the_stats_and_in_a_commands_summary():
+def test_what_the_audit_cannot_do_is_in_the_stats_and_in_a_commands_summary(lone_pool):
     """Two workers on two hosts: no referee. The pool's stats carry it (``audit.cannot_act``, as ``trainer
     status`` shows it) and a command's summary says it in its ``audit: cannot act:`` line."""
-    from trainer.labels.jobqueue import WorkerState
     from trainer.labels.repairs import audit_lines
 
-    pool = SimPool(PoolOptions(namespace=unique_namespace(), listen=[free_loopback_endpoint()]))
-    try:
-        with pool._cond:
-            for wid, host in (("w-1", "a"), ("w-2", "b")):
-                w = WorkerState(wid, book=pool.audit.worker(wid))
-                w.book.host = host
-                pool._workers[wid] = w
-        audit = pool.stats()["audit"]
-        assert "no referee" in audit["cannot_act"]
-        assert [ln for ln in audit_lines(audit) if ln.startswith("audit: cannot act: ")] == [
-            f"audit: cannot act: {audit['cannot_act']}"]
-        with pool._cond:
-            pool.audit.worker("w-3").host = "c"
-            pool._workers["w-3"] = WorkerState("w-3", book=pool.audit.worker("w-3"))
-        assert pool.stats()["audit"]["cannot_act"] is None and audit_lines(pool.stats()["audit"]) == []
-    finally:
-        with pool._cond:
-            pool._workers.clear()
-        pool.close()
+    make, stand_in = lone_pool
+    pool = make()
+    stand_in(pool, "w-1", "a")
+    stand_in(pool, "w-2", "b")
+    audit = pool.stats()["audit"]
+    assert "no referee" in audit["cannot_act"]
+    assert [ln for ln in audit_lines(audit) if ln.startswith("audit: cannot act: ")] == [
+        f"audit: cannot act: {audit['cannot_act']}"]
+    stand_in(pool, "w-3", "c")
+    assert pool.stats()["audit"]["cannot_act"] is None and audit_lines(pool.stats()["audit"]) == []

@@ -35,12 +35,17 @@ def trainer(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "trainer", *args], capture_output=True, text=True, timeout=timeout)
 
 
-def worker_jobs(session, namespace: str, worker_id: str) -> int:
-    """The jobs a worker says it ran (its stats)."""
+def worker_stats(session, namespace: str, worker_id: str) -> dict:
+    """A worker's stats, as it answers them."""
     for reply in session.get(Keys(namespace).worker_stats(worker_id), timeout=10.0):
         if reply.ok is not None:
-            return int(json.loads(reply.ok.payload.to_bytes())["jobs"])
+            return json.loads(reply.ok.payload.to_bytes())
     raise AssertionError(f"no stats from {worker_id}")
+
+
+def worker_jobs(session, namespace: str, worker_id: str) -> int:
+    """The jobs a worker says it ran (its stats)."""
+    return int(worker_stats(session, namespace, worker_id)["jobs"])
 
 
 def settled_jobs(session, namespace: str, worker_id: str, timeout_s: float = 60.0) -> int:
@@ -50,13 +55,11 @@ def settled_jobs(session, namespace: str, worker_id: str, timeout_s: float = 60.
 
     deadline, last = time.monotonic() + timeout_s, None
     while time.monotonic() < deadline:
-        for reply in session.get(Keys(namespace).worker_stats(worker_id), timeout=10.0):
-            if reply.ok is not None:
-                d = json.loads(reply.ok.payload.to_bytes())
-                now = (int(d["jobs"]), int(d.get("queue_depth", 0)))
-                if now[1] == 0 and now == last:
-                    return now[0]
-                last = now
+        d = worker_stats(session, namespace, worker_id)
+        now = (int(d["jobs"]), int(d.get("queue_depth", 0)))
+        if now[1] == 0 and now == last:
+            return now[0]
+        last = now
         time.sleep(0.25)
     raise AssertionError(f"{worker_id}'s job count did not settle in {timeout_s} s")
 
