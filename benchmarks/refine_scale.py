@@ -92,6 +92,12 @@ def say(m: str) -> None:
     print(m, flush=True)
 
 
+def fail(m: str) -> None:
+    """A wrong argument found after the parser: one line, exit 2."""
+    print(f"refine_scale: {m}", file=sys.stderr)
+    raise SystemExit(2)
+
+
 # ------------------------------------------------------------------------------------------ the grasps and noise
 
 
@@ -298,16 +304,18 @@ def train_refiner(setup: rx.Setup, pairs: PairSet, size: int, seed: int, steps: 
     return r
 
 
-def evaluate(setup: rx.Setup, r, inputs: tuple, tag: str) -> dict:
-    """The refiner's row on the held-out inputs (``inputs``: what it reads of them, computed once)."""
+def evaluate(setup: rx.Setup, r, inputs: tuple, tag: str, noisy: rc.Config | None = None,
+             gt: rc.Config | None = None) -> dict:
+    """The refiner's row on the held-out inputs, or on ``noisy`` against ``gt`` (``inputs``: what it reads of
+    them, computed once)."""
     from benchmarks.refinement.refiner import refine
 
+    noisy, gt = (setup.noisy_test, setup.gt_test) if noisy is None else (noisy, gt)
     t0 = time.perf_counter()
     with torch.no_grad():
-        pred = refine(r, setup.noisy_test, inputs).detach()
-    forward = (time.perf_counter() - t0) / len(setup.test)
-    m = rx.evaluate_configs(setup.hand, setup.table, pred, setup.gt_test, setup.labels_eval, setup.eval_profile,
-                            tag=tag)
+        pred = refine(r, noisy, inputs).detach()
+    forward = (time.perf_counter() - t0) / len(gt.obj_index)
+    m = rx.evaluate_configs(setup.hand, setup.table, pred, gt, setup.labels_eval, setup.eval_profile, tag=tag)
     m["forward_s_per_sample"] = forward  # without the near-field distances (about 40 ms a sample on one core)
     return m
 
@@ -315,18 +323,34 @@ def evaluate(setup: rx.Setup, r, inputs: tuple, tag: str) -> dict:
 # ------------------------------------------------------------------------------------------ 4. Algorithm 1 at scale
 
 ALG1_NOISE_SEED = 40_000  # draw k of the training inputs' pool: torch.Generator seed ALG1_NOISE_SEED + k
+ALG1_VAL_NOISE_SEED = 50_000  # the validation split's inputs (one draw per grasp): torch.Generator seed
 ALG1_ARMS = {"base": "w/o DeepSim, Algorithm 1's batches", "frozen": "Algorithm 1, bank DeepSim frozen",
-             "tuned": "Algorithm 1, bank DeepSim fine-tuned"}
+             "tuned": "Algorithm 1, bank DeepSim fine-tuned",
+             "held": "Algorithm 1, bank DeepSim fine-tuned, accuracy held"}
+ACCURACY_TOLERANCE = 0.05  # the held arm: MJE and SMCE at most 5% above w/o DeepSim's (on the validation split)
+ALG1_ROWS = "refine_scale_alg1_rows.jsonl"  # every mark's row (with its per-input outcomes), kept in --docs
+SELECT = "refine_scale_select.json"  # the validation split's runs and the weight they chose
 
 
 def alg1_id(arm: str, lambda_s: float) -> str:
-    """A run's arm as its rows and kept states name it: the kind, and the stability weight where not 1."""
-    return arm if arm == "base" or lambda_s == 1.0 else f"{arm}@{lambda_s:g}"
+    """A run's arm as its rows and kept states name it: the kind, and the stability weight where not 1
+    (``held``: the weight the validation split chose, recorded in its rows)."""
+    return arm if arm in ("base", "held") or lambda_s == 1.0 else f"{arm}@{lambda_s:g}"
 
 
 def alg1_label(aid: str) -> str:
     kind, _, lam = aid.partition("@")
     return ALG1_ARMS[kind] + (f", lambda_s {lam}" if lam else "")
+
+
+def alg1_kind(aid: str, held_lambda: float | None) -> tuple[str, float]:
+    """The arm as trained (base, frozen or tuned) and its stability weight."""
+    kind, _, lam = aid.partition("@")
+    if kind == "held":
+        if held_lambda is None:
+            fail("--alg1-arms held: no weight chosen yet (run --stage alg1-select first)")
+        return "tuned", held_lambda
+    return kind, float(lam) if lam else 1.0
 
 
 @dataclass
@@ -362,7 +386,7 @@ def input_pool(out: Path, setup: rx.Setup, r, draws: int) -> InputPool:
 
 
 def alg1_run(setup: rx.Setup, arm: str, seed: int, quick: bool, lambda_s: float, batch: int):
-    """A refiner of ``arm`` and (frozen, tuned) the bank-trained DeepSim it trains against."""
+    """A refiner of ``arm`` (base, frozen, tuned) and (frozen, tuned) the bank-trained DeepSim it trains against."""
     from trainer.deepsim.surrogates import DEFAULT_NAME, surrogate_path
 
     hidden = [64, 64, 64, 32, 16, 8] if quick else [1024, 1024, 1024, 512, 256, 128]
@@ -387,10 +411,12 @@ def alg1_load(r, d: dict) -> None:
     r.labels_used, r.labels_failed, r.seconds = d["labels_used"], d.get("labels_failed", 0), d["seconds"]
 
 
-def alg1_segment(setup: rx.Setup, pool: InputPool, r, arm: str, start: int, end: int) -> None:
-    """Steps ``start`` to ``end`` of an arm; every batch drawn from (seed, step) alone, so the arms and a
-    resumed run see the same batches. ``tuned``'s labels are in flight one step ahead (the benchmark's
-    lookahead) and all are used before the segment ends."""
+def alg1_segment(setup: rx.Setup, pool: InputPool, r, arm: str, start: int, end: int,
+                 allowed: np.ndarray | None = None) -> None:
+    """Steps ``start`` to ``end`` of an arm (base, frozen, tuned); every batch drawn from (seed, step) alone, so
+    the arms and a resumed run see the same batches (``allowed``: the pool positions it draws from, all by
+    default). ``tuned``'s labels are in flight one step ahead (the benchmark's lookahead) and all are used
+    before the segment ends."""
     from benchmarks.refinement.refiner import RefinerBatch, posed, refiner_update, request
     from trainer.training.algorithm import TrainState, deepsim_update
     from trainer.deepsim.stability import predicted_sd
@@ -398,8 +424,9 @@ def alg1_segment(setup: rx.Setup, pool: InputPool, r, arm: str, start: int, end:
     cfg, state, pipeline = r.rc, TrainState(), collections.deque()
     t0 = time.perf_counter()
     for step in range(start, end):
-        j = torch.from_numpy(np.random.default_rng([cfg.seed, step, 31]).choice(len(pool.grasp), cfg.batch_size,
-                                                                                replace=False))
+        j = np.random.default_rng([cfg.seed, step, 31]).choice(len(pool.grasp) if allowed is None else len(allowed),
+                                                               cfg.batch_size, replace=False)
+        j = torch.from_numpy(j if allowed is None else allowed[j])
         idx = pool.grasp[j.numpy()]
         b = RefinerBatch(idx, rc.Config.of_grasps(setup.train, setup.hand, idx), pool.noisy.select(j),
                          (pool.root[j], pool.dist[j]))
@@ -425,106 +452,256 @@ def alg1_segment(setup: rx.Setup, pool: InputPool, r, arm: str, start: int, end:
     r.seconds += time.perf_counter() - t0
 
 
-def alg1_stage(args, out: Path, setup: rx.Setup) -> None:
-    """Every (arm, seed) in ``--alg1-arms`` x ``--alg1-seeds`` trained to the last mark (resumed from its
-    latest kept state), a row per mark in ``out``/alg1-runs.jsonl; then the report, merged."""
-    rows_path, runs = out / "alg1-runs.jsonl", {}
-    if rows_path.is_file():
-        for line in rows_path.read_text().splitlines():
-            d = json.loads(line)
-            runs[d["arm"], d["steps"], d["seed"]] = d
-    marks = sorted(args.alg1_marks)
-    ids = [alg1_id(a, args.lambda_s) for a in args.alg1_arms]
-    todo = [(a, s) for a in ids for s in args.alg1_seeds if any((a, m, s) not in runs for m in marks)]
-    if todo:
-        t0 = time.perf_counter()
-        lead = build_refiner(setup, 0, args.quick)
-        pool = input_pool(out, setup, lead, args.alg1_draws)
-        test_inputs = refiner_inputs(lead, setup.noisy_test)
-        say(f"the pool ({len(pool.grasp)} inputs) and the held-out inputs' distances: {time.perf_counter() - t0:.0f} s")
+def read_rows(*paths: Path) -> dict:
+    """Rows by (arm, steps, seed) from jsonl files (the first file's row wins)."""
+    runs = {}
+    for path in reversed(paths):
+        if path.is_file():
+            for line in path.read_text().splitlines():
+                d = json.loads(line)
+                runs[d["arm"], d["steps"], d["seed"]] = d
+    return runs
+
+
+def alg1_train(setup: rx.Setup, pool: InputPool, out: Path, tag: str, todo: list, marks: list[int], runs: dict,
+               rows_path: Path, evaluate_at, args, allowed: np.ndarray | None = None,
+               held_lambda: float | None = None) -> None:
+    """Every (arm id, seed) of ``todo`` trained to the last of ``marks``, resumed from its latest state kept as
+    ``out``/<tag>-<arm>-<seed>-<steps>.pt; at every mark without one, ``evaluate_at(r, name)``'s row appended
+    to ``rows_path`` and ``runs``."""
     for aid, seed in todo:
-        arm = aid.partition("@")[0]
-        r = alg1_run(setup, arm, seed, args.quick, args.lambda_s, args.batch_size)
+        kind, lam = alg1_kind(aid, held_lambda)
+        r = alg1_run(setup, kind, seed, args.quick, lam, args.batch_size)
         r.seconds, r.labels_failed, done = 0.0, 0, 0
-        kept = [m for m in marks if (out / f"alg1-{aid}-{seed}-{m}.pt").is_file()]
+        def state(m: int, aid=aid, seed=seed) -> Path:
+            return out / f"{tag}-{aid}-{seed}-{m}.pt"
+
+        kept = [m for m in marks if state(m).is_file()]
         if kept:
             done = kept[-1]
-            alg1_load(r, torch.load(out / f"alg1-{aid}-{seed}-{done}.pt", weights_only=False))
+            alg1_load(r, torch.load(state(done), weights_only=False))
         for m in [m for m in marks if m > done]:
-            alg1_segment(setup, pool, r, arm, done, m)
+            alg1_segment(setup, pool, r, kind, done, m, allowed)
             done = m
-            torch.save(alg1_state(r), out / f"alg1-{aid}-{seed}-{m}.pt")
+            torch.save(alg1_state(r), state(m))
             if (aid, m, seed) in runs:
                 continue
-            e = evaluate(setup, r, test_inputs, f"alg1-{aid}-{seed}-{m}")
+            e = evaluate_at(r, f"{tag}-{aid}-{seed}-{m}")
             row = {"arm": aid, "steps": m, "seed": seed, **{k: e[k] for k in (*KEYS, "n")}, "train_s": r.seconds,
-                   "labels": r.labels_used, "labels_failed": r.labels_failed, "lambda_s": args.lambda_s, "stable": e["stable"].tolist()}
+                   "labels": r.labels_used, "labels_failed": r.labels_failed,
+                   "lambda_s": 0.0 if kind == "base" else lam, "stable": e["stable"].tolist()}
             runs[aid, m, seed] = row
             with open(rows_path, "a") as f:
                 f.write(json.dumps(row, default=float) + "\n")
             say(f"  {alg1_label(aid):<38} seed {seed} at {m:>6} steps: SR {e['SR_pct']:.1f}%, MJE {e['MJE_cm']:.3f}, "
                 f"SMCE {e['SMCE_cm']:.3f} cm; {r.seconds:.0f} s, {r.labels_used} labels")
+
+
+def alg1_inputs(args, out: Path, setup: rx.Setup) -> tuple[InputPool, object]:
+    t0 = time.perf_counter()
+    lead = build_refiner(setup, 0, args.quick)
+    pool = input_pool(out, setup, lead, args.alg1_draws)
+    say(f"the pool ({len(pool.grasp)} inputs): {time.perf_counter() - t0:.0f} s")
+    return pool, lead
+
+
+def held_lambda_of(out: Path, docs: str | None) -> float | None:
+    """The weight the validation split chose (``out``'s selection, else the one kept in ``docs``)."""
+    for path in [out / SELECT] + ([Path(docs) / SELECT] if docs else []):
+        if path.is_file():
+            return json.loads(path.read_text())["chosen_lambda_s"]
+    return None
+
+
+def alg1_stage(args, out: Path, setup: rx.Setup) -> None:
+    """Every (arm, seed) in ``--alg1-arms`` x ``--alg1-seeds`` trained to the last mark (resumed from its
+    latest kept state), a row per mark in ``out``/alg1-runs.jsonl (and the rows kept in ``--docs``, read back
+    from there when ``out`` has lost them); then the report, merged."""
+    rows_path = out / "alg1-runs.jsonl"
+    runs = read_rows(rows_path, *([Path(args.docs) / ALG1_ROWS] if args.docs else []))
+    marks = sorted(args.alg1_marks)
+    ids = [alg1_id(a, args.lambda_s) for a in args.alg1_arms]
+    held = held_lambda_of(out, args.docs) if "held" in ids else None
+    if "held" in ids and held is None:
+        fail("--alg1-arms held: no weight chosen yet (run --stage alg1-select first)")
+    todo = [(a, s) for a in ids for s in args.alg1_seeds if any((a, m, s) not in runs for m in marks)]
+    if todo:
+        pool, lead = alg1_inputs(args, out, setup)
+        test_inputs = refiner_inputs(lead, setup.noisy_test)
+        alg1_train(setup, pool, out, "alg1", todo, marks, runs, rows_path,
+                   lambda r, tag: evaluate(setup, r, test_inputs, tag), args, held_lambda=held)
     alg1_report(args, out, setup, runs)
 
 
-def pooled_vs(base_rows: dict, arm_rows: dict) -> tuple[dict, str]:
+# ---------------------------------------------------------------- 4b. the held arm's weight, on a validation split
+
+def val_split(setup: rx.Setup, pool: InputPool, val_num: int) -> tuple[np.ndarray, rc.Config, rc.Config]:
+    """The training grasps' last ``val_num`` as the validation split: the pool positions of the other grasps'
+    inputs (the selection runs train on those alone), and the ground truth and noisy inputs (one draw, seed
+    ALG1_VAL_NOISE_SEED) of the split's ground-truth-stable grasps, as the held-out inputs are chosen."""
+    n = len(setup.train)
+    if not 0 < val_num < n:
+        fail(f"--val-num: {val_num} is not between 0 and the {n} training grasps")
+    val = np.arange(n - val_num, n)
+    val = val[np.asarray(setup.train.gt_stable[val], bool)]
+    gt, noisy = rx.held_out_inputs(setup.train.subset(val), setup.hand, setup.noise, ALG1_VAL_NOISE_SEED)
+    return np.flatnonzero(pool.grasp < n - val_num), gt, noisy
+
+
+def choose_lambda(runs: dict, lambdas: list[float], marks: list[int], seeds: list[int],
+                  tolerance: float = ACCURACY_TOLERANCE) -> tuple[float | None, list[dict]]:
+    """The stability weight whose MJE and SMCE (means over the seeds) stay within ``tolerance`` of the w/o
+    DeepSim arm's at every mark, the highest SR at the last mark among those (the larger weight on a tie);
+    None if none does. With each weight's figures at every mark."""
+    def mean(aid, m, k):
+        return float(np.mean([runs[aid, m, s][k] for s in seeds]))
+
+    table, best = [], None
+    for lam in lambdas:
+        aid = alg1_id("tuned", lam)
+        held = True
+        for m in marks:
+            row = {"lambda_s": lam, "steps": m, **{k: mean(aid, m, k) for k in KEYS}}
+            for k in ("MJE_cm", "SMCE_cm"):
+                row[f"{k}_vs_base_pct"] = 100 * (row[k] / mean("base", m, k) - 1)
+                held &= row[f"{k}_vs_base_pct"] <= 100 * tolerance
+            row["SR_vs_base_pts"] = row["SR_pct"] - mean("base", m, "SR_pct")
+            table.append(row)
+        sr = mean(aid, marks[-1], "SR_pct")
+        if held and (best is None or sr >= best[1]):
+            best = (lam, sr)
+    return (None if best is None else best[0]), table
+
+
+def alg1_select(args, out: Path, setup: rx.Setup) -> None:
+    """The fine-tuned arm at each of ``--select-lambdas`` and w/o DeepSim, trained on the training grasps but
+    the last ``--val-num`` and evaluated on those (never on the held-out inputs) at ``--select-marks``; the
+    weight ``choose_lambda`` picks is the held arm's (``--alg1-arms held``)."""
+    rows_path = out / "alg1-select.jsonl"
+    kept = Path(args.docs) / SELECT if args.docs else None
+    runs = read_rows(rows_path)
+    if kept is not None and kept.is_file():  # rows a reset of out/ lost
+        for d in json.loads(kept.read_text()).get("rows", []):
+            runs.setdefault((d["arm"], d["steps"], d["seed"]), d)
+    marks, seeds = sorted(args.select_marks), args.select_seeds
+    ids = ["base"] + [alg1_id("tuned", lam) for lam in args.select_lambdas]
+    todo = [(a, s) for a in ids for s in seeds if any((a, m, s) not in runs for m in marks)]
+    pool, lead = alg1_inputs(args, out, setup)
+    allowed, gt, noisy = val_split(setup, pool, args.val_num)
+    say(f"validation split: the last {args.val_num} training grasps, {len(gt.obj_index)} of them ground-truth stable; "
+        f"the runs train on {len(allowed)} inputs of the others")
+    if todo:
+        inputs = refiner_inputs(lead, noisy)
+        alg1_train(setup, pool, out, "alg1-select", todo, marks, runs, rows_path,
+                   lambda r, tag: evaluate(setup, r, inputs, tag, noisy, gt), args, allowed)
+    chosen, table = choose_lambda(runs, args.select_lambdas, marks, seeds)
+    lines = [("| lambda_s | steps | MJE (cm) | vs w/o DeepSim | SMCE (cm) | vs w/o DeepSim | SD (cm) | SR (%) | "
+              "SR vs w/o DeepSim (pts) |"), "|---|---|---|---|---|---|---|---|---|"]
+    for m in marks:
+        b = {k: float(np.mean([runs["base", m, s][k] for s in seeds])) for k in KEYS}
+        lines.append(f"| 0 (w/o DeepSim) | {m} | {b['MJE_cm']:.3f} | - | {b['SMCE_cm']:.3f} | - | {b['SD_cm']:.2f} | "
+                     f"{b['SR_pct']:.1f} | - |")
+        for t in (t for t in table if t["steps"] == m):
+            lines.append(f"| {t['lambda_s']:g} | {m} | {t['MJE_cm']:.3f} | {t['MJE_cm_vs_base_pct']:+.1f}% | "
+                         f"{t['SMCE_cm']:.3f} | {t['SMCE_cm_vs_base_pct']:+.1f}% | {t['SD_cm']:.2f} | {t['SR_pct']:.1f} | "
+                         f"{t['SR_vs_base_pts']:+.1f} |")
+    md = "\n".join(lines) + "\n"
+    print("\n" + md + f"chosen: lambda_s {chosen}" + ("" if chosen is not None else
+          " (no weight tried holds MJE and SMCE within 5%: try smaller --select-lambdas)"))
+    report = {"chosen_lambda_s": chosen, "tolerance": ACCURACY_TOLERANCE, "val_num": args.val_num,
+              "val_inputs": len(gt.obj_index), "train_inputs": len(allowed), "lambdas": args.select_lambdas,
+              "marks": marks, "seeds": seeds, "table": table,
+              "rows": [runs[k] for k in sorted(runs, key=str) if k[0] in ids and k[1] in marks and k[2] in seeds]}
+    for where in [out] + ([Path(args.docs)] if args.docs else []):
+        where.mkdir(parents=True, exist_ok=True)
+        (where / SELECT).write_text(json.dumps(report, indent=1, default=float) + "\n")
+        (where / "refine_scale_select_table.md").write_text(md)
+
+
+# ---------------------------------------------------------------- 4c. the report
+
+def pooled_vs(base_rows: dict, arm_rows: dict) -> dict:
     """An arm against its baseline over the seeds both ran (seed -> row with ``stable`` and ``SR_pct``): McNemar's
     exact test pooled over the seeds, the bootstrap interval that resamples inputs with their seeds together, the
-    SR difference; and the table's four cells of it."""
+    SR difference."""
     seeds = sorted(arm_rows)
     st = rx.pooled_mcnemar({s: base_rows[s]["stable"] for s in seeds}, {s: arm_rows[s]["stable"] for s in seeds})
     st["sr_diff_pts"] = (float(np.mean([arm_rows[s]["SR_pct"] for s in seeds]))
                          - float(np.mean([base_rows[s]["SR_pct"] for s in seeds])))
-    cell = (f"{st['sr_diff_pts']:+.2f} | {st['gained']} / {st['lost']} | {st['p_value']:.3g} | "
+    return st
+
+
+def pooled_cell(st: dict) -> str:
+    """The table's four cells of a pooled comparison: SR difference, gained / lost, p, the 95% interval."""
+    return (f"{st['sr_diff_pts']:+.2f} | {st['gained']} / {st['lost']} | {st['p_value']:.3g} | "
             f"[{st['sr_diff_95'][0]:+.2f}, {st['sr_diff_95'][1]:+.2f}]")
-    return st, cell
+
+
+def alg1_details(runs: dict, noisy_stable: np.ndarray, noisy_sr: float) -> dict:
+    """Name ``<arm> (<steps> steps)`` -> its seeds' rows (without the per-input outcomes), the paired test
+    against the noisy input and (every arm but w/o DeepSim) the pooled one against w/o DeepSim at the same steps."""
+    detail = {}
+    for aid, m in sorted({(k[0], k[1]) for k in runs}, key=lambda x: (x[1], x[0])):
+        done = sorted(s for (a, mm, s) in runs if a == aid and mm == m)
+        vs_in = rx.mcnemar(np.concatenate([noisy_stable] * len(done)),
+                           np.concatenate([np.asarray(runs[aid, m, s]["stable"], bool) for s in done]))
+        vs_in["sr_diff_pts"] = float(np.mean([runs[aid, m, s]["SR_pct"] for s in done])) - noisy_sr
+        d = {"seeds": {str(s): {k: v for k, v in runs[aid, m, s].items() if k != "stable"} for s in done},
+             "vs_input": vs_in}
+        paired = [s for s in done if ("base", m, s) in runs]
+        if aid != "base" and paired:
+            d["pooled"] = pooled_vs({s: runs["base", m, s] for s in paired}, {s: runs[aid, m, s] for s in paired})
+        detail[f"{alg1_label(aid)} ({m} steps)"] = d
+    return detail
+
+
+def name_parts(name: str) -> tuple[int, int, str]:
+    """(steps, the arm's place in ALG1_ARMS, label) of a name ``<label> (<steps> steps)``: the table's order."""
+    label, _, steps = name.rpartition(" (")
+    place = max((i for i, v in enumerate(ALG1_ARMS.values()) if label.startswith(v)), default=len(ALG1_ARMS))
+    return int(steps.split()[0]), place, label
 
 
 def alg1_report(args, out: Path, setup: rx.Setup, runs: dict) -> None:
-    """The rows into refine_scale.json / _runs.json (merged with what they hold) and the table."""
+    """The rows into refine_scale.json / _runs.json, merged with what they hold (an entry replaced only by one of
+    as many seeds or more: a mark not run again keeps its figures), and the table of every entry."""
     noisy_row = rx.evaluate_arm(setup, None, "noisy")
-    noisy_stable = np.asarray(noisy_row["stable"], bool)
-    summary, detail = {}, {}
-    lines = ["| arm | steps | seeds x n | MJE (cm) | SMCE (cm) | SD (cm) | SR (%) | SR vs w/o DeepSim (pts) | gained / lost | "
-             "p (pooled) | 95% interval | SR vs input (pts), p | simulations | s per step |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
-             f"| noisy input | - | 1 x {noisy_row['n']} | {noisy_row['MJE_cm']:.3f} | {noisy_row['SMCE_cm']:.3f} | "
-             f"{noisy_row['SD_cm']:.2f} | {noisy_row['SR_pct']:.1f} | - | - | - | - | - | - | - |"]
-    for m in sorted({k[1] for k in runs}):
-        present = {k[0] for k in runs}
-        for arm in sorted(present, key=lambda a: (list(ALG1_ARMS).index(a.partition("@")[0]), a)):
-            label = alg1_label(arm)
-            done = sorted(s for (a, mm, s) in runs if a == arm and mm == m)
-            if not done:
-                continue
-            rows = [runs[arm, m, s] for s in done]
-            name = f"{label} ({m} steps)"
-            mean = {k: float(np.mean([x[k] for x in rows])) for k in KEYS}
-            entry = {"SR_pct": mean["SR_pct"], "MJE_cm": mean["MJE_cm"], "SMCE_cm": mean["SMCE_cm"]}
-            b = {s: np.asarray(runs[arm, m, s]["stable"], bool) for s in done}
-            vs_in = rx.mcnemar(np.concatenate([noisy_stable] * len(done)), np.concatenate(list(b.values())))
-            vs_in["sr_diff_pts"] = mean["SR_pct"] - noisy_row["SR_pct"]
-            d = {"seeds": {str(s): {k: v for k, v in runs[arm, m, s].items() if k != "stable"} for s in done},
-                 "vs_input": vs_in}
-            cell = "- | - | - | -"
-            paired = [s for s in done if ("base", m, s) in runs]
-            if arm != "base" and paired:
-                st, cell = pooled_vs({s: runs["base", m, s] for s in paired}, {s: runs[arm, m, s] for s in paired})
-                entry["pooled"] = {"p_value": st["p_value"], "gained": st["gained"], "lost": st["lost"]}
-                d["pooled"] = st
-            summary[name], detail[name] = entry, d
-            sims = float(np.mean([x["labels"] for x in rows]))
-            per_step = float(np.mean([x["train_s"] for x in rows])) / m
-            lines.append(f"| {label} | {m} | {len(done)} x {rows[0]['n']} | {mean['MJE_cm']:.3f} | {mean['SMCE_cm']:.3f} | "
-                         f"{mean['SD_cm']:.2f} | {mean['SR_pct']:.1f} | {cell} | {vs_in['sr_diff_pts']:+.2f}, "
-                         f"{vs_in['p_value']:.2g} | {sims:,.0f} | {per_step:.3f} |")
-    md = "\n".join(lines) + "\n"
-    print("\n" + md)
+    new = alg1_details(runs, np.asarray(noisy_row["stable"], bool), noisy_row["SR_pct"])
+    head = ["| arm | steps | seeds x n | MJE (cm) | SMCE (cm) | CP (%) | PD (cm) | SD (cm) | SR (%) | SR vs w/o DeepSim (pts) | "
+            "gained / lost | p (pooled) | 95% interval | SR vs input (pts), p | simulations | s per step |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+            f"| noisy input | - | 1 x {noisy_row['n']} | {noisy_row['MJE_cm']:.3f} | {noisy_row['SMCE_cm']:.3f} | "
+            f"{noisy_row['CP_pct']:.1f} | {noisy_row['PD_cm']:.2f} | {noisy_row['SD_cm']:.2f} | {noisy_row['SR_pct']:.1f} | "
+            "- | - | - | - | - | - | - |"]
     for where in [out] + ([Path(args.docs)] if args.docs else []):
         where.mkdir(parents=True, exist_ok=True)
         js, jr = where / "refine_scale.json", where / "refine_scale_runs.json"
         s_all = json.loads(js.read_text()) if js.is_file() else {}
         r_all = json.loads(jr.read_text()) if jr.is_file() else {}
+        detail = dict(r_all.get("alg1", {}).get("arms", {}))
+        for name, d in new.items():
+            if len(d["seeds"]) >= len(detail.get(name, {}).get("seeds", {})):
+                detail[name] = d
+        detail = {k: detail[k] for k in sorted(detail, key=name_parts)}
+        lines, summary = list(head), {}
+        for name, d in detail.items():
+            m, _, label = name_parts(name)
+            rows = list(d["seeds"].values())
+            mean = {k: float(np.mean([x[k] for x in rows])) for k in KEYS}
+            entry = {k: mean[k] for k in ("SR_pct", "MJE_cm", "SMCE_cm", "SD_cm", "CP_pct", "PD_cm")}
+            cell = "- | - | - | -"
+            if "pooled" in d:
+                st = d["pooled"]
+                entry["pooled"] = {"p_value": st["p_value"], "gained": st["gained"], "lost": st["lost"]}
+                cell = pooled_cell(st)
+            summary[name] = entry
+            vs_in = d["vs_input"]
+            sims = float(np.mean([x["labels"] for x in rows]))
+            per_step = float(np.mean([x["train_s"] for x in rows])) / m
+            lines.append(f"| {label} | {m} | {len(rows)} x {rows[0]['n']} | {mean['MJE_cm']:.3f} | {mean['SMCE_cm']:.3f} | "
+                         f"{mean['CP_pct']:.1f} | {mean['PD_cm']:.2f} | {mean['SD_cm']:.2f} | {mean['SR_pct']:.1f} | {cell} | "
+                         f"{vs_in['sr_diff_pts']:+.2f}, {vs_in['p_value']:.2g} | {sims:,.0f} | {per_step:.3f} |")
+        md = "\n".join(lines) + "\n"
         s_all = {k: v for k, v in s_all.items() if not k.startswith(tuple(ALG1_ARMS.values()))}
         s_all.setdefault("noisy input", {k: noisy_row[k] for k in ("SR_pct", "MJE_cm", "SMCE_cm")})
         s_all.update(summary)
@@ -534,6 +711,10 @@ def alg1_report(args, out: Path, setup: rx.Setup, runs: dict) -> None:
         js.write_text(json.dumps(s_all, indent=1, default=float) + "\n")
         jr.write_text(json.dumps(r_all, indent=1, default=float) + "\n")
         (where / "refine_scale_alg1_table.md").write_text(md)
+        if where != out:
+            (where / ALG1_ROWS).write_text("".join(json.dumps(runs[k], default=float) + "\n"
+                                                   for k in sorted(runs, key=str)))
+    print("\n" + md)
 
 
 # ------------------------------------------------------------------------------------------ reports
@@ -563,7 +744,8 @@ def reports(runs: dict, stats: dict, noisy_row: dict, seeds: list[int], sizes: l
             entry = {"SR_pct": mean["SR_pct"], "MJE_cm": mean["MJE_cm"], "SMCE_cm": mean["SMCE_cm"]}
             cell = "- | - | - | -"
             if base != BASELINE and all((BASELINE, size, s) in runs for s in done):
-                st, cell = pooled_vs({s: runs[BASELINE, size, s] for s in done}, {s: runs[base, size, s] for s in done})
+                st = pooled_vs({s: runs[BASELINE, size, s] for s in done}, {s: runs[base, size, s] for s in done})
+                cell = pooled_cell(st)
                 entry["pooled"] = {"p_value": st["p_value"], "gained": st["gained"], "lost": st["lost"]}
                 detail[name] = {"pooled": st}
             summary[name] = entry
@@ -591,14 +773,22 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--search-budget", type=int, default=16)
     ap.add_argument("--search-moves", default="object+root+fingers")
     ap.add_argument("--surrogate", default="default", help="the search's screening surrogate ('none': without)")
-    ap.add_argument("--stage", choices=("data", "distill", "all", "alg1"), default="all",
-                    help="alg1: Algorithm 1 at scale (not part of all: hours on 2 cores)")
-    ap.add_argument("--alg1-arms", nargs="+", default=list(ALG1_ARMS), choices=list(ALG1_ARMS))
+    ap.add_argument("--stage", choices=("data", "distill", "all", "alg1", "alg1-select"), default="all",
+                    help="alg1: Algorithm 1 at scale (not part of all: hours on 2 cores); alg1-select: the held "
+                         "arm's stability weight chosen on a validation split of the training grasps")
+    ap.add_argument("--alg1-arms", nargs="+", default=["base", "frozen", "tuned"], choices=list(ALG1_ARMS),
+                    help="held: the fine-tuned arm at the weight --stage alg1-select chose")
     ap.add_argument("--alg1-seeds", type=int, nargs="+", default=None, help="default: --seeds")
     ap.add_argument("--alg1-marks", type=int, nargs="+", default=[200, 2000, 4000],
                     help="steps at which the refiners are evaluated (and kept); they train to the last")
     ap.add_argument("--alg1-draws", type=int, default=8, help="noisy inputs per training grasp in the pool")
     ap.add_argument("--lambda-s", type=float, default=1.0, help="the stability term's weight (alg1)")
+    ap.add_argument("--val-num", type=int, default=300, help="alg1-select: the last training grasps held out")
+    ap.add_argument("--select-lambdas", type=float, nargs="+", default=[0.25, 0.5, 1.0],
+                    help="alg1-select: the fine-tuned arm's stability weights tried")
+    ap.add_argument("--select-marks", type=int, nargs="+", default=[2000, 4000],
+                    help="alg1-select: the steps at which MJE and SMCE must hold (and SR is compared at the last)")
+    ap.add_argument("--select-seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--grasps-from", default=None, help="a folder whose grasp sets (grasps-*.npz) to reuse")
     ap.add_argument("--local-workers", type=int, default=2)
     ap.add_argument("--quick", action="store_true", help="a tiny run of every stage (the test suite's)")
@@ -606,6 +796,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.quick:
         args.train_num, args.sizes, args.seeds, args.steps, args.search_budget = 24, [12, 24], [0], 4, 8
         args.batch_size, args.alg1_marks, args.alg1_draws = 4, [2, 4], 1
+        args.val_num, args.select_marks = 8, [2, 4]
     if args.alg1_seeds is None:
         args.alg1_seeds = args.seeds
     if args.alone_sizes is None:
@@ -634,6 +825,8 @@ def main(argv: list[str] | None = None) -> None:
             f"held-out inputs; noise {json.dumps(setup.noise.to_dict())}")
         if args.stage == "alg1":
             return alg1_stage(args, out, setup)
+        if args.stage == "alg1-select":
+            return alg1_select(args, out, setup)
         data = search_data(out, setup, labels, opts, surrogate)
         stats = data_stats(data)
         say(f"search data set: {json.dumps(stats)}")

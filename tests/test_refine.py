@@ -105,12 +105,46 @@ def test_the_benchmark_runs_end_to_end_quickly(quick_grasps, capsys):
     print(f"refine_gain.py --quick: {time.perf_counter() - t0:.0f} s")
 
 
-def test_the_scale_benchmarks_targets_are_the_searched_answer_only_where_it_was_made_stable():
+def _scale_module():
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("refine_scale", ROOT / "benchmarks" / "refine_scale.py")
     scale = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(scale)
+    return scale
+
+
+def test_the_held_arms_weight_is_the_best_one_that_keeps_the_accuracy_within_5_percent():
+    """choose_lambda on rows made by hand: the answer is known without the code."""
+    scale = _scale_module()
+    runs = {}
+
+    def put(arm, steps, seed, mje, smce, sr):
+        runs[arm, steps, seed] = {"MJE_cm": mje, "SMCE_cm": smce, "SR_pct": sr, "SD_cm": 1.0, "CP_pct": 90.0,
+                                  "PD_cm": 1.0}
+
+    for seed, (d_mje, d_sr) in enumerate(((0.0, 0.0), (0.02, 2.0))):  # two seeds: the rule reads their means
+        put("base", 10, seed, 1.00 + d_mje, 1.70, 30.0 + d_sr)
+        put("base", 20, seed, 1.00 + d_mje, 1.70, 31.0 + d_sr)
+        put("tuned@0.25", 10, seed, 1.02 + d_mje, 1.71, 31.0 + d_sr)  # holds; SR 33 at 20
+        put("tuned@0.25", 20, seed, 1.03 + d_mje, 1.72, 32.0 + d_sr)
+        put("tuned@0.5", 10, seed, 1.04 + d_mje, 1.74, 33.0 + d_sr)  # holds; the best SR that holds: 35 at 20
+        put("tuned@0.5", 20, seed, 1.05 + d_mje, 1.75, 34.0 + d_sr)
+        put("tuned", 10, seed, 1.20 + d_mje, 1.72, 36.0 + d_sr)  # the best SR, MJE 19% worse at the first mark
+        put("tuned", 20, seed, 1.04 + d_mje, 1.72, 37.0 + d_sr)
+    chosen, table = scale.choose_lambda(runs, [0.25, 0.5, 1.0], [10, 20], [0, 1])
+    assert chosen == 0.5
+    assert len(table) == 6 and table[-1]["MJE_cm_vs_base_pct"] == pytest.approx(100 * (1.05 / 1.01 - 1))
+    # SMCE counts too: 0.5's SMCE 6% worse at one mark leaves 0.25
+    for seed in (0, 1):
+        runs["tuned@0.5", 10, seed]["SMCE_cm"] = 1.80
+    assert scale.choose_lambda(runs, [0.25, 0.5, 1.0], [10, 20], [0, 1])[0] == 0.25
+    # none holds: None, whatever the SR
+    assert scale.choose_lambda(runs, [1.0], [10, 20], [0, 1])[0] is None
+
+
+def test_the_scale_benchmarks_targets_are_the_searched_answer_only_where_it_was_made_stable():
+    scale = _scale_module()
     g = torch.Generator().manual_seed(0)
     data = {}
     for prefix, shift in (("noisy", 0.0), ("answer", 1.0)):
@@ -188,6 +222,44 @@ def test_the_scale_benchmark_runs_end_to_end_quickly(tmp_path, quick_grasps, cap
     p = run_benchmark(capsys, "refine_scale", "--quick", "--out", tmp_path)
     assert p.returncode == 0 and set(json.loads((tmp_path / "refine_scale.json").read_text())) == set(merged)
     assert "alg1" in json.loads((tmp_path / "refine_scale_runs.json").read_text())
+    # the accuracy-held arm: no weight before the validation split chose one (one line, exit 2)
+    p = run_benchmark(capsys, "refine_scale", "--quick", "--out", tmp_path, "--stage", "alg1", "--alg1-arms", "held")
+    assert p.returncode == 2 and "alg1-select" in p.stderr and len(p.stderr.strip().splitlines()) == 1
+    p = run_benchmark(capsys, "refine_scale", "--quick", "--out", tmp_path, "--stage", "alg1-select",
+                      "--select-lambdas", "0.5", "1")
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    sel = json.loads((tmp_path / "refine_scale_select.json").read_text())
+    grasps = np.load(tmp_path / "grasps-train-24-seed0.npz")
+    # the last 8 training grasps are the split: its stable ones the validation inputs, the other 16 (one draw
+    # each) the runs' training inputs; none of the held-out inputs
+    assert sel["val_inputs"] == int(grasps["gt_stable"][16:].sum()) and sel["train_inputs"] == 16
+    assert {r["n"] for r in sel["rows"]} == {sel["val_inputs"]}
+    rows = {(r["arm"], r["steps"]): r for r in sel["rows"]}
+    assert set(rows) == {(a, m) for a in ("base", "tuned@0.5", "tuned") for m in (2, 4)}
+
+    def holds(arm):  # the rule, from the rows: MJE and SMCE within 5% of w/o DeepSim's at every mark
+        return all(rows[arm, m][k] <= 1.05 * rows["base", m][k] for m in (2, 4) for k in ("MJE_cm", "SMCE_cm"))
+
+    held = [(rows[a, 4]["SR_pct"], lam) for a, lam in (("tuned@0.5", 0.5), ("tuned", 1.0)) if holds(a)]
+    assert held, "four steps of batch 4 should not move the accuracy by 5%"
+    assert sel["chosen_lambda_s"] == max(held)[1]
+    p = run_benchmark(capsys, "refine_scale", "--quick", "--out", tmp_path, "--stage", "alg1", "--alg1-arms", "held",
+                      "--docs", tmp_path / "docs")
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    merged = json.loads((tmp_path / "docs" / "refine_scale.json").read_text())
+    for m in (2, 4):
+        entry = merged[f"Algorithm 1, bank DeepSim fine-tuned, accuracy held ({m} steps)"]
+        assert {"SR_pct", "MJE_cm", "SMCE_cm", "SD_cm", "pooled"} <= set(entry)
+        assert set(entry["pooled"]) == {"p_value", "gained", "lost"}
+    arms = json.loads((tmp_path / "docs" / "refine_scale_runs.json").read_text())["alg1"]["arms"]
+    assert arms["Algorithm 1, bank DeepSim fine-tuned, accuracy held (4 steps)"]["seeds"]["0"]["lambda_s"] == \
+        sel["chosen_lambda_s"]
+    # the rows kept in --docs outlive out/'s: with the rows file and every kept state gone, nothing is run again
+    for f in list(tmp_path.glob("alg1-*.pt")) + [tmp_path / "alg1-runs.jsonl"]:
+        f.unlink()
+    p = run_benchmark(capsys, "refine_scale", "--quick", "--out", tmp_path, "--stage", "alg1", "--alg1-arms", "held",
+                      "base", "--docs", tmp_path / "docs")
+    assert p.returncode == 0 and " steps: SR" not in p.stdout and not list(tmp_path.glob("alg1-*.pt"))
 
 
 @pytest.mark.timeout(400)
