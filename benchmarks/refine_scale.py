@@ -4,7 +4,8 @@ from it offline, against the same refiner trained on the accuracy losses alone.
     python benchmarks/refine_scale.py [--out out/refine_scale] [--docs docs] [--train-num 3000]
         [--sizes 300 1000 3000] [--seeds 0 1 2] [--steps 2000] [--search-budget 16]
         [--search-moves object+root+fingers] [--lambda-d 1] [--stage data|distill|all|alg1] [--quick]
-        [--alg1-arms base frozen tuned] [--alg1-marks 200 2000 4000] [--alg1-draws 8]
+        [--alg1-arms base frozen tuned held] [--alg1-marks 200 2000 4000] [--alg1-draws 8]
+        [--stage alg1-select --val-num 300 --select-lambdas 0.25 0.5 1 --select-marks 2000 4000]
 
 1. **The search data set.** ``--train-num`` training grasps of the synthetic generator (seed 0: the
    refinement benchmark's training grasps are its first 1,500), one noisy input each at the calibrated
@@ -40,8 +41,25 @@ from it offline, against the same refiner trained on the accuracy losses alone.
    stable, with no simulation (the loss any network can take through ``trainer.deepsim.Stability``);
    ``tuned``, Algorithm 1's joint stage from the same DeepSim: the three label groups of every batch
    simulated with the training profile, DeepSim fine-tuned on them online (with replay), the paper's
-   mask. Merged into the JSON files below (names ``<arm> (<steps> steps)``, ``pooled`` against ``base`` at
-   the same steps), its table in ``refine_scale_alg1_table.md``.
+   mask; ``held`` (``--alg1-arms held``), the fine-tuned arm at the weight ``--stage alg1-select`` chose.
+   Merged into the JSON files below (names ``<arm> (<steps> steps)``, ``pooled`` against ``base`` at the same
+   steps; a mark not run again keeps its entry), its table in ``refine_scale_alg1_table.md``; every mark's row
+   with its per-input outcomes also in ``--docs``/refine_scale_alg1_rows.jsonl (about 2.6 KB a row, committed:
+   what a lost ``out`` cannot take back), read back from there.
+   What it costs on 2 cores: the 3,000 training grasps 19 minutes (``--grasps-from`` reuses another run's),
+   the pool 5 minutes (``out``/alg1-inputs-3000x8.pt, 209 MB); a step 0.024 s (base), 0.065 s (frozen), 0.5 s
+   (tuned and held: 64 fresh simulations of the fast profile a step, the ground truth's from the label
+   cache), so 16,000 steps take 6 minutes, 17 minutes and 2.2 hours a seed; an evaluation (348 inputs through
+   the exact profile) about 10 s. A mark's state (``out``/alg1-<arm>-<seed>-<steps>.pt: refiner, DeepSim,
+   both optimisers, the replay buffer) is 19 MB; a stopped run resumes from its last.
+5. **The held arm's weight** (``--stage alg1-select``): the fine-tuned arm at every ``--select-lambdas`` and
+   w/o DeepSim, trained on the training grasps but the last ``--val-num`` (300) and evaluated at
+   ``--select-marks`` on the ground-truth-stable ones of those (one noise draw, seed ALG1_VAL_NOISE_SEED),
+   never on the held-out inputs; the weight whose MJE and SMCE stay within 5% of w/o DeepSim's at every
+   mark, with the best SR at the last, is the held arm's (``refine_scale_select.json``, its table
+   ``refine_scale_select_table.md``). Under Adam only the ratio of the stability weight to the accuracy
+   weights moves the refiner (the loss's scale cancels in Adam's step, up to its epsilon and the gradient
+   clip), so the accuracy weights are not searched separately. 33 minutes a weight at 4,000 steps.
 
 Writes ``refine_scale.json`` (arm name -> ``SR_pct``, ``MJE_cm``, ``SMCE_cm`` and, for every arm but the
 baselines, ``pooled`` against the w/o DeepSim arm of the same size: ``p_value``, ``gained``, ``lost``),
