@@ -51,7 +51,8 @@ from it offline, against the same refiner trained on the accuracy losses alone.
    (tuned and held: 64 fresh simulations of the fast profile a step, the ground truth's from the label
    cache), so 16,000 steps take 6 minutes, 17 minutes and 2.2 hours a seed; an evaluation (348 inputs through
    the exact profile) about 10 s. A mark's state (``out``/alg1-<arm>-<seed>-<steps>.pt: refiner, DeepSim,
-   both optimisers, the replay buffer) is 19 MB; a stopped run resumes from its last.
+   both optimisers, the fine-tuned arms' replay buffer) is 19 MB (50 MB with the replay); a stopped run
+   resumes from its last.
 5. **The held arm's weight** (``--stage alg1-select``): the fine-tuned arm at every ``--select-lambdas`` and
    w/o DeepSim, trained on the training grasps but the last ``--val-num`` (300) and evaluated at
    ``--select-marks`` on the ground-truth-stable ones of those (one noise draw, seed ALG1_VAL_NOISE_SEED),
