@@ -58,7 +58,8 @@ from it offline, against the same refiner trained on the accuracy losses alone.
    ``--select-marks`` on the ground-truth-stable ones of those (one noise draw, seed ALG1_VAL_NOISE_SEED),
    never on the held-out inputs; the weight whose MJE and SMCE stay within 5% of w/o DeepSim's at every
    mark, with the best SR at the last, is the held arm's (``refine_scale_select.json``, its table
-   ``refine_scale_select_table.md``). Under Adam only the ratio of the stability weight to the accuracy
+   ``refine_scale_select_table.md``); the held arm then trains on all the training grasps, on the other
+   arms' batches. Under Adam only the ratio of the stability weight to the accuracy
    weights moves the refiner (the loss's scale cancels in Adam's step, up to its epsilon and the gradient
    clip), so the accuracy weights are not searched separately. 33 minutes a weight at 4,000 steps.
 
