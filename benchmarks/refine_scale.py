@@ -6,6 +6,7 @@ from it offline, against the same refiner trained on the accuracy losses alone.
         [--search-moves object+root+fingers] [--lambda-d 1] [--stage data|distill|all|alg1] [--quick]
         [--alg1-arms base frozen tuned held] [--alg1-marks 200 2000 4000] [--alg1-draws 8]
         [--stage alg1-select --val-num 300 --select-lambdas 0.25 0.5 1 --select-marks 2000 4000]
+        [--select-arm tuned|frozen] [--alg1-arms ... frozen-held]
 
 1. **The search data set.** ``--train-num`` training grasps of the synthetic generator (seed 0: the
    refinement benchmark's training grasps are its first 1,500), one noisy input each at the calibrated
@@ -41,7 +42,8 @@ from it offline, against the same refiner trained on the accuracy losses alone.
    stable, with no simulation (the loss any network can take through ``trainer.deepsim.Stability``);
    ``tuned``, Algorithm 1's joint stage from the same DeepSim: the three label groups of every batch
    simulated with the training profile, DeepSim fine-tuned on them online (with replay), the paper's
-   mask; ``held`` (``--alg1-arms held``), the fine-tuned arm at the weight ``--stage alg1-select`` chose.
+   mask; ``held`` (``--alg1-arms held``), the fine-tuned arm at the weight ``--stage alg1-select`` chose, and
+   ``frozen-held`` the frozen arm at the weight ``--stage alg1-select --select-arm frozen`` chose.
    Merged into the JSON files below (names ``<arm> (<steps> steps)``, ``pooled`` against ``base`` at the same
    steps; a mark not run again keeps its entry), its table in ``refine_scale_alg1_table.md``; every mark's row
    with its per-input outcomes also in ``--docs``/refine_scale_alg1_rows.jsonl (about 2.6 KB a row, committed:
@@ -53,15 +55,18 @@ from it offline, against the same refiner trained on the accuracy losses alone.
    the exact profile) about 10 s. A mark's state (``out``/alg1-<arm>-<seed>-<steps>.pt: refiner, DeepSim,
    both optimisers, the fine-tuned arms' replay buffer) is 19 MB (50 MB with the replay); a stopped run
    resumes from its last.
-5. **The held arm's weight** (``--stage alg1-select``): the fine-tuned arm at every ``--select-lambdas`` and
+5. **The held arms' weights** (``--stage alg1-select [--select-arm frozen]``): the fine-tuned (or frozen) arm
+   at every ``--select-lambdas`` and
    w/o DeepSim, trained on the training grasps but the last ``--val-num`` (300) and evaluated at
    ``--select-marks`` on the ground-truth-stable ones of those (one noise draw, seed ALG1_VAL_NOISE_SEED),
    never on the held-out inputs; the weight whose MJE and SMCE stay within 5% of w/o DeepSim's at every
    mark, with the best SR at the last, is the held arm's (``refine_scale_select.json``, its table
-   ``refine_scale_select_table.md``); the held arm then trains on all the training grasps, on the other
+   ``refine_scale_select_table.md``; the frozen arm's ``refine_scale_select_frozen.json``); the held arm then
+   trains on all the training grasps, on the other
    arms' batches. Under Adam only the ratio of the stability weight to the accuracy
    weights moves the refiner (the loss's scale cancels in Adam's step, up to its epsilon and the gradient
-   clip), so the accuracy weights are not searched separately. 33 minutes a weight at 4,000 steps.
+   clip), so the accuracy weights are not searched separately. 33 minutes a weight at 4,000 steps (the frozen
+   arm: 9 minutes a weight at 8,000).
 
 Writes ``refine_scale.json`` (arm name -> ``SR_pct``, ``MJE_cm``, ``SMCE_cm`` and, for every arm but the
 baselines, ``pooled`` against the w/o DeepSim arm of the same size: ``p_value``, ``gained``, ``lost``),
@@ -345,17 +350,20 @@ def evaluate(setup: rx.Setup, r, inputs: tuple, tag: str, noisy: rc.Config | Non
 ALG1_NOISE_SEED = 40_000  # draw k of the training inputs' pool: torch.Generator seed ALG1_NOISE_SEED + k
 ALG1_VAL_NOISE_SEED = 50_000  # the validation split's inputs (one draw per grasp): torch.Generator seed
 ALG1_ARMS = {"base": "w/o DeepSim, Algorithm 1's batches", "frozen": "Algorithm 1, bank DeepSim frozen",
+             "frozen-held": "Algorithm 1, bank DeepSim frozen, accuracy held",
              "tuned": "Algorithm 1, bank DeepSim fine-tuned",
              "held": "Algorithm 1, bank DeepSim fine-tuned, accuracy held"}
-ACCURACY_TOLERANCE = 0.05  # the held arm: MJE and SMCE at most 5% above w/o DeepSim's (on the validation split)
+HELD = {"held": "tuned", "frozen-held": "frozen"}  # an accuracy-held arm -> the arm it trains as, at the chosen weight
+ACCURACY_TOLERANCE = 0.05  # the held arms: MJE and SMCE at most 5% above w/o DeepSim's (on the validation split)
 ALG1_ROWS = "refine_scale_alg1_rows.jsonl"  # every mark's row (with its per-input outcomes), kept in --docs
-SELECT = "refine_scale_select.json"  # the validation split's runs and the weight they chose
+SELECT = {"tuned": "refine_scale_select.json",  # the validation split's runs and the weight they chose, per arm
+          "frozen": "refine_scale_select_frozen.json"}
 
 
 def alg1_id(arm: str, lambda_s: float) -> str:
     """A run's arm as its rows and kept states name it: the kind, and the stability weight where not 1
-    (``held``: the weight the validation split chose, recorded in its rows)."""
-    return arm if arm in ("base", "held") or lambda_s == 1.0 else f"{arm}@{lambda_s:g}"
+    (the held arms: the weight the validation split chose, recorded in their rows)."""
+    return arm if arm == "base" or arm in HELD or lambda_s == 1.0 else f"{arm}@{lambda_s:g}"
 
 
 def alg1_label(aid: str) -> str:
@@ -363,13 +371,18 @@ def alg1_label(aid: str) -> str:
     return ALG1_ARMS[kind] + (f", lambda_s {lam}" if lam else "")
 
 
-def alg1_kind(aid: str, held_lambda: float | None) -> tuple[str, float]:
-    """The arm as trained (base, frozen or tuned) and its stability weight."""
+def held_missing(aid: str) -> str:
+    extra = "" if HELD[aid] == "tuned" else f" --select-arm {HELD[aid]}"
+    return f"--alg1-arms {aid}: no weight chosen yet (run --stage alg1-select{extra} first)"
+
+
+def alg1_kind(aid: str, held_lambdas: dict) -> tuple[str, float]:
+    """The arm as trained (base, frozen or tuned) and its stability weight (``held_lambdas``: a held arm's chosen)."""
     kind, _, lam = aid.partition("@")
-    if kind == "held":
-        if held_lambda is None:
-            fail("--alg1-arms held: no weight chosen yet (run --stage alg1-select first)")
-        return "tuned", held_lambda
+    if kind in HELD:
+        if held_lambdas.get(kind) is None:
+            fail(held_missing(kind))
+        return HELD[kind], held_lambdas[kind]
     return kind, float(lam) if lam else 1.0
 
 
@@ -485,12 +498,12 @@ def read_rows(*paths: Path) -> dict:
 
 def alg1_train(setup: rx.Setup, pool: InputPool, out: Path, tag: str, todo: list, marks: list[int], runs: dict,
                rows_path: Path, evaluate_at, args, allowed: np.ndarray | None = None,
-               held_lambda: float | None = None) -> None:
+               held_lambdas: dict | None = None) -> None:
     """Every (arm id, seed) of ``todo`` trained to the last of ``marks``, resumed from its latest state kept as
     ``out``/<tag>-<arm>-<seed>-<steps>.pt; at every mark without one, ``evaluate_at(r, name)``'s row appended
     to ``rows_path`` and ``runs``."""
     for aid, seed in todo:
-        kind, lam = alg1_kind(aid, held_lambda)
+        kind, lam = alg1_kind(aid, held_lambdas or {})
         r = alg1_run(setup, kind, seed, args.quick, lam, args.batch_size)
         r.seconds, r.labels_failed, done = 0.0, 0, 0
         def state(m: int, aid=aid, seed=seed) -> Path:
@@ -525,9 +538,9 @@ def alg1_inputs(args, out: Path, setup: rx.Setup) -> tuple[InputPool, object]:
     return pool, lead
 
 
-def held_lambda_of(out: Path, docs: str | None) -> float | None:
-    """The weight the validation split chose (``out``'s selection, else the one kept in ``docs``)."""
-    for path in [out / SELECT] + ([Path(docs) / SELECT] if docs else []):
+def held_lambda_of(out: Path, docs: str | None, arm: str = "tuned") -> float | None:
+    """The weight the validation split chose for ``arm`` (``out``'s selection, else the one kept in ``docs``)."""
+    for path in [out / SELECT[arm]] + ([Path(docs) / SELECT[arm]] if docs else []):
         if path.is_file():
             return json.loads(path.read_text())["chosen_lambda_s"]
     return None
@@ -541,15 +554,16 @@ def alg1_stage(args, out: Path, setup: rx.Setup) -> None:
     runs = read_rows(rows_path, *([Path(args.docs) / ALG1_ROWS] if args.docs else []))
     marks = sorted(args.alg1_marks)
     ids = [alg1_id(a, args.lambda_s) for a in args.alg1_arms]
-    held = held_lambda_of(out, args.docs) if "held" in ids else None
-    if "held" in ids and held is None:
-        fail("--alg1-arms held: no weight chosen yet (run --stage alg1-select first)")
+    held = {a: held_lambda_of(out, args.docs, HELD[a]) for a in ids if a in HELD}
+    for a, lam in held.items():
+        if lam is None:
+            fail(held_missing(a))
     todo = [(a, s) for a in ids for s in args.alg1_seeds if any((a, m, s) not in runs for m in marks)]
     if todo:
         pool, lead = alg1_inputs(args, out, setup)
         test_inputs = refiner_inputs(lead, setup.noisy_test)
         alg1_train(setup, pool, out, "alg1", todo, marks, runs, rows_path,
-                   lambda r, tag: evaluate(setup, r, test_inputs, tag), args, held_lambda=held)
+                   lambda r, tag: evaluate(setup, r, test_inputs, tag), args, held_lambdas=held)
     alg1_report(args, out, setup, runs)
 
 
@@ -569,7 +583,7 @@ def val_split(setup: rx.Setup, pool: InputPool, val_num: int) -> tuple[np.ndarra
 
 
 def choose_lambda(runs: dict, lambdas: list[float], marks: list[int], seeds: list[int],
-                  tolerance: float = ACCURACY_TOLERANCE) -> tuple[float | None, list[dict]]:
+                  tolerance: float = ACCURACY_TOLERANCE, arm: str = "tuned") -> tuple[float | None, list[dict]]:
     """The stability weight whose MJE and SMCE (means over the seeds) stay within ``tolerance`` of the w/o
     DeepSim arm's at every mark, the highest SR at the last mark among those (the larger weight on a tie);
     None if none does. With each weight's figures at every mark."""
@@ -578,7 +592,7 @@ def choose_lambda(runs: dict, lambdas: list[float], marks: list[int], seeds: lis
 
     table, best = [], None
     for lam in lambdas:
-        aid = alg1_id("tuned", lam)
+        aid = alg1_id(arm, lam)
         held = True
         for m in marks:
             row = {"lambda_s": lam, "steps": m, **{k: mean(aid, m, k) for k in KEYS}}
@@ -594,17 +608,17 @@ def choose_lambda(runs: dict, lambdas: list[float], marks: list[int], seeds: lis
 
 
 def alg1_select(args, out: Path, setup: rx.Setup) -> None:
-    """The fine-tuned arm at each of ``--select-lambdas`` and w/o DeepSim, trained on the training grasps but
-    the last ``--val-num`` and evaluated on those (never on the held-out inputs) at ``--select-marks``; the
-    weight ``choose_lambda`` picks is the held arm's (``--alg1-arms held``)."""
+    """``--select-arm`` (the fine-tuned arm by default) at each of ``--select-lambdas`` and w/o DeepSim, trained on
+    the training grasps but the last ``--val-num`` and evaluated on those (never on the held-out inputs) at
+    ``--select-marks``; the weight ``choose_lambda`` picks is its held arm's (``--alg1-arms held``, frozen-held)."""
+    arm = args.select_arm
     rows_path = out / "alg1-select.jsonl"
-    kept = Path(args.docs) / SELECT if args.docs else None
     runs = read_rows(rows_path)
-    if kept is not None and kept.is_file():  # rows a reset of out/ lost
-        for d in json.loads(kept.read_text()).get("rows", []):
+    for kept in [Path(args.docs) / f for f in SELECT.values()] if args.docs else []:  # rows a reset of out/ lost
+        for d in json.loads(kept.read_text()).get("rows", []) if kept.is_file() else []:
             runs.setdefault((d["arm"], d["steps"], d["seed"]), d)
     marks, seeds = sorted(args.select_marks), args.select_seeds
-    ids = ["base"] + [alg1_id("tuned", lam) for lam in args.select_lambdas]
+    ids = ["base"] + [alg1_id(arm, lam) for lam in args.select_lambdas]
     todo = [(a, s) for a in ids for s in seeds if any((a, m, s) not in runs for m in marks)]
     pool, lead = alg1_inputs(args, out, setup)
     allowed, gt, noisy = val_split(setup, pool, args.val_num)
@@ -614,7 +628,7 @@ def alg1_select(args, out: Path, setup: rx.Setup) -> None:
         inputs = refiner_inputs(lead, noisy)
         alg1_train(setup, pool, out, "alg1-select", todo, marks, runs, rows_path,
                    lambda r, tag: evaluate(setup, r, inputs, tag, noisy, gt), args, allowed)
-    chosen, table = choose_lambda(runs, args.select_lambdas, marks, seeds)
+    chosen, table = choose_lambda(runs, args.select_lambdas, marks, seeds, arm=arm)
     lines = [("| lambda_s | steps | MJE (cm) | vs w/o DeepSim | SMCE (cm) | vs w/o DeepSim | SD (cm) | SR (%) | "
               "SR vs w/o DeepSim (pts) |"), "|---|---|---|---|---|---|---|---|---|"]
     for m in marks:
@@ -628,14 +642,14 @@ def alg1_select(args, out: Path, setup: rx.Setup) -> None:
     md = "\n".join(lines) + "\n"
     print("\n" + md + f"chosen: lambda_s {chosen}" + ("" if chosen is not None else
           " (no weight tried holds MJE and SMCE within 5%: try smaller --select-lambdas)"))
-    report = {"chosen_lambda_s": chosen, "tolerance": ACCURACY_TOLERANCE, "val_num": args.val_num,
+    report = {"arm": arm, "chosen_lambda_s": chosen, "tolerance": ACCURACY_TOLERANCE, "val_num": args.val_num,
               "val_inputs": len(gt.obj_index), "train_inputs": len(allowed), "lambdas": args.select_lambdas,
               "marks": marks, "seeds": seeds, "table": table,
               "rows": [runs[k] for k in sorted(runs, key=str) if k[0] in ids and k[1] in marks and k[2] in seeds]}
     for where in [out] + ([Path(args.docs)] if args.docs else []):
         where.mkdir(parents=True, exist_ok=True)
-        (where / SELECT).write_text(json.dumps(report, indent=1, default=float) + "\n")
-        (where / "refine_scale_select_table.md").write_text(md)
+        (where / SELECT[arm]).write_text(json.dumps(report, indent=1, default=float) + "\n")
+        (where / SELECT[arm].replace(".json", "_table.md")).write_text(md)
 
 
 # ---------------------------------------------------------------- 4c. the report
@@ -797,7 +811,7 @@ def main(argv: list[str] | None = None) -> None:
                     help="alg1: Algorithm 1 at scale (not part of all: hours on 2 cores); alg1-select: the held "
                          "arm's stability weight chosen on a validation split of the training grasps")
     ap.add_argument("--alg1-arms", nargs="+", default=["base", "frozen", "tuned"], choices=list(ALG1_ARMS),
-                    help="held: the fine-tuned arm at the weight --stage alg1-select chose")
+                    help="held / frozen-held: the fine-tuned / frozen arm at the weight --stage alg1-select chose")
     ap.add_argument("--alg1-seeds", type=int, nargs="+", default=None, help="default: --seeds")
     ap.add_argument("--alg1-marks", type=int, nargs="+", default=[200, 2000, 4000],
                     help="steps at which the refiners are evaluated (and kept); they train to the last")
@@ -805,7 +819,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--lambda-s", type=float, default=1.0, help="the stability term's weight (alg1)")
     ap.add_argument("--val-num", type=int, default=300, help="alg1-select: the last training grasps held out")
     ap.add_argument("--select-lambdas", type=float, nargs="+", default=[0.25, 0.5, 1.0],
-                    help="alg1-select: the fine-tuned arm's stability weights tried")
+                    help="alg1-select: the stability weights tried")
+    ap.add_argument("--select-arm", choices=("tuned", "frozen"), default="tuned",
+                    help="alg1-select: the arm whose weight is chosen (the held / frozen-held arm's)")
     ap.add_argument("--select-marks", type=int, nargs="+", default=[2000, 4000],
                     help="alg1-select: the steps at which MJE and SMCE must hold (and SR is compared at the last)")
     ap.add_argument("--select-seeds", type=int, nargs="+", default=[0])

@@ -134,6 +134,8 @@ def test_the_held_arms_weight_is_the_best_one_that_keeps_the_accuracy_within_5_p
         put("tuned", 20, seed, 1.04 + d_mje, 1.72, 37.0 + d_sr)
     chosen, table = scale.choose_lambda(runs, [0.25, 0.5, 1.0], [10, 20], [0, 1])
     assert chosen == 0.5
+    frozen = {(a.replace("tuned", "frozen"), m, s): r for (a, m, s), r in runs.items()}  # the frozen arm's rows alike
+    assert scale.choose_lambda(frozen, [0.25, 0.5, 1.0], [10, 20], [0, 1], arm="frozen")[0] == 0.5
     assert len(table) == 6 and table[-1]["MJE_cm_vs_base_pct"] == pytest.approx(100 * (1.05 / 1.01 - 1))
     # SMCE counts too: 0.5's SMCE 6% worse at one mark leaves 0.25
     for seed in (0, 1):
@@ -254,6 +256,25 @@ def test_the_scale_benchmark_runs_end_to_end_quickly(tmp_path, quick_grasps, cap
     arms = json.loads((tmp_path / "docs" / "refine_scale_runs.json").read_text())["alg1"]["arms"]
     assert arms["Algorithm 1, bank DeepSim fine-tuned, accuracy held (4 steps)"]["seeds"]["0"]["lambda_s"] == \
         sel["chosen_lambda_s"]
+    # the frozen arm's own held weight: chosen apart (its file), the held arm's untouched; trained frozen (no labels)
+    p = run_benchmark(capsys, "refine_scale", "--quick", "--out", tmp_path, "--stage", "alg1", "--alg1-arms", "frozen-held")
+    assert p.returncode == 2 and "--select-arm frozen" in p.stderr and len(p.stderr.strip().splitlines()) == 1
+    p = run_benchmark(capsys, "refine_scale", "--quick", "--out", tmp_path, "--stage", "alg1-select", "--select-arm",
+                      "frozen", "--select-lambdas", "0.5", "--docs", tmp_path / "docs")
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    assert "Algorithm 1's batches" not in p.stdout  # w/o DeepSim's rows on the split reused, not trained again
+    fsel = json.loads((tmp_path / "docs" / "refine_scale_select_frozen.json").read_text())
+    assert fsel["arm"] == "frozen" and {r["arm"] for r in fsel["rows"]} == {"base", "frozen@0.5"}
+    assert json.loads((tmp_path / "refine_scale_select.json").read_text())["chosen_lambda_s"] == sel["chosen_lambda_s"]
+    p = run_benchmark(capsys, "refine_scale", "--quick", "--out", tmp_path, "--stage", "alg1", "--alg1-arms", "frozen-held",
+                      "--docs", tmp_path / "docs")
+    assert fsel["chosen_lambda_s"] == 0.5, "four steps of batch 4 should not move the accuracy by 5%"
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    arms = json.loads((tmp_path / "docs" / "refine_scale_runs.json").read_text())["alg1"]["arms"]
+    row = arms["Algorithm 1, bank DeepSim frozen, accuracy held (4 steps)"]["seeds"]["0"]
+    assert row["lambda_s"] == 0.5 and row["labels"] == 0
+    table = (tmp_path / "docs" / "refine_scale_alg1_table.md").read_text()
+    assert table.index("DeepSim frozen, accuracy held | 4 ") < table.index("DeepSim fine-tuned | 4 ")
     # the rows kept in --docs outlive out/'s: with the rows file and every kept state gone, nothing is run again
     for f in list(tmp_path.glob("alg1-*.pt")) + [tmp_path / "alg1-runs.jsonl"]:
         f.unlink()
