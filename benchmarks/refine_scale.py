@@ -499,9 +499,9 @@ def read_rows(*paths: Path) -> dict:
 def alg1_train(setup: rx.Setup, pool: InputPool, out: Path, tag: str, todo: list, marks: list[int], runs: dict,
                rows_path: Path, evaluate_at, args, allowed: np.ndarray | None = None,
                held_lambdas: dict | None = None) -> None:
-    """Every (arm id, seed) of ``todo`` trained to the last of ``marks``, resumed from its latest state kept as
-    ``out``/<tag>-<arm>-<seed>-<steps>.pt; at every mark without one, ``evaluate_at(r, name)``'s row appended
-    to ``rows_path`` and ``runs``."""
+    """Every (arm id, seed) of ``todo`` trained to the last of ``marks`` without a row, resumed from its latest
+    state kept as ``out``/<tag>-<arm>-<seed>-<steps>.pt at or before the first; at every mark without a row,
+    ``evaluate_at(r, name)``'s row appended to ``rows_path`` and ``runs``."""
     for aid, seed in todo:
         kind, lam = alg1_kind(aid, held_lambdas or {})
         r = alg1_run(setup, kind, seed, args.quick, lam, args.batch_size)
@@ -509,14 +509,18 @@ def alg1_train(setup: rx.Setup, pool: InputPool, out: Path, tag: str, todo: list
         def state(m: int, aid=aid, seed=seed) -> Path:
             return out / f"{tag}-{aid}-{seed}-{m}.pt"
 
-        kept = [m for m in marks if state(m).is_file()]
+        # from the latest state kept at or before the first mark without a row, to the last mark without one
+        # (a state kept beyond, by a run with other marks, is left as it is)
+        missing = [m for m in marks if (aid, m, seed) not in runs]
+        kept = [m for m in marks if m <= missing[0] and state(m).is_file()]
         if kept:
             done = kept[-1]
             alg1_load(r, torch.load(state(done), weights_only=False))
-        for m in [m for m in marks if m > done]:
-            alg1_segment(setup, pool, r, kind, done, m, allowed)
-            done = m
-            torch.save(alg1_state(r), state(m))
+        for m in [m for m in marks if done <= m <= missing[-1]]:
+            if m > done:
+                alg1_segment(setup, pool, r, kind, done, m, allowed)
+                done = m
+                torch.save(alg1_state(r), state(m))
             if (aid, m, seed) in runs:
                 continue
             e = evaluate_at(r, f"{tag}-{aid}-{seed}-{m}")
@@ -822,8 +826,9 @@ def main(argv: list[str] | None = None) -> None:
                     help="alg1-select: the stability weights tried")
     ap.add_argument("--select-arm", choices=("tuned", "frozen"), default="tuned",
                     help="alg1-select: the arm whose weight is chosen (the held / frozen-held arm's)")
-    ap.add_argument("--select-marks", type=int, nargs="+", default=[2000, 4000],
-                    help="alg1-select: the steps at which MJE and SMCE must hold (and SR is compared at the last)")
+    ap.add_argument("--select-marks", type=int, nargs="+", default=None,
+                    help="alg1-select: the steps at which MJE and SMCE must hold (and SR is compared at the last; "
+                         "default 2000 4000)")
     ap.add_argument("--select-seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--grasps-from", default=None, help="a folder whose grasp sets (grasps-*.npz) to reuse")
     ap.add_argument("--local-workers", type=int, default=2)
@@ -832,7 +837,9 @@ def main(argv: list[str] | None = None) -> None:
     if args.quick:
         args.train_num, args.sizes, args.seeds, args.steps, args.search_budget = 24, [12, 24], [0], 4, 8
         args.batch_size, args.alg1_marks, args.alg1_draws = 4, [2, 4], 1
-        args.val_num, args.select_marks = 8, [2, 4]
+        args.val_num = 8
+    if args.select_marks is None:
+        args.select_marks = [2, 4] if args.quick else [2000, 4000]
     if args.alg1_seeds is None:
         args.alg1_seeds = args.seeds
     if args.alone_sizes is None:

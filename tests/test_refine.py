@@ -259,12 +259,17 @@ def test_the_scale_benchmark_runs_end_to_end_quickly(tmp_path, quick_grasps, cap
     # the frozen arm's own held weight: chosen apart (its file), the held arm's untouched; trained frozen (no labels)
     p = run_benchmark(capsys, "refine_scale", "--quick", "--out", tmp_path, "--stage", "alg1", "--alg1-arms", "frozen-held")
     assert p.returncode == 2 and "--select-arm frozen" in p.stderr and len(p.stderr.strip().splitlines()) == 1
+    # at marks 3 and 4: w/o DeepSim's row at 4 and its state there are kept, its row at 3 is made from the start
+    base4 = tmp_path / "alg1-select-base-0-4.pt"
+    kept4 = base4.read_bytes()
     p = run_benchmark(capsys, "refine_scale", "--quick", "--out", tmp_path, "--stage", "alg1-select", "--select-arm",
-                      "frozen", "--select-lambdas", "0.5", "--docs", tmp_path / "docs")
+                      "frozen", "--select-lambdas", "0.5", "--select-marks", "3", "4", "--docs", tmp_path / "docs")
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
-    assert "Algorithm 1's batches" not in p.stdout  # w/o DeepSim's rows on the split reused, not trained again
+    made = [line for line in p.stdout.splitlines() if "Algorithm 1's batches" in line]
+    assert len(made) == 1 and "at      3 steps" in made[0] and base4.read_bytes() == kept4
     fsel = json.loads((tmp_path / "docs" / "refine_scale_select_frozen.json").read_text())
-    assert fsel["arm"] == "frozen" and {r["arm"] for r in fsel["rows"]} == {"base", "frozen@0.5"}
+    assert fsel["arm"] == "frozen" and {(r["arm"], r["steps"]) for r in fsel["rows"]} == \
+        {(a, m) for a in ("base", "frozen@0.5") for m in (3, 4)}
     assert json.loads((tmp_path / "refine_scale_select.json").read_text())["chosen_lambda_s"] == sel["chosen_lambda_s"]
     p = run_benchmark(capsys, "refine_scale", "--quick", "--out", tmp_path, "--stage", "alg1", "--alg1-arms", "frozen-held",
                       "--docs", tmp_path / "docs")
