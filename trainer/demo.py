@@ -174,9 +174,9 @@ BENCHMARK_VERDICT = (
     "--moves object+root+fingers by {gain64} (docs/refine.md); training DeepSim into a refiner's "
     "weights (Algorithm 1, MLP+S, 3 x 348 inputs) lost 3.07 points against the same refiner without it "
     "(p = 0.033, docs/refine_gain.md), and a refiner distilled from 3,000 searched grasps did not beat it either "
-    "(-5.27 points, p = 1.4e-4; -2.30 with a squared distillation term), nor did Algorithm 1 run for 4,000 "
-    "steps with the bank-trained DeepSim (+0.10 points frozen, +2.01 fine-tuned, p = 0.25; MJE 15-16% worse; "
-    "docs/refine_scale.md).")
+    "(-5.27 points, p = 1.4e-4; -2.30 with a squared distillation term); Algorithm 1 run to 16,000 steps with "
+    "the bank-trained DeepSim frozen led by +6.90 points at 8,000 steps (p = 4.9e-5) only with MJE 18% worse, "
+    "and with MJE held within 5% ended level (-0.19 points, p = 0.96; docs/refine_scale.md).")
 BENCHMARK_GAIN_16 = "+45.9 points (25.9% to 71.7%) on 3 x 348 inputs, none lost"  # docs/refine.md, DeepSim first
 BENCHMARK_GAIN_64 = "+47.1 points (to 73.0%, at 16), none lost"  # the same table: object+root+fingers, DeepSim first
 BENCHMARK_LINE = ("the full benchmark (3 noise draws x 348 held-out grasps at the paper's error level, docs/refine.md): "
