@@ -371,17 +371,11 @@ def alg1_label(aid: str) -> str:
     return ALG1_ARMS[kind] + (f", lambda_s {lam}" if lam else "")
 
 
-def held_missing(aid: str) -> str:
-    extra = "" if HELD[aid] == "tuned" else f" --select-arm {HELD[aid]}"
-    return f"--alg1-arms {aid}: no weight chosen yet (run --stage alg1-select{extra} first)"
-
-
 def alg1_kind(aid: str, held_lambdas: dict) -> tuple[str, float]:
-    """The arm as trained (base, frozen or tuned) and its stability weight (``held_lambdas``: a held arm's chosen)."""
+    """The arm as trained (base, frozen or tuned) and its stability weight (``held_lambdas``: the held arms'
+    chosen weights, checked by ``alg1_stage``)."""
     kind, _, lam = aid.partition("@")
     if kind in HELD:
-        if held_lambdas.get(kind) is None:
-            fail(held_missing(kind))
         return HELD[kind], held_lambdas[kind]
     return kind, float(lam) if lam else 1.0
 
@@ -542,7 +536,7 @@ def alg1_inputs(args, out: Path, setup: rx.Setup) -> tuple[InputPool, object]:
     return pool, lead
 
 
-def held_lambda_of(out: Path, docs: str | None, arm: str = "tuned") -> float | None:
+def held_lambda_of(out: Path, docs: str | None, arm: str) -> float | None:
     """The weight the validation split chose for ``arm`` (``out``'s selection, else the one kept in ``docs``)."""
     for path in [out / SELECT[arm]] + ([Path(docs) / SELECT[arm]] if docs else []):
         if path.is_file():
@@ -561,7 +555,8 @@ def alg1_stage(args, out: Path, setup: rx.Setup) -> None:
     held = {a: held_lambda_of(out, args.docs, HELD[a]) for a in ids if a in HELD}
     for a, lam in held.items():
         if lam is None:
-            fail(held_missing(a))
+            extra = "" if HELD[a] == "tuned" else f" --select-arm {HELD[a]}"
+            fail(f"--alg1-arms {a}: no weight chosen yet (run --stage alg1-select{extra} first)")
     todo = [(a, s) for a in ids for s in args.alg1_seeds if any((a, m, s) not in runs for m in marks)]
     if todo:
         pool, lead = alg1_inputs(args, out, setup)

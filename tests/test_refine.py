@@ -271,9 +271,9 @@ def test_the_scale_benchmark_runs_end_to_end_quickly(tmp_path, quick_grasps, cap
     assert fsel["arm"] == "frozen" and {(r["arm"], r["steps"]) for r in fsel["rows"]} == \
         {(a, m) for a in ("base", "frozen@0.5") for m in (3, 4)}
     assert json.loads((tmp_path / "refine_scale_select.json").read_text())["chosen_lambda_s"] == sel["chosen_lambda_s"]
+    assert fsel["chosen_lambda_s"] == 0.5, "four steps of batch 4 should not move the accuracy by 5%"
     p = run_benchmark(capsys, "refine_scale", "--quick", "--out", tmp_path, "--stage", "alg1", "--alg1-arms", "frozen-held",
                       "--docs", tmp_path / "docs")
-    assert fsel["chosen_lambda_s"] == 0.5, "four steps of batch 4 should not move the accuracy by 5%"
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
     arms = json.loads((tmp_path / "docs" / "refine_scale_runs.json").read_text())["alg1"]["arms"]
     row = arms["Algorithm 1, bank DeepSim frozen, accuracy held (4 steps)"]["seeds"]["0"]
