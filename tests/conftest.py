@@ -9,17 +9,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(ROOT))
 
 
-def _cache_root(tmp_path_factory) -> Path:
-    """The session's temporary folder; under pytest-xdist, the folder its processes' folders share."""
-    base = tmp_path_factory.getbasetemp()
-    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
-
-
 @pytest.fixture(autouse=True)
 def _isolated_cache(tmp_path_factory, monkeypatch):
-    """Every test gets the same session-wide decomposition cache, never the user's (one for all of
-    pytest-xdist's processes: the cache takes a lock per entry, so each decomposition is made once)."""
-    cache = _cache_root(tmp_path_factory) / "deepsimho-cache"
+    """Every test gets the same session-wide decomposition cache, never the user's."""
+    cache = tmp_path_factory.getbasetemp() / "deepsimho-cache"
     monkeypatch.setenv("DEEPSIMHO_CACHE_DIR", str(cache))
     yield
 
@@ -28,7 +21,7 @@ def _isolated_cache(tmp_path_factory, monkeypatch):
 def shared_pool(tmp_path_factory):
     """Two real local workers for the tests that only need labels from a pool (starting and stopping a
     pool's workers costs about 2 s; the tests about the pool itself start their own)."""
-    os.environ.setdefault("DEEPSIMHO_CACHE_DIR", str(_cache_root(tmp_path_factory) / "deepsimho-cache"))
+    os.environ.setdefault("DEEPSIMHO_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "deepsimho-cache"))
     from trainer.labels.pool import PoolOptions, SimPool
 
     with SimPool(PoolOptions(local_workers=2)) as pool:
