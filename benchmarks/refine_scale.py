@@ -79,6 +79,7 @@ from __future__ import annotations
 import argparse
 import collections
 import json
+import os
 import sys
 import time
 from dataclasses import dataclass, replace
@@ -115,6 +116,17 @@ CM = 0.01  # the squared term's unit: a squared distance per centimetre, so that
 
 def say(m: str) -> None:
     print(m, flush=True)
+
+
+def save_state(obj, path: Path) -> None:
+    """``torch.save`` through a temporary file and a rename: a run killed while it writes leaves the last
+    complete file (or none), never half of one that a resume would load."""
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def fail(m: str) -> None:
@@ -406,7 +418,7 @@ def input_pool(out: Path, setup: rx.Setup, r, draws: int) -> InputPool:
             root, dist = refiner_inputs(r, c.select(i))
             noisy.append(c.select(i)), roots.append(root), dists.append(dist)
     pool = InputPool(np.tile(np.arange(n), draws), rc.Config.cat(noisy), torch.cat(roots), torch.cat(dists))
-    torch.save({"grasp": torch.from_numpy(pool.grasp), "noisy": [getattr(pool.noisy, f) for f in
+    save_state({"grasp": torch.from_numpy(pool.grasp), "noisy": [getattr(pool.noisy, f) for f in
                 ("rot", "betas", "trans", "obj_rot", "obj_trans", "obj_index")], "root": pool.root, "dist": pool.dist}, path)
     say(f"  the training inputs' pool: {n} grasps x {draws} draws in {time.perf_counter() - t0:.0f} s")
     return pool
@@ -514,7 +526,7 @@ def alg1_train(setup: rx.Setup, pool: InputPool, out: Path, tag: str, todo: list
             if m > done:
                 alg1_segment(setup, pool, r, kind, done, m, allowed)
                 done = m
-                torch.save(alg1_state(r), state(m))
+                save_state(alg1_state(r), state(m))
             if (aid, m, seed) in runs:
                 continue
             e = evaluate_at(r, f"{tag}-{aid}-{seed}-{m}")
