@@ -245,8 +245,10 @@ def test_shards_merged_are_the_one_client_s_result(required, tmp_path, capsys):
     big["obj_trans"] = big["obj_trans"] + np.random.default_rng(0).normal(0, 3e-4, big["obj_trans"].shape)
     path = tmp_path / "big.npz"
     np.savez(path, **big)
-    # 8 simulations: 5 driving, DeepSim's answer and 4 drawn candidates a row, so each row's generator counts
+    # 8 simulations: 5 driving, DeepSim's answer and 4 drawn candidates a row, so each row's generator counts;
+    # 4 steps of DeepSim's descent (not 40): each block's descent still shapes the answer, at a tenth of the time
     common = ["--procedural-objects", "--budget", "8", "--surrogate", "default", "--moves", "object+root",
+              "--descent-steps", "4",
               "--local-workers", "2", "--label-cache", str(tmp_path / "labels.sqlite"), "--quiet"]
     code, _, err = _run(capsys, "refine", str(path), "--out", str(tmp_path / "whole.npz"), *common)
     assert code == 0, err
