@@ -66,6 +66,35 @@ def test_signed_distance_is_differentiable_in_points_and_vertices():
     assert pts.grad[0, 0, 0] > 0.9 and torch.isfinite(verts.grad).all() and verts.grad.abs().sum() > 0
 
 
+def test_the_distance_gradient_is_the_unit_vector_from_the_closest_point_of_the_whole_mesh():
+    """Against answers known without the code: the gradient of a point's distance to a mesh in the point is
+    the unit vector from its closest point on the mesh (libigl's exact search over every face), signed;
+    moving the mesh by what moves the point moves the distance by the opposite amount (the vertices'
+    gradients sum to minus the point's)."""
+    s = trimesh.creation.icosphere(subdivisions=2, radius=0.05)
+    faces = torch.tensor(s.faces)
+    rng = np.random.default_rng(3)
+    dirs = rng.normal(size=(40, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    pts_np = dirs * rng.uniform(0.03, 0.08, 40)[:, None]
+    import igl
+
+    sq, _, closest = igl.point_mesh_squared_distance(pts_np, np.asarray(s.vertices), np.asarray(s.faces))
+    dist = np.sqrt(sq)
+    inside = np.linalg.norm(pts_np, axis=1) < np.linalg.norm(closest, axis=1)
+    # the unit vector, times d / sqrt(d^2 + 1e-12): the distance is smoothed at 0 (3e-9 m at d = 0.2 mm)
+    want = np.where(inside, -1.0, 1.0)[:, None] * (pts_np - closest) / np.sqrt(dist ** 2 + 1e-12)[:, None]
+    for i in range(len(pts_np)):  # one point a call: the vertices' gradient is that point's alone
+        verts = torch.tensor(s.vertices, dtype=torch.float64)[None].requires_grad_()
+        pts = torch.tensor(pts_np[i][None, None], requires_grad=True)
+        d = points_to_mesh_signed_distance(pts, verts, faces, vertex_faces(faces, len(s.vertices)))
+        d.sum().backward()
+        assert d.item() == pytest.approx((-1 if inside[i] else 1) * dist[i], abs=1e-8)
+        np.testing.assert_allclose(pts.grad[0, 0].numpy(), want[i], atol=1e-6)
+        np.testing.assert_allclose(verts.grad[0].sum(0).numpy(), -want[i], atol=1e-6)
+        assert (verts.grad[0].abs().sum(1) > 0).sum() <= 3  # one face's corners carry it
+
+
 def test_sdf_grid_matches_exact_signed_distance_and_grows_outside():
     import igl
 

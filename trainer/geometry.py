@@ -220,25 +220,29 @@ def points_to_mesh_signed_distance(points: torch.Tensor, verts: torch.Tensor, fa
         nearest_d, nearest = nearest_vertices(points, verts, k)  # (B, P, k)
         near = nearest_d[..., 0] <= max_dist if max_dist is not None else torch.ones_like(nearest_d[..., 0], dtype=bool)
         bi, pi = torch.nonzero(near, as_tuple=True)
-        cand = vert_faces[nearest[bi, pi]].flatten(1)  # (N, k * deg), -1 padded
-        valid = cand >= 0
-        cand = cand.clamp(min=0)
     out = torch.full((b, p_n), float(max_dist) if max_dist is not None else float("inf"),
                      dtype=points.dtype, device=points.device)
     if len(bi) == 0:
         return out
-    tri = faces[cand]  # (N, C, 3) vertex ids
-    corners = verts[bi[:, None, None], tri]  # (N, C, 3, 3)
-    p = points[bi, pi][:, None, :]  # (N, 1, 3)
-    q, bary = closest_point_on_triangles(p, corners[..., 0, :], corners[..., 1, :], corners[..., 2, :])
-    d2 = ((p - q) ** 2).sum(-1).masked_fill(~valid, float("inf"))
-    best = d2.argmin(dim=-1)  # (N,)
-    rows = torch.arange(len(best), device=points.device)
-    q_best, bary_best, tri_best = q[rows, best], bary[rows, best], tri[rows, best]
+    # Which candidate face is nearest, without autograd: the distance's gradient flows through the chosen
+    # face alone, so only that face is computed again with the graph below (the same values and gradients as
+    # differentiating all k * deg candidates, in about half the time: docs/benchmarks.md).
+    with torch.no_grad():
+        cand = vert_faces[nearest[bi, pi]].flatten(1)  # (N, k * deg), -1 padded
+        valid = cand >= 0
+        tri = faces[cand.clamp(min=0)]  # (N, C, 3) vertex ids
+        corners = verts[bi[:, None, None], tri]  # (N, C, 3, 3)
+        p_c = points[bi, pi][:, None, :]  # (N, 1, 3)
+        q, _ = closest_point_on_triangles(p_c, corners[..., 0, :], corners[..., 1, :], corners[..., 2, :])
+        best = ((p_c - q) ** 2).sum(-1).masked_fill(~valid, float("inf")).argmin(dim=-1)  # (N,)
+        tri_best = tri[torch.arange(len(best), device=points.device), best]  # (N, 3)
+    p = points[bi, pi]  # (N, 3)
+    c = verts[bi[:, None], tri_best]  # (N, 3, 3)
+    q_best, bary_best = closest_point_on_triangles(p, c[:, 0], c[:, 1], c[:, 2])
     with torch.no_grad():
         vn = vertex_normals(verts, faces)
         n = (vn[bi[:, None], tri_best] * bary_best[..., None]).sum(-2)
-        sign = torch.where(((p[:, 0] - q_best) * n).sum(-1) < 0, -1.0, 1.0)
-    dist = torch.sqrt(((p[:, 0] - q_best) ** 2).sum(-1) + 1e-12)
+        sign = torch.where(((p - q_best) * n).sum(-1) < 0, -1.0, 1.0)
+    dist = torch.sqrt(((p - q_best) ** 2).sum(-1) + 1e-12)
     out = out.index_put((bi, pi), (sign * dist).to(out.dtype))
     return out
