@@ -79,7 +79,6 @@ from __future__ import annotations
 import argparse
 import collections
 import json
-import os
 import sys
 import time
 from dataclasses import dataclass, replace
@@ -92,6 +91,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import trainer  # noqa: E402,F401  (sets MUJOCO_GL before MuJoCo loads)
 from protocol import STATUS_OK, get_profile  # noqa: E402
+from simworker.results import atomic_write  # noqa: E402
 from trainer.training.batches import ObjectTable  # noqa: E402
 from trainer.data.synth import DEFAULT_OBJECTS  # noqa: E402
 from trainer.hand import load_hand  # noqa: E402
@@ -121,12 +121,8 @@ def say(m: str) -> None:
 def save_state(obj, path: Path) -> None:
     """``torch.save`` through a temporary file and a rename: a run killed while it writes leaves the last
     complete file (or none), never half of one that a resume would load."""
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    with atomic_write(path) as f:
+        torch.save(obj, f)
 
 
 def fail(m: str) -> None:

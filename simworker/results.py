@@ -11,6 +11,7 @@ the same bytes.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import os
 import tempfile
@@ -24,15 +25,18 @@ from protocol import SimProfile, SimResult
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 
 
-def write_bytes_atomic(path: str | Path, data: bytes) -> None:
-    """Write a file through a temporary file in the same folder and a rename: readers see the old
-    file or the new one, never a part of it."""
+@contextlib.contextmanager
+def atomic_write(path: str | Path, mode: str = "wb"):
+    """A file object to write ``path`` through: a temporary file in the same folder (its own name, so two
+    writers never share one), flushed to disk and renamed over ``path`` when the block ends. Readers see
+    the old file or the new one, never a part of it; a block that raises leaves the old file and no
+    temporary one. The project's one way of writing a file that something else reads or resumes from."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
+        with os.fdopen(fd, mode) as f:
+            yield f
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -40,6 +44,12 @@ def write_bytes_atomic(path: str | Path, data: bytes) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def write_bytes_atomic(path: str | Path, data: bytes) -> None:
+    """``data`` written to ``path`` through :func:`atomic_write`."""
+    with atomic_write(path) as f:
+        f.write(data)
 
 
 def npz_bytes(arrays: dict[str, np.ndarray], compress: bool = False) -> bytes:

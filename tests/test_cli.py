@@ -10,7 +10,7 @@ import pytest
 
 from helpers import cube_object, pads, run_main
 from simworker.configs import ConfigBatch, load_configs, save_configs
-from simworker.results import load_results
+from simworker.results import atomic_write, load_results
 from protocol import HandTopology, get_profile
 
 
@@ -174,6 +174,23 @@ def test_not_an_npz_and_a_missing_file_exit_2(tmp_path, capsys):
 def test_unknown_profile_exits_2(configs, tmp_path, capsys):
     p = refused(capsys, "simulate", configs, "--out", tmp_path / "r.npz", "--profile", "nope")
     assert p.returncode == 2 and "unknown simulation profile 'nope'" in p.stderr
+
+
+def test_a_file_written_atomically_is_the_old_one_or_the_new_one_never_a_part(tmp_path):
+    """atomic_write, the one way the project writes a file another process reads or resumes from: two writers
+    at once each have their own temporary file and the last rename wins; a block that raises leaves the
+    old file and no temporary one."""
+    path = tmp_path / "state.json"
+    with atomic_write(path, "w") as a, atomic_write(path, "w") as b:
+        a.write("first")
+        b.write("second")
+        assert not path.exists() and len(list(tmp_path.iterdir())) == 2  # neither is visible before its rename
+    assert path.read_text() == "first" and list(tmp_path.iterdir()) == [path]  # a renamed last
+    with pytest.raises(RuntimeError, match="mid-write"):
+        with atomic_write(path, "w") as f:
+            f.write("half")
+            raise RuntimeError("stopped mid-write")
+    assert path.read_text() == "first" and list(tmp_path.iterdir()) == [path]
 
 
 def test_hand_weights_give_parts_by_argmax(tmp_path):

@@ -108,9 +108,8 @@ def cached_index(cache_path: str | os.PathLike | None, key: dict, build) -> list
         if stored.get("key") == key:
             return [tuple(x) for x in stored["frames"]]
     frames = build()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
+    from simworker.results import atomic_write
+
+    with atomic_write(path, "w") as f:  # a reader never sees half a file
         json.dump({"key": key, "frames": [list(x) for x in frames]}, f)
-    os.replace(tmp, path)  # atomic: a reader never sees half a file
     return frames

@@ -14,7 +14,6 @@ import copy
 import dataclasses
 import hashlib
 import logging
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -232,10 +231,10 @@ def load_ik_weights(run: Run, say=log.info) -> None:
     trained = pretrain_ik(copy.deepcopy(run.hand).cpu(), steps=steps, seed=0, log=lambda s, e: say(f"  ik step {s}: joint error "
                                                                              f"{1e3 * e:.1f} mm"))
     ik.load_state_dict(trained.state_dict())
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f".{os.getpid()}.tmp")
-    torch.save(trained.state_dict(), tmp)
-    os.replace(tmp, path)
+    from simworker.results import atomic_write
+
+    with atomic_write(path) as f:
+        torch.save(trained.state_dict(), f)
 
 
 @dataclass(eq=False)

@@ -16,6 +16,8 @@ from pathlib import Path
 
 import torch
 
+from simworker.results import atomic_write
+
 from .algorithm import Pending, TrainState, algorithm_1
 from .config import ConfigError, TrainConfig, checkpoint_config, config_diff
 from .device import device_name
@@ -41,9 +43,8 @@ def save_checkpoint(run: Run, state: TrainState, path: Path | None = None) -> Pa
          "replay": None if run.replay is None else run.replay.state_dict(),
          "ae_pred_ema_mm": state.ae_pred_ema_mm, "depth_radius_m": run.net.depth_radius_m,
          "device": str(run.device), "device_name": device_name(run.device)}
-    tmp = path.with_suffix(".tmp")
-    torch.save(d, tmp)
-    os.replace(tmp, path)
+    with atomic_write(path) as f:
+        torch.save(d, f)
     return path
 
 
