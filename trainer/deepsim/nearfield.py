@@ -45,6 +45,9 @@ from protocol import DEEPSIMHO_V1
 from ..geometry import vertex_fans
 from .models import SD_CLAMP_M, SD_SOFTPLUS_BETA, DeepSimBase, ObjectGeometry, SimTargets
 
+# The near-field features' own scales, not models.py's (DeepSim's features, the same values today): the shipped
+# surrogates were fitted on these (the compiled pass reads them through KERNEL_CONSTANTS), so they change only
+# with new surrogates, whatever DeepSim's features do.
 POSITION_SCALE = 10.0  # metres -> decimetres: a hand spans about +-1
 DISTANCE_CLIP_M = 0.05
 DISTANCE_SCALE = 20.0  # the clipped distance -> [-1, 1]
