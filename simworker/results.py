@@ -25,6 +25,10 @@ from protocol import SimProfile, SimResult
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)
 
 
+_UMASK = os.umask(0o022)  # read once, at import (os.umask only sets and returns it), and put back
+os.umask(_UMASK)
+
+
 @contextlib.contextmanager
 def atomic_write(path: str | Path, mode: str = "wb"):
     """A file object to write ``path`` through: a temporary file in the same folder (its own name, so two
@@ -35,6 +39,7 @@ def atomic_write(path: str | Path, mode: str = "wb"):
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, 0o666 & ~_UMASK)  # as open() would make it, not mkstemp's 0600: others may read it
         with os.fdopen(fd, mode) as f:
             yield f
             f.flush()

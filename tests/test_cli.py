@@ -1,6 +1,7 @@
 """`simworker simulate` and `simworker export-scene` as a user runs them."""
 
 import hashlib
+import os
 import subprocess
 import sys
 
@@ -186,6 +187,9 @@ def test_a_file_written_atomically_is_the_old_one_or_the_new_one_never_a_part(tm
         b.write("second")
         assert not path.exists() and len(list(tmp_path.iterdir())) == 2  # neither is visible before its rename
     assert path.read_text() == "first" and list(tmp_path.iterdir()) == [path]  # a renamed last
+    umask = os.umask(0)
+    os.umask(umask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~umask  # the mode open() gives, readable where it should be
     with pytest.raises(RuntimeError, match="mid-write"):
         with atomic_write(path, "w") as f:
             f.write("half")
