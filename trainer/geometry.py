@@ -227,16 +227,16 @@ def points_to_mesh_signed_distance(points: torch.Tensor, verts: torch.Tensor, fa
     # Which candidate face is nearest, without autograd: the distance's gradient flows through the chosen
     # face alone, so only that face is computed again with the graph below (the same values and gradients as
     # differentiating all k * deg candidates, in about half the time: docs/benchmarks.md).
+    p = points[bi, pi]  # (N, 3)
     with torch.no_grad():
         cand = vert_faces[nearest[bi, pi]].flatten(1)  # (N, k * deg), -1 padded
         valid = cand >= 0
         tri = faces[cand.clamp(min=0)]  # (N, C, 3) vertex ids
         corners = verts[bi[:, None, None], tri]  # (N, C, 3, 3)
-        p_c = points[bi, pi][:, None, :]  # (N, 1, 3)
+        p_c = p[:, None, :]  # (N, 1, 3)
         q, _ = closest_point_on_triangles(p_c, corners[..., 0, :], corners[..., 1, :], corners[..., 2, :])
         best = ((p_c - q) ** 2).sum(-1).masked_fill(~valid, float("inf")).argmin(dim=-1)  # (N,)
         tri_best = tri[torch.arange(len(best), device=points.device), best]  # (N, 3)
-    p = points[bi, pi]  # (N, 3)
     c = verts[bi[:, None], tri_best]  # (N, 3, 3)
     q_best, bary_best = closest_point_on_triangles(p, c[:, 0], c[:, 1], c[:, 2])
     with torch.no_grad():
