@@ -91,7 +91,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import trainer  # noqa: E402,F401  (sets MUJOCO_GL before MuJoCo loads)
 from protocol import STATUS_OK, get_profile  # noqa: E402
-from simworker.results import atomic_write  # noqa: E402
+from trainer.training.checkpoint_io import save_checkpoint_file  # noqa: E402
 from trainer.training.batches import ObjectTable  # noqa: E402
 from trainer.data.synth import DEFAULT_OBJECTS  # noqa: E402
 from trainer.hand import load_hand  # noqa: E402
@@ -116,13 +116,6 @@ CM = 0.01  # the squared term's unit: a squared distance per centimetre, so that
 
 def say(m: str) -> None:
     print(m, flush=True)
-
-
-def save_state(obj, path: Path) -> None:
-    """``torch.save`` through a temporary file and a rename: a run killed while it writes leaves the last
-    complete file (or none), never half of one that a resume would load."""
-    with atomic_write(path) as f:
-        torch.save(obj, f)
 
 
 def fail(m: str) -> None:
@@ -414,7 +407,7 @@ def input_pool(out: Path, setup: rx.Setup, r, draws: int) -> InputPool:
             root, dist = refiner_inputs(r, c.select(i))
             noisy.append(c.select(i)), roots.append(root), dists.append(dist)
     pool = InputPool(np.tile(np.arange(n), draws), rc.Config.cat(noisy), torch.cat(roots), torch.cat(dists))
-    save_state({"grasp": torch.from_numpy(pool.grasp), "noisy": [getattr(pool.noisy, f) for f in
+    save_checkpoint_file({"grasp": torch.from_numpy(pool.grasp), "noisy": [getattr(pool.noisy, f) for f in
                 ("rot", "betas", "trans", "obj_rot", "obj_trans", "obj_index")], "root": pool.root, "dist": pool.dist}, path)
     say(f"  the training inputs' pool: {n} grasps x {draws} draws in {time.perf_counter() - t0:.0f} s")
     return pool
@@ -522,7 +515,7 @@ def alg1_train(setup: rx.Setup, pool: InputPool, out: Path, tag: str, todo: list
             if m > done:
                 alg1_segment(setup, pool, r, kind, done, m, allowed)
                 done = m
-                save_state(alg1_state(r), state(m))
+                save_checkpoint_file(alg1_state(r), state(m))
             if (aid, m, seed) in runs:
                 continue
             e = evaluate_at(r, f"{tag}-{aid}-{seed}-{m}")

@@ -9,7 +9,7 @@ from types import SimpleNamespace
 import pytest
 import torch
 
-from trainer.training.checkpoint_io import UNSAFE_ENV, UnsafeCheckpointError, load_checkpoint_file
+from trainer.training.checkpoint_io import UNSAFE_ENV, UnsafeCheckpointError, load_checkpoint_file, save_checkpoint_file
 from trainer.training.factory import read_checkpoint
 
 pytestmark = pytest.mark.timeout(600)
@@ -46,6 +46,18 @@ def test_plain_data_loads_and_an_object_is_refused_unless_allowed(tmp_path, monk
         load_checkpoint_file(bad)
     monkeypatch.setenv(UNSAFE_ENV, "1")
     assert read_checkpoint(bad)["history"][0].value == 7
+
+
+def test_a_checkpoint_save_that_fails_leaves_the_last_whole_file_and_no_temporary(tmp_path):
+    """The one save of checkpoints, the IK cache and the scale benchmark's states: a save that raises midway
+    (an object torch.save cannot pickle, after the tensors before it) keeps the file a resume would load."""
+    path = tmp_path / "run" / "checkpoint.pt"
+    assert save_checkpoint_file({"step": 1, "net": {"w": torch.ones(3)}}, path) == path
+    with pytest.raises(Exception):
+        save_checkpoint_file({"step": 2, "net": {"w": torch.zeros(3)}, "bad": lambda: 0}, path)
+    got = load_checkpoint_file(path)
+    assert got["step"] == 1 and torch.equal(got["net"]["w"], torch.ones(3))
+    assert [p.name for p in path.parent.iterdir()] == ["checkpoint.pt"]
 
 
 def test_evaluate_exits_2_with_the_line(tmp_path, monkeypatch, capsys):

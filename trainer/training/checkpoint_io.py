@@ -1,4 +1,4 @@
-"""Reading checkpoints without running code from them.
+"""Reading checkpoints without running code from them, and writing them whole.
 
 A checkpoint of ``trainer train`` (and the refinement's warm-up cache) holds only dicts, lists, tuples,
 tensors, numbers, strings, bytes (packed msgpack results) and None: ``torch.load(..., weights_only=True)``
@@ -16,6 +16,8 @@ import re
 from pathlib import Path
 
 import torch
+
+from simworker.results import atomic_write
 
 from .config import ConfigError
 
@@ -48,3 +50,11 @@ def load_checkpoint_file(path: str | Path, map_location=None):
                 f"file); if you trust its source, set {UNSAFE_ENV}=1 to allow it") from None
         log.warning("%s: loading with weights_only=False (%s) because %s=1", path, what, UNSAFE_ENV)
         return torch.load(path, map_location=map_location, weights_only=False)
+
+
+def save_checkpoint_file(obj, path: str | Path) -> Path:
+    """``torch.save(obj)`` to ``path`` through :func:`simworker.results.atomic_write`: a run killed while it
+    writes leaves the last complete file (or none), never half of one that a resume would load."""
+    with atomic_write(path) as f:
+        torch.save(obj, f)
+    return Path(path)

@@ -23,7 +23,7 @@ import torch
 from protocol import SimProfile, get_profile
 
 from .batches import Batch, Batcher, ObjectTable
-from .checkpoint_io import load_checkpoint_file
+from .checkpoint_io import load_checkpoint_file, save_checkpoint_file
 from .config import REAL_DATA_KINDS, ConfigError, PoolSection, TrainConfig, checkpoint_config
 from ..data import open_dataset
 from .loader import BatchStream
@@ -231,10 +231,7 @@ def load_ik_weights(run: Run, say=log.info) -> None:
     trained = pretrain_ik(copy.deepcopy(run.hand).cpu(), steps=steps, seed=0, log=lambda s, e: say(f"  ik step {s}: joint error "
                                                                              f"{1e3 * e:.1f} mm"))
     ik.load_state_dict(trained.state_dict())
-    from simworker.results import atomic_write
-
-    with atomic_write(path) as f:
-        torch.save(trained.state_dict(), f)
+    save_checkpoint_file(trained.state_dict(), path)
 
 
 @dataclass(eq=False)

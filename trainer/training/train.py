@@ -14,11 +14,8 @@ import os
 import re
 from pathlib import Path
 
-import torch
-
-from simworker.results import atomic_write
-
 from .algorithm import Pending, TrainState, algorithm_1
+from .checkpoint_io import save_checkpoint_file
 from .config import ConfigError, TrainConfig, checkpoint_config, config_diff
 from .device import device_name
 from .factory import Run, attach_labels, build_run, load_ik_weights, open_pool, read_checkpoint
@@ -43,9 +40,7 @@ def save_checkpoint(run: Run, state: TrainState, path: Path | None = None) -> Pa
          "replay": None if run.replay is None else run.replay.state_dict(),
          "ae_pred_ema_mm": state.ae_pred_ema_mm, "depth_radius_m": run.net.depth_radius_m,
          "device": str(run.device), "device_name": device_name(run.device)}
-    with atomic_write(path) as f:
-        torch.save(d, f)
-    return path
+    return save_checkpoint_file(d, path)
 
 
 def load_checkpoint(run: Run, path: Path, say=log.info) -> TrainState:
