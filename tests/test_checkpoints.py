@@ -48,16 +48,20 @@ def test_plain_data_loads_and_an_object_is_refused_unless_allowed(tmp_path, monk
     assert read_checkpoint(bad)["history"][0].value == 7
 
 
-def test_a_checkpoint_save_that_fails_leaves_the_last_whole_file_and_no_temporary(tmp_path):
-    """The one save of checkpoints, the IK cache and the scale benchmark's states: a save that raises midway
-    (an object torch.save cannot pickle, after the tensors before it) keeps the file a resume would load."""
-    path = tmp_path / "run" / "checkpoint.pt"
-    assert save_checkpoint_file({"step": 1, "net": {"w": torch.ones(3)}}, path) == path
-    with pytest.raises(Exception):
-        save_checkpoint_file({"step": 2, "net": {"w": torch.zeros(3)}, "bad": lambda: 0}, path)
-    got = load_checkpoint_file(path)
-    assert got["step"] == 1 and torch.equal(got["net"]["w"], torch.ones(3))
-    assert [p.name for p in path.parent.iterdir()] == ["checkpoint.pt"]
+def test_a_save_that_fails_midway_leaves_the_kept_file_whole_and_no_temporary(tmp_path):
+    """The one save of ``trainer train``'s checkpoint, the IK cache and the scale benchmark's mark states: a
+    run stopped while it writes must not leave half a file for its resume to load. The kept file stays as it
+    was and no temporary file is left."""
+    path = tmp_path / "alg1-tuned-0-8.pt"
+    assert save_checkpoint_file({"step": 4}, path) == path
+
+    class Unpicklable:
+        def __reduce__(self):
+            raise RuntimeError("stopped mid-write")
+
+    with pytest.raises(RuntimeError, match="mid-write"):
+        save_checkpoint_file({"step": 8, "net": torch.zeros(1000), "x": Unpicklable()}, path)
+    assert load_checkpoint_file(path) == {"step": 4} and sorted(tmp_path.iterdir()) == [path]
 
 
 def test_evaluate_exits_2_with_the_line(tmp_path, monkeypatch, capsys):

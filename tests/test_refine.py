@@ -114,22 +114,6 @@ def _scale_module():
     return scale
 
 
-def test_a_state_whose_writing_fails_leaves_the_kept_one_whole(tmp_path):
-    """A run stopped while it writes a mark's state must not leave half a file for its resume to load: the
-    kept state stays as it was and no temporary file is left."""
-    scale = _scale_module()
-    path = tmp_path / "alg1-tuned-0-8.pt"
-    scale.save_state({"step": 4}, path)
-
-    class Unpicklable:
-        def __reduce__(self):
-            raise RuntimeError("stopped mid-write")
-
-    with pytest.raises(RuntimeError, match="mid-write"):
-        scale.save_state({"step": 8, "net": torch.zeros(1000), "x": Unpicklable()}, path)
-    assert torch.load(path, weights_only=True) == {"step": 4} and sorted(tmp_path.iterdir()) == [path]
-
-
 def test_the_held_arms_weight_is_the_best_one_that_keeps_the_accuracy_within_5_percent():
     """choose_lambda on rows made by hand: the answer is known without the code."""
     scale = _scale_module()
