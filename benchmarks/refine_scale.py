@@ -407,8 +407,9 @@ def input_pool(out: Path, setup: rx.Setup, r, draws: int) -> InputPool:
             root, dist = refiner_inputs(r, c.select(i))
             noisy.append(c.select(i)), roots.append(root), dists.append(dist)
     pool = InputPool(np.tile(np.arange(n), draws), rc.Config.cat(noisy), torch.cat(roots), torch.cat(dists))
-    save_checkpoint_file({"grasp": torch.from_numpy(pool.grasp), "noisy": [getattr(pool.noisy, f) for f in
-                ("rot", "betas", "trans", "obj_rot", "obj_trans", "obj_index")], "root": pool.root, "dist": pool.dist}, path)
+    fields = [getattr(pool.noisy, f) for f in ("rot", "betas", "trans", "obj_rot", "obj_trans", "obj_index")]
+    save_checkpoint_file({"grasp": torch.from_numpy(pool.grasp), "noisy": fields, "root": pool.root, "dist": pool.dist},
+                         path)
     say(f"  the training inputs' pool: {n} grasps x {draws} draws in {time.perf_counter() - t0:.0f} s")
     return pool
 
