@@ -481,6 +481,22 @@ def alg1_segment(setup: rx.Setup, pool: InputPool, r, arm: str, start: int, end:
     r.seconds += time.perf_counter() - t0
 
 
+def append_row(path: Path, row: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as f:
+        f.write(json.dumps(row, default=float) + "\n")
+
+
+def keep_select_row(path: Path, row: dict) -> None:
+    """``row`` added to the rows of the selection report at ``path`` (made if absent; its table and choice are
+    rewritten when the selection ends)."""
+    report = json.loads(path.read_text()) if path.is_file() else {"rows": []}
+    key = (row["arm"], row["steps"], row["seed"])
+    report["rows"] = [d for d in report.get("rows", []) if (d["arm"], d["steps"], d["seed"]) != key] + [row]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(report, indent=1, default=float) + "\n")
+
+
 def read_rows(*paths: Path) -> dict:
     """Rows by (arm, steps, seed) from jsonl files (the first file's row wins)."""
     runs = {}
@@ -494,11 +510,18 @@ def read_rows(*paths: Path) -> dict:
 
 def alg1_train(setup: rx.Setup, pool: InputPool, out: Path, tag: str, todo: list, marks: list[int], runs: dict,
                rows_path: Path, evaluate_at, args, allowed: np.ndarray | None = None,
-               held_lambdas: dict | None = None) -> None:
+               held_lambdas: dict | None = None, gives_up=None, keep=None) -> None:
     """Every (arm id, seed) of ``todo`` trained to the last of ``marks`` without a row, resumed from its latest
     state kept as ``out``/<tag>-<arm>-<seed>-<steps>.pt at or before the first; at every mark without a row,
-    ``evaluate_at(r, name)``'s row appended to ``rows_path`` and ``runs``."""
+    ``evaluate_at(r, name)``'s row appended to ``rows_path`` and ``runs``. ``gives_up(aid, m)``, where given,
+    stops an arm at the first mark with rows where it is true (not run on, nor resumed past it later); ``keep(row)``,
+    where given, keeps each row also where a reset of ``out`` does not lose it (the committed ``--docs``)."""
     for aid, seed in todo:
+        missing = [m for m in marks if (aid, m, seed) not in runs]
+        stop = next((m for m in marks if m < missing[0] and gives_up is not None and gives_up(aid, m)), None)
+        if stop is not None:
+            say(f"  {alg1_label(aid):<38} seed {seed}: misses the accuracy at {stop} steps, not run on")
+            continue
         kind, lam = alg1_kind(aid, held_lambdas or {})
         r = alg1_run(setup, kind, seed, args.quick, lam, args.batch_size)
         r.seconds, r.labels_failed, done = 0.0, 0, 0
@@ -507,7 +530,6 @@ def alg1_train(setup: rx.Setup, pool: InputPool, out: Path, tag: str, todo: list
 
         # from the latest state kept at or before the first mark without a row, to the last mark without one
         # (a state kept beyond, by a run with other marks, is left as it is)
-        missing = [m for m in marks if (aid, m, seed) not in runs]
         kept = [m for m in marks if m <= missing[0] and state(m).is_file()]
         if kept:
             done = kept[-1]
@@ -524,10 +546,14 @@ def alg1_train(setup: rx.Setup, pool: InputPool, out: Path, tag: str, todo: list
                    "labels": r.labels_used, "labels_failed": r.labels_failed,
                    "lambda_s": 0.0 if kind == "base" else lam, "stable": e["stable"].tolist()}
             runs[aid, m, seed] = row
-            with open(rows_path, "a") as f:
-                f.write(json.dumps(row, default=float) + "\n")
+            append_row(rows_path, row)
+            if keep is not None:
+                keep(row)
             say(f"  {alg1_label(aid):<38} seed {seed} at {m:>6} steps: SR {e['SR_pct']:.1f}%, MJE {e['MJE_cm']:.3f}, "
                 f"SMCE {e['SMCE_cm']:.3f} cm; {r.seconds:.0f} s, {r.labels_used} labels")
+            if gives_up is not None and m < missing[-1] and gives_up(aid, m):
+                say(f"  {alg1_label(aid):<38} seed {seed}: misses the accuracy at {m} steps, not run on")
+                break
 
 
 def alg1_inputs(args, out: Path, setup: rx.Setup) -> tuple[InputPool, object]:
@@ -542,7 +568,7 @@ def held_lambda_of(out: Path, docs: str | None, arm: str) -> float | None:
     """The weight the validation split chose for ``arm`` (``out``'s selection, else the one kept in ``docs``)."""
     for path in [out / SELECT[arm]] + ([Path(docs) / SELECT[arm]] if docs else []):
         if path.is_file():
-            return json.loads(path.read_text())["chosen_lambda_s"]
+            return json.loads(path.read_text()).get("chosen_lambda_s")
     return None
 
 
@@ -564,7 +590,8 @@ def alg1_stage(args, out: Path, setup: rx.Setup) -> None:
         pool, lead = alg1_inputs(args, out, setup)
         test_inputs = refiner_inputs(lead, setup.noisy_test)
         alg1_train(setup, pool, out, "alg1", todo, marks, runs, rows_path,
-                   lambda r, tag: evaluate(setup, r, test_inputs, tag), args, held_lambdas=held)
+                   lambda r, tag: evaluate(setup, r, test_inputs, tag), args, held_lambdas=held,
+                   keep=(lambda row: append_row(Path(args.docs) / ALG1_ROWS, row)) if args.docs else None)
     alg1_report(args, out, setup, runs)
 
 
@@ -583,27 +610,57 @@ def val_split(setup: rx.Setup, pool: InputPool, val_num: int) -> tuple[np.ndarra
     return np.flatnonzero(pool.grasp < n - val_num), gt, noisy
 
 
+def accuracy_vs_base(runs: dict, aid: str, m: int, seeds: list[int]) -> dict[str, float]:
+    """``aid``'s MJE and SMCE at ``m`` steps against w/o DeepSim's, in percent: the ratio of the means over ``seeds``."""
+    def mean(a, k):
+        return float(np.mean([runs[a, m, s][k] for s in seeds]))
+
+    return {k: 100 * (mean(aid, k) / mean("base", k) - 1) for k in ("MJE_cm", "SMCE_cm")}
+
+
+def misses(runs: dict, aid: str, m: int, seeds: list[int], tolerance: float = ACCURACY_TOLERANCE) -> bool:
+    """Whether ``aid``'s MJE or SMCE at ``m`` steps is over ``tolerance`` above w/o DeepSim's, over those of
+    ``seeds`` both have run there (False where none has)."""
+    have = [s for s in seeds if (aid, m, s) in runs and ("base", m, s) in runs]
+    return bool(have) and max(accuracy_vs_base(runs, aid, m, have).values()) > 100 * tolerance
+
+
+def held_marks(runs: dict, aid: str, marks: list[int], seeds: list[int],
+               tolerance: float = ACCURACY_TOLERANCE) -> tuple[list[int], bool] | None:
+    """The marks ``aid`` has rows at for every seed, up to and with the first where it misses, and whether it
+    held at all of them; None while that is not known (a seed's row missing before any miss)."""
+    done = []
+    for m in marks:
+        if any((a, m, s) not in runs for a in (aid, "base") for s in seeds):
+            return None
+        done.append(m)
+        if misses(runs, aid, m, seeds, tolerance):
+            return done, False
+    return done, True
+
+
 def choose_lambda(runs: dict, lambdas: list[float], marks: list[int], seeds: list[int],
                   tolerance: float = ACCURACY_TOLERANCE, arm: str = "tuned") -> tuple[float | None, list[dict]]:
     """The stability weight whose MJE and SMCE (means over the seeds) stay within ``tolerance`` of the w/o
     DeepSim arm's at every mark, the highest SR at the last mark among those (the larger weight on a tie);
-    None if none does. With each weight's figures at every mark."""
+    None if none does. With each weight's figures at every mark it ran to: a weight is rejected at the first
+    mark where it misses, and need not have rows after it."""
     def mean(aid, m, k):
         return float(np.mean([runs[aid, m, s][k] for s in seeds]))
 
     table, best = [], None
     for lam in lambdas:
         aid = alg1_id(arm, lam)
-        held = True
-        for m in marks:
+        known = held_marks(runs, aid, marks, seeds, tolerance)
+        if known is None:
+            raise ValueError(f"{aid}: rows missing at a mark before it missed the accuracy")
+        for m in known[0]:
             row = {"lambda_s": lam, "steps": m, **{k: mean(aid, m, k) for k in KEYS}}
-            for k in ("MJE_cm", "SMCE_cm"):
-                row[f"{k}_vs_base_pct"] = 100 * (row[k] / mean("base", m, k) - 1)
-                held &= row[f"{k}_vs_base_pct"] <= 100 * tolerance
+            row.update({f"{k}_vs_base_pct": v for k, v in accuracy_vs_base(runs, aid, m, seeds).items()})
             row["SR_vs_base_pts"] = row["SR_pct"] - mean("base", m, "SR_pct")
             table.append(row)
-        sr = mean(aid, marks[-1], "SR_pct")
-        if held and (best is None or sr >= best[1]):
+        sr = mean(aid, marks[-1], "SR_pct") if known[1] else None
+        if known[1] and (best is None or sr >= best[1]):
             best = (lam, sr)
     return (None if best is None else best[0]), table
 
@@ -620,16 +677,31 @@ def alg1_select(args, out: Path, setup: rx.Setup) -> None:
             runs.setdefault((d["arm"], d["steps"], d["seed"]), d)
     marks, seeds = sorted(args.select_marks), args.select_seeds
     ids = ["base"] + [alg1_id(arm, lam) for lam in args.select_lambdas]
-    todo = [(a, s) for a in ids for s in seeds if any((a, m, s) not in runs for m in marks)]
+
+    def todo() -> list:
+        return [(a, s) for a in ids for s in seeds if any((a, m, s) not in runs for m in marks)]
+
+    def gives_up(aid: str, m: int) -> bool:  # a weight that misses at a mark is not run on: it cannot be chosen
+        return aid != "base" and misses(runs, aid, m, seeds)
+
     pool, lead = alg1_inputs(args, out, setup)
     allowed, gt, noisy = val_split(setup, pool, args.val_num)
     say(f"validation split: the last {args.val_num} training grasps, {len(gt.obj_index)} of them ground-truth stable; "
         f"the runs train on {len(allowed)} inputs of the others")
-    if todo:
-        inputs = refiner_inputs(lead, noisy)
-        alg1_train(setup, pool, out, "alg1-select", todo, marks, runs, rows_path,
-                   lambda r, tag: evaluate(setup, r, inputs, tag, noisy, gt), args, allowed)
-    chosen, table = choose_lambda(runs, args.select_lambdas, marks, seeds, arm=arm)
+    inputs = refiner_inputs(lead, noisy) if todo() else None
+    while todo():  # again while rows come: a seed stopped by its own miss runs on if the seeds' mean held there
+        before = len(runs)
+        alg1_train(setup, pool, out, "alg1-select", todo(), marks, runs, rows_path,
+                   lambda r, tag: evaluate(setup, r, inputs, tag, noisy, gt), args, allowed, gives_up=gives_up,
+                   keep=(lambda row: keep_select_row(Path(args.docs) / SELECT[arm], row)) if args.docs else None)
+        if len(runs) == before:
+            break
+    # the weights tried before and not listed now keep their rows in the report, where they are decided
+    found = {alg1_kind(a, {})[1] for a, m, s in runs if a.partition("@")[0] == arm}
+    lambdas = sorted(set(args.select_lambdas) | {lam for lam in found
+                                                 if held_marks(runs, alg1_id(arm, lam), marks, seeds) is not None})
+    reported = ["base"] + [alg1_id(arm, lam) for lam in lambdas]
+    chosen, table = choose_lambda(runs, lambdas, marks, seeds, arm=arm)
     lines = [("| lambda_s | steps | MJE (cm) | vs w/o DeepSim | SMCE (cm) | vs w/o DeepSim | SD (cm) | SR (%) | "
               "SR vs w/o DeepSim (pts) |"), "|---|---|---|---|---|---|---|---|---|"]
     for m in marks:
@@ -644,9 +716,9 @@ def alg1_select(args, out: Path, setup: rx.Setup) -> None:
     print("\n" + md + f"chosen: lambda_s {chosen}" + ("" if chosen is not None else
           " (no weight tried holds MJE and SMCE within 5%: try smaller --select-lambdas)"))
     report = {"arm": arm, "chosen_lambda_s": chosen, "tolerance": ACCURACY_TOLERANCE, "val_num": args.val_num,
-              "val_inputs": len(gt.obj_index), "train_inputs": len(allowed), "lambdas": args.select_lambdas,
+              "val_inputs": len(gt.obj_index), "train_inputs": len(allowed), "lambdas": lambdas,
               "marks": marks, "seeds": seeds, "table": table,
-              "rows": [runs[k] for k in sorted(runs, key=str) if k[0] in ids and k[1] in marks and k[2] in seeds]}
+              "rows": [runs[k] for k in sorted(runs, key=str) if k[0] in reported and k[1] in marks and k[2] in seeds]}
     for where in [out] + ([Path(args.docs)] if args.docs else []):
         where.mkdir(parents=True, exist_ok=True)
         (where / SELECT[arm]).write_text(json.dumps(report, indent=1, default=float) + "\n")

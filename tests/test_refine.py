@@ -136,13 +136,24 @@ def test_the_held_arms_weight_is_the_best_one_that_keeps_the_accuracy_within_5_p
     assert chosen == 0.5
     frozen = {(a.replace("tuned", "frozen"), m, s): r for (a, m, s), r in runs.items()}  # the frozen arm's rows alike
     assert scale.choose_lambda(frozen, [0.25, 0.5, 1.0], [10, 20], [0, 1], arm="frozen")[0] == 0.5
-    assert len(table) == 6 and table[-1]["MJE_cm_vs_base_pct"] == pytest.approx(100 * (1.05 / 1.01 - 1))
+    # 1.0 is rejected at 10 and has no row at 20 in the table
+    assert [(t["lambda_s"], t["steps"]) for t in table] == [(0.25, 10), (0.25, 20), (0.5, 10), (0.5, 20), (1.0, 10)]
+    assert table[3]["MJE_cm_vs_base_pct"] == pytest.approx(100 * (1.06 / 1.01 - 1))  # the means over the seeds
     # SMCE counts too: 0.5's SMCE 6% worse at one mark leaves 0.25
     for seed in (0, 1):
         runs["tuned@0.5", 10, seed]["SMCE_cm"] = 1.80
     assert scale.choose_lambda(runs, [0.25, 0.5, 1.0], [10, 20], [0, 1])[0] == 0.25
     # none holds: None, whatever the SR
     assert scale.choose_lambda(runs, [1.0], [10, 20], [0, 1])[0] is None
+    # a weight that misses at its first mark is rejected there and needs no rows after it
+    for seed in (0, 1):
+        put("tuned@2", 10, seed, 1.30, 1.70, 40.0)
+    chosen, table = scale.choose_lambda(runs, [0.25, 2.0], [10, 20], [0, 1])
+    assert chosen == 0.25 and [t["steps"] for t in table if t["lambda_s"] == 2.0] == [10]
+    # one that held so far with a seed's row missing is not decided: an error, not a guess
+    del runs["tuned@0.25", 20, 1]
+    with pytest.raises(ValueError, match="tuned@0.25"):
+        scale.choose_lambda(runs, [0.25], [10, 20], [0, 1])
 
 
 def test_the_scale_benchmarks_targets_are_the_searched_answer_only_where_it_was_made_stable():
@@ -245,6 +256,22 @@ def test_the_scale_benchmark_runs_end_to_end_quickly(tmp_path, quick_grasps, cap
     held = [(rows[a, 4]["SR_pct"], lam) for a, lam in (("tuned@0.5", 0.5), ("tuned", 1.0)) if holds(a)]
     assert held, "four steps of batch 4 should not move the accuracy by 5%"
     assert sel["chosen_lambda_s"] == max(held)[1]
+    # a weight that misses at its first mark (its row made here: MJE twice w/o DeepSim's) is not run on, and
+    # its row stays in the report when a later run does not list it
+    bad = dict(rows["base", 2], arm="tuned@2", lambda_s=2.0, MJE_cm=2 * rows["base", 2]["MJE_cm"])
+    with open(tmp_path / "alg1-select.jsonl", "a") as f:
+        f.write(json.dumps(bad) + "\n")
+    p = run_benchmark(capsys, "refine_scale", "--quick", "--out", tmp_path, "--stage", "alg1-select",
+                      "--select-lambdas", "2")
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    assert "misses the accuracy at 2 steps, not run on" in p.stdout and " steps: SR" not in p.stdout
+    assert not (tmp_path / "alg1-select-tuned@2-0-4.pt").exists()
+    p = run_benchmark(capsys, "refine_scale", "--quick", "--out", tmp_path, "--stage", "alg1-select",
+                      "--select-lambdas", "0.5", "1")
+    again = json.loads((tmp_path / "refine_scale_select.json").read_text())
+    assert p.returncode == 0 and again["chosen_lambda_s"] == sel["chosen_lambda_s"]
+    assert {(r["arm"], r["steps"]) for r in again["rows"]} == set(rows) | {("tuned@2", 2)}
+    assert [t["steps"] for t in again["table"] if t["lambda_s"] == 2] == [2]
     p = run_benchmark(capsys, "refine_scale", "--quick", "--out", tmp_path, "--stage", "alg1", "--alg1-arms", "held",
                       "--docs", tmp_path / "docs")
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
@@ -286,6 +313,18 @@ def test_the_scale_benchmark_runs_end_to_end_quickly(tmp_path, quick_grasps, cap
     p = run_benchmark(capsys, "refine_scale", "--quick", "--out", tmp_path, "--stage", "alg1", "--alg1-arms", "held",
                       "base", "--docs", tmp_path / "docs")
     assert p.returncode == 0 and " steps: SR" not in p.stdout and not list(tmp_path.glob("alg1-*.pt"))
+    # a selection cut off mid-run has kept its rows in --docs one by one (no table, no choice yet): from them
+    # alone, with out/'s rows and states gone, it runs nothing again and chooses as before
+    cut = tmp_path / "cut" / "refine_scale_select_frozen.json"
+    for r in fsel["rows"] + fsel["rows"][:1]:  # the first twice: replaced, not doubled
+        _scale_module().keep_select_row(cut, r)
+    assert json.loads(cut.read_text()) == {"rows": fsel["rows"][1:] + fsel["rows"][:1]}
+    for f in list(tmp_path.glob("alg1-select*")):
+        f.unlink()
+    p = run_benchmark(capsys, "refine_scale", "--quick", "--out", tmp_path, "--stage", "alg1-select", "--select-arm",
+                      "frozen", "--select-lambdas", "0.5", "--select-marks", "3", "4", "--docs", cut.parent)
+    assert p.returncode == 0 and " steps: SR" not in p.stdout, p.stdout[-3000:] + p.stderr[-3000:]
+    assert json.loads(cut.read_text())["chosen_lambda_s"] == 0.5
 
 
 @pytest.mark.timeout(400)
