@@ -65,8 +65,12 @@ from it offline, against the same refiner trained on the accuracy losses alone.
    trains on all the training grasps, on the other
    arms' batches. Under Adam only the ratio of the stability weight to the accuracy
    weights moves the refiner (the loss's scale cancels in Adam's step, up to its epsilon and the gradient
-   clip), so the accuracy weights are not searched separately. 33 minutes a weight at 4,000 steps (the frozen
-   arm: 9 minutes a weight at 8,000).
+   clip), so the accuracy weights are not searched separately. A weight that misses at a mark (the mean over
+   the seeds that have run there) cannot be chosen, so it is not run on to the later marks; with ``--docs``
+   each row is added to ``--docs``/refine_scale_select[_frozen].json as it comes, so a reset of ``out`` loses
+   no mark (its states, in ``out``, are lost: a weight starts again from step 0). The weights tried before
+   and decided keep their rows in the report. 33 minutes a weight at 4,000 steps (the frozen arm: 9 minutes
+   a weight at 8,000).
 
 Writes ``refine_scale.json`` (arm name -> ``SR_pct``, ``MJE_cm``, ``SMCE_cm`` and, for every arm but the
 baselines, ``pooled`` against the w/o DeepSim arm of the same size: ``p_value``, ``gained``, ``lost``),
