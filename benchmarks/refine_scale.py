@@ -614,12 +614,15 @@ def val_split(setup: rx.Setup, pool: InputPool, val_num: int) -> tuple[np.ndarra
     return np.flatnonzero(pool.grasp < n - val_num), gt, noisy
 
 
+def seed_mean(runs: dict, aid: str, m: int, k: str, seeds: list[int]) -> float:
+    """The mean of ``aid``'s figure ``k`` at ``m`` steps over ``seeds``."""
+    return float(np.mean([runs[aid, m, s][k] for s in seeds]))
+
+
 def accuracy_vs_base(runs: dict, aid: str, m: int, seeds: list[int]) -> dict[str, float]:
     """``aid``'s MJE and SMCE at ``m`` steps against w/o DeepSim's, in percent: the ratio of the means over ``seeds``."""
-    def mean(a, k):
-        return float(np.mean([runs[a, m, s][k] for s in seeds]))
-
-    return {k: 100 * (mean(aid, k) / mean("base", k) - 1) for k in ("MJE_cm", "SMCE_cm")}
+    return {k: 100 * (seed_mean(runs, aid, m, k, seeds) / seed_mean(runs, "base", m, k, seeds) - 1)
+            for k in ("MJE_cm", "SMCE_cm")}
 
 
 def misses(runs: dict, aid: str, m: int, seeds: list[int], tolerance: float = ACCURACY_TOLERANCE) -> bool:
@@ -649,9 +652,6 @@ def choose_lambda(runs: dict, lambdas: list[float], marks: list[int], seeds: lis
     DeepSim arm's at every mark, the highest SR at the last mark among those (the larger weight on a tie);
     None if none does. With each weight's figures at every mark it ran to: a weight is rejected at the first
     mark where it misses, and need not have rows after it."""
-    def mean(aid, m, k):
-        return float(np.mean([runs[aid, m, s][k] for s in seeds]))
-
     table, best = [], None
     for lam in lambdas:
         aid = alg1_id(arm, lam)
@@ -659,13 +659,14 @@ def choose_lambda(runs: dict, lambdas: list[float], marks: list[int], seeds: lis
         if known is None:
             raise ValueError(f"{aid}: rows missing at a mark before it missed the accuracy")
         for m in known[0]:
-            row = {"lambda_s": lam, "steps": m, **{k: mean(aid, m, k) for k in KEYS}}
+            row = {"lambda_s": lam, "steps": m, **{k: seed_mean(runs, aid, m, k, seeds) for k in KEYS}}
             row.update({f"{k}_vs_base_pct": v for k, v in accuracy_vs_base(runs, aid, m, seeds).items()})
-            row["SR_vs_base_pts"] = row["SR_pct"] - mean("base", m, "SR_pct")
+            row["SR_vs_base_pts"] = row["SR_pct"] - seed_mean(runs, "base", m, "SR_pct", seeds)
             table.append(row)
-        sr = mean(aid, marks[-1], "SR_pct") if known[1] else None
-        if known[1] and (best is None or sr >= best[1]):
-            best = (lam, sr)
+        if known[1]:
+            sr = seed_mean(runs, aid, marks[-1], "SR_pct", seeds)
+            if best is None or sr >= best[1]:
+                best = (lam, sr)
     return (None if best is None else best[0]), table
 
 
@@ -709,7 +710,7 @@ def alg1_select(args, out: Path, setup: rx.Setup) -> None:
     lines = [("| lambda_s | steps | MJE (cm) | vs w/o DeepSim | SMCE (cm) | vs w/o DeepSim | SD (cm) | SR (%) | "
               "SR vs w/o DeepSim (pts) |"), "|---|---|---|---|---|---|---|---|---|"]
     for m in marks:
-        b = {k: float(np.mean([runs["base", m, s][k] for s in seeds])) for k in KEYS}
+        b = {k: seed_mean(runs, "base", m, k, seeds) for k in KEYS}
         lines.append(f"| 0 (w/o DeepSim) | {m} | {b['MJE_cm']:.3f} | - | {b['SMCE_cm']:.3f} | - | {b['SD_cm']:.2f} | "
                      f"{b['SR_pct']:.1f} | - |")
         for t in (t for t in table if t["steps"] == m):
