@@ -757,7 +757,7 @@ def alg1_details(runs: dict, noisy_stable: np.ndarray, noisy_sr: float) -> dict:
         done = sorted(s for (a, mm, s) in runs if a == aid and mm == m)
         vs_in = rx.mcnemar(np.concatenate([noisy_stable] * len(done)),
                            np.concatenate([np.asarray(runs[aid, m, s]["stable"], bool) for s in done]))
-        vs_in["sr_diff_pts"] = float(np.mean([runs[aid, m, s]["SR_pct"] for s in done])) - noisy_sr
+        vs_in["sr_diff_pts"] = seed_mean(runs, aid, m, "SR_pct", done) - noisy_sr
         d = {"seeds": {str(s): {k: v for k, v in runs[aid, m, s].items() if k != "stable"} for s in done},
              "vs_input": vs_in}
         paired = [s for s in done if ("base", m, s) in runs]
