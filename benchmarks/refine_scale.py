@@ -801,6 +801,7 @@ def alg1_report(args, out: Path, setup: rx.Setup, runs: dict) -> None:
             rows = list(d["seeds"].values())
             mean = {k: float(np.mean([x[k] for x in rows])) for k in KEYS}
             entry = {k: mean[k] for k in ("SR_pct", "MJE_cm", "SMCE_cm", "SD_cm", "CP_pct", "PD_cm")}
+            entry["seeds"] = len(rows)  # a run still under way writes its entries too: how many seeds they average
             cell = "- | - | - | -"
             if "pooled" in d:
                 st = d["pooled"]

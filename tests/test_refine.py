@@ -278,7 +278,7 @@ def test_the_scale_benchmark_runs_end_to_end_quickly(tmp_path, quick_grasps, cap
     merged = json.loads((tmp_path / "docs" / "refine_scale.json").read_text())
     for m in (2, 4):
         entry = merged[f"Algorithm 1, bank DeepSim fine-tuned, accuracy held ({m} steps)"]
-        assert {"SR_pct", "MJE_cm", "SMCE_cm", "SD_cm", "pooled"} <= set(entry)
+        assert {"SR_pct", "MJE_cm", "SMCE_cm", "SD_cm", "pooled"} <= set(entry) and entry["seeds"] == 1
         assert set(entry["pooled"]) == {"p_value", "gained", "lost"}
     arms = json.loads((tmp_path / "docs" / "refine_scale_runs.json").read_text())["alg1"]["arms"]
     assert arms["Algorithm 1, bank DeepSim fine-tuned, accuracy held (4 steps)"]["seeds"]["0"]["lambda_s"] == \
